@@ -1,1 +1,37 @@
-//! V (the VAE), M (the LSTM memory) and C (the linear controller) in candle (not written yet: see issue 4).
+//! World Models' V, M and C for driving (paper Algorithm 1, steps 1 to 3, and the controller of
+//! step 4): the driving data set on disk, the VAE and the LSTM memory and their training in
+//! candle, a fast frozen inference path, the linear controller, the `Policy` that drives one or
+//! many episodes, and the hashed model bundle that workers and the coordinator agree on.
+
+pub mod bundle;
+pub mod config;
+pub mod controller;
+pub mod fast;
+pub mod memory;
+pub mod params;
+pub mod policy;
+pub mod vae;
+
+pub use bundle::Bundle;
+pub use config::{MemoryConfig, VaeConfig};
+pub use controller::{Action, Controller};
+pub use memory::Memory;
+pub use policy::{BatchedPolicy, Policy};
+pub use vae::Vae;
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+
+/// Reads a JSON file into `T`, naming the file in any error.
+pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
+
+/// Writes `value` as pretty JSON.
+pub fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
+    let text = serde_json::to_string_pretty(value)?;
+    std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
+}

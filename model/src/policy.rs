@@ -1,0 +1,137 @@
+//! The driving policy: frozen V + M and one controller C, stepped frame by frame.
+//!
+//! Per step t: `z_t = mean of V(frame_t)`, `a_t = C(z_t, h_{t-1})`, then M advances its state on
+//! `[z_t, a_t]` to give `h_t` for the next step. z is the encoder's mean (not a sample) so that
+//! an episode is a pure function of the controller and the simulator's seed.
+
+use std::sync::Arc;
+
+use anyhow::{Result, bail, ensure};
+
+use crate::bundle::Bundle;
+use crate::controller::{Action, Controller};
+use crate::fast::LstmState;
+
+/// One episode's policy.
+pub struct Policy {
+    bundle: Arc<Bundle>,
+    controller: Controller,
+    state: LstmState,
+}
+
+impl Policy {
+    /// A policy from a bundle and a flat controller vector (layout: [`crate::controller`]).
+    pub fn new(bundle: Arc<Bundle>, params: &[f32]) -> Result<Self> {
+        let controller = bundle.controller(params)?;
+        let state = LstmState::zeros(bundle.manifest.memory.hidden);
+        Ok(Self {
+            bundle,
+            controller,
+            state,
+        })
+    }
+
+    /// Starts a new episode (zero LSTM state).
+    pub fn reset(&mut self) {
+        self.state = LstmState::zeros(self.bundle.manifest.memory.hidden);
+    }
+
+    /// The action for one frame (`side x side x 3` bytes, row-major, side = the bundle's size).
+    pub fn step(&mut self, frame: &[u8]) -> Result<Action> {
+        let z = self.bundle.encoder.encode_mean(&[frame])?;
+        advance(&self.bundle, &self.controller, &mut self.state, &z, 0)
+    }
+
+    /// The LSTM state carried between steps.
+    pub fn state(&self) -> &LstmState {
+        &self.state
+    }
+}
+
+/// K episodes stepped together: one batched V call per step, then M and C per episode. Gives
+/// bit-identical actions to K separate [`Policy`]s (see `fast`'s note on tiles).
+pub struct BatchedPolicy {
+    bundle: Arc<Bundle>,
+    controllers: Vec<Controller>,
+    states: Vec<LstmState>,
+}
+
+impl BatchedPolicy {
+    /// One episode per controller vector (the vectors may differ: K candidates at once).
+    pub fn new(bundle: Arc<Bundle>, params: &[&[f32]]) -> Result<Self> {
+        let mut controllers = Vec::with_capacity(params.len());
+        for (i, p) in params.iter().enumerate() {
+            controllers.push(
+                bundle
+                    .controller(p)
+                    .map_err(|e| e.context(format!("episode {i}")))?,
+            );
+        }
+        let states = vec![LstmState::zeros(bundle.manifest.memory.hidden); params.len()];
+        Ok(Self {
+            bundle,
+            controllers,
+            states,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.controllers.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.controllers.is_empty()
+    }
+
+    /// Starts episode `i` again (zero LSTM state).
+    pub fn reset(&mut self, i: usize) {
+        self.states[i] = LstmState::zeros(self.bundle.manifest.memory.hidden);
+    }
+
+    /// One step of every episode that has a frame; `None` marks an episode that is over (its
+    /// state is left as it is and its action is `None`).
+    pub fn step(&mut self, frames: &[Option<&[u8]>]) -> Result<Vec<Option<Action>>> {
+        if frames.len() != self.len() {
+            bail!("{} frames given for {} episodes", frames.len(), self.len());
+        }
+        let live: Vec<usize> = (0..frames.len()).filter(|&i| frames[i].is_some()).collect();
+        let batch: Vec<&[u8]> = live.iter().filter_map(|&i| frames[i]).collect();
+        let z = self.bundle.encoder.encode_mean(&batch)?;
+        let mut out = vec![None; frames.len()];
+        for (j, &i) in live.iter().enumerate() {
+            let a = advance(
+                &self.bundle,
+                &self.controllers[i],
+                &mut self.states[i],
+                &z,
+                j,
+            )
+            .map_err(|e| e.context(format!("episode {i}")))?;
+            out[i] = Some(a);
+        }
+        Ok(out)
+    }
+
+    pub fn state(&self, i: usize) -> &LstmState {
+        &self.states[i]
+    }
+}
+
+/// C on `(z_t, h_{t-1})`, then M's step on `[z_t, a_t]`.
+fn advance(
+    bundle: &Bundle,
+    c: &Controller,
+    state: &mut LstmState,
+    z: &[f32],
+    j: usize,
+) -> Result<Action> {
+    let l = bundle.manifest.memory.latent;
+    let z = &z[j * l..(j + 1) * l];
+    ensure!(
+        z.iter().all(|v| v.is_finite()),
+        "the encoder gave a non-finite latent"
+    );
+    let a = c.act(z, &state.h)?;
+    bundle.memory.step(z, [a.steer, a.throttle_brake], state);
+    Ok(a)
+}
