@@ -1,1 +1,9 @@
-//! CMA-ES and the coordinator service that streams candidates to workers over gRPC (not written yet: see issue 3).
+//! CMA-ES and the gRPC evolution service: the coordinator holds the search distribution and
+//! streams candidate vectors to workers, which send back their fitness. It knows nothing about
+//! what the vectors mean (driving or otherwise): it optimises any vector against any fitness.
+
+pub mod cmaes;
+pub mod objectives;
+
+pub use cmaes::{CmaError, CmaEs, Direction, Options, Selection, StopCriteria, Termination};
+pub use objectives::Objective;

@@ -1,0 +1,520 @@
+//! CMA-ES with an ask/tell interface, after Hansen's tutorial ("The CMA Evolution Strategy:
+//! A Tutorial", 2016): weighted recombination, cumulative step-size adaptation (CSA), rank-one and
+//! rank-mu covariance updates with negative weights (active CMA, pycma's default), lazy
+//! eigendecomposition, a separable variant, IPOP restarts and named termination criteria.
+//!
+//! ```
+//! use coordinator::{CmaEs, Options, Termination};
+//! let mut options = Options::default();
+//! options.stop.target_fitness = Some(1e-8);
+//! let mut es = CmaEs::new(vec![3.0; 5], 2.0, options).unwrap();
+//! while es.stopped().is_none() {
+//!     let candidates = es.ask().unwrap();
+//!     let fitness: Vec<f64> = candidates.iter().map(|x| x.iter().map(|v| v * v).sum()).collect();
+//!     es.tell(&fitness).unwrap();
+//! }
+//! assert_eq!(es.stopped(), Some(&Termination::TargetFitness));
+//! ```
+
+mod linalg;
+pub mod options;
+mod params;
+mod termination;
+
+pub use options::{Direction, Options, Selection, StopCriteria};
+pub use params::{Params, default_lambda};
+pub use termination::Termination;
+
+use nalgebra::{DMatrix, DVector};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+use termination::Recent;
+
+/// What can go wrong when using the optimiser; the message says what and where.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum CmaError {
+    #[error("invalid CMA-ES setting: {0}")]
+    InvalidOption(String),
+    #[error("tell() got {got} fitness values but ask() produced {expected} candidates")]
+    WrongCount { expected: usize, got: usize },
+    #[error("fitness of candidate {index} is not finite ({value})")]
+    NotFinite { index: usize, value: f64 },
+    #[error("tell() called without a pending ask()")]
+    NoPendingAsk,
+    #[error("the run has stopped ({0}); no more candidates")]
+    Stopped(Termination),
+    #[error("numerical failure: {0}")]
+    Numerical(String),
+}
+
+/// The covariance matrix C, full or diagonal.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+enum Covariance {
+    /// C = B diag(D^2) B^T; B and D are refreshed lazily, every `eigen_gap` generations.
+    Full {
+        c: DMatrix<f64>,
+        b: DMatrix<f64>,
+        d: DVector<f64>,
+        eigen_generation: u64,
+    },
+    /// C = diag(c); D = sqrt(c).
+    Diagonal { c: DVector<f64> },
+}
+
+/// Samples of the last ask(), kept so tell() updates from exactly what was evaluated.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+struct Pending {
+    /// Standard normal draws, one column per candidate.
+    z: DMatrix<f64>,
+    /// y = B D z, one column per candidate; x = mean + sigma y.
+    y: DMatrix<f64>,
+}
+
+/// The whole optimiser state. It serialises with serde (RNG included), so a checkpoint restores
+/// the run exactly: the resumed run draws the same candidates as an uninterrupted one.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct CmaEs {
+    options: Options,
+    params: Params,
+    x0: Vec<f64>,
+    sigma0: f64,
+    mean: DVector<f64>,
+    sigma: f64,
+    cov: Covariance,
+    pc: DVector<f64>,
+    ps: DVector<f64>,
+    rng: ChaCha8Rng,
+    pending: Option<Pending>,
+    /// Generations since the last (re)start: drives the CSA bias correction.
+    local_generation: u64,
+    generation: u64,
+    evaluations: u64,
+    restarts: u32,
+    best: Option<(Vec<f64>, f64)>,
+    recent: Recent,
+    stopped: Option<Termination>,
+    /// Every criterion that fired and led to an IPOP restart, in order.
+    restart_reasons: Vec<Termination>,
+}
+
+impl CmaEs {
+    /// A run from `x0` with initial step size `sigma0`.
+    pub fn new(x0: Vec<f64>, sigma0: f64, options: Options) -> Result<CmaEs, CmaError> {
+        let n = x0.len();
+        if n == 0 {
+            return Err(CmaError::InvalidOption("x0 is empty".into()));
+        }
+        if let Some(i) = x0.iter().position(|v| !v.is_finite()) {
+            return Err(CmaError::InvalidOption(format!("x0[{i}] is not finite")));
+        }
+        if !(sigma0.is_finite() && sigma0 > 0.0) {
+            return Err(CmaError::InvalidOption(format!(
+                "sigma0 must be positive and finite, got {sigma0}"
+            )));
+        }
+        let lambda = options.population.unwrap_or_else(|| default_lambda(n));
+        if lambda < 2 {
+            return Err(CmaError::InvalidOption(format!(
+                "population must be at least 2, got {lambda}"
+            )));
+        }
+        if let Selection::BestFraction { fraction, .. } = options.selection
+            && !(fraction > 0.0 && fraction <= 1.0)
+        {
+            return Err(CmaError::InvalidOption(format!(
+                "parent fraction must be in (0, 1], got {fraction}"
+            )));
+        }
+        if options.restart_population_factor < 1.0 || options.restart_population_factor.is_nan() {
+            return Err(CmaError::InvalidOption(format!(
+                "restart population factor must be >= 1, got {}",
+                options.restart_population_factor
+            )));
+        }
+        let params = Params::new(n, lambda, &options);
+        let rng = ChaCha8Rng::seed_from_u64(options.seed);
+        let mut es = CmaEs {
+            cov: Covariance::Diagonal {
+                c: DVector::from_element(n, 1.0),
+            },
+            mean: DVector::from_vec(x0.clone()),
+            sigma: sigma0,
+            pc: DVector::zeros(n),
+            ps: DVector::zeros(n),
+            recent: Recent::new(n, lambda),
+            x0,
+            sigma0,
+            params,
+            options,
+            rng,
+            pending: None,
+            local_generation: 0,
+            generation: 0,
+            evaluations: 0,
+            restarts: 0,
+            best: None,
+            stopped: None,
+            restart_reasons: Vec::new(),
+        };
+        es.reset_distribution();
+        Ok(es)
+    }
+
+    /// Back to x0, sigma0, C = I (a fresh start, or an IPOP restart).
+    fn reset_distribution(&mut self) {
+        let n = self.dimension();
+        self.mean = DVector::from_vec(self.x0.clone());
+        self.sigma = self.sigma0;
+        self.pc = DVector::zeros(n);
+        self.ps = DVector::zeros(n);
+        self.local_generation = 0;
+        self.recent = Recent::new(n, self.params.lambda);
+        self.cov = if self.options.separable {
+            Covariance::Diagonal {
+                c: DVector::from_element(n, 1.0),
+            }
+        } else {
+            Covariance::Full {
+                c: DMatrix::identity(n, n),
+                b: DMatrix::identity(n, n),
+                d: DVector::from_element(n, 1.0),
+                eigen_generation: 0,
+            }
+        };
+    }
+
+    pub fn dimension(&self) -> usize {
+        self.x0.len()
+    }
+    /// lambda of the current (re)start.
+    pub fn population_size(&self) -> usize {
+        self.params.lambda
+    }
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+    pub fn options(&self) -> &Options {
+        &self.options
+    }
+    pub fn mean(&self) -> &[f64] {
+        self.mean.as_slice()
+    }
+    pub fn sigma(&self) -> f64 {
+        self.sigma
+    }
+    /// Generations told so far (over all restarts).
+    pub fn generation(&self) -> u64 {
+        self.generation
+    }
+    pub fn evaluations(&self) -> u64 {
+        self.evaluations
+    }
+    pub fn restarts(&self) -> u32 {
+        self.restarts
+    }
+    pub fn restart_reasons(&self) -> &[Termination] {
+        &self.restart_reasons
+    }
+    /// The best candidate ever told and its fitness.
+    pub fn best(&self) -> Option<(&[f64], f64)> {
+        self.best.as_ref().map(|(x, f)| (x.as_slice(), *f))
+    }
+    /// The criterion that ended the run, if one has.
+    pub fn stopped(&self) -> Option<&Termination> {
+        self.stopped.as_ref()
+    }
+    /// Standard deviations sigma * sqrt(C_ii), per coordinate.
+    pub fn standard_deviations(&self) -> Vec<f64> {
+        self.diag_c()
+            .iter()
+            .map(|c| self.sigma * c.sqrt())
+            .collect()
+    }
+    /// Condition number of C (from the last eigendecomposition when full).
+    pub fn condition_number(&self) -> f64 {
+        let d = match &self.cov {
+            Covariance::Full { d, .. } => d.clone(),
+            Covariance::Diagonal { c } => c.map(f64::sqrt),
+        };
+        (d.max() / d.min()).powi(2)
+    }
+
+    fn diag_c(&self) -> DVector<f64> {
+        match &self.cov {
+            Covariance::Full { c, .. } => c.diagonal(),
+            Covariance::Diagonal { c } => c.clone(),
+        }
+    }
+
+    /// lambda new candidates. Asking again before tell() returns the same candidates.
+    pub fn ask(&mut self) -> Result<Vec<Vec<f64>>, CmaError> {
+        if let Some(t) = &self.stopped {
+            return Err(CmaError::Stopped(t.clone()));
+        }
+        if self.pending.is_none() {
+            let (n, lambda) = (self.dimension(), self.params.lambda);
+            // Column by column: candidate k's draws are contiguous in the RNG stream.
+            let mut z = DMatrix::zeros(n, lambda);
+            for v in z.iter_mut() {
+                *v = self.rng.sample(StandardNormal);
+            }
+            let y = match &self.cov {
+                Covariance::Full { b, d, .. } => {
+                    let mut dz = z.clone();
+                    for mut col in dz.column_iter_mut() {
+                        col.component_mul_assign(d);
+                    }
+                    let mut y = DMatrix::zeros(n, lambda);
+                    linalg::mul_into(&mut y, b, &dz);
+                    y
+                }
+                Covariance::Diagonal { c } => {
+                    let d = c.map(f64::sqrt);
+                    let mut y = z.clone();
+                    for mut col in y.column_iter_mut() {
+                        col.component_mul_assign(&d);
+                    }
+                    y
+                }
+            };
+            self.pending = Some(Pending { z, y });
+        }
+        let pending = self.pending.as_ref().expect("set above");
+        Ok(pending
+            .y
+            .column_iter()
+            .map(|y| (&self.mean + self.sigma * y).as_slice().to_vec())
+            .collect())
+    }
+
+    /// Updates the distribution from the fitness of the last ask()'s candidates, in their order.
+    /// Returns the criterion that stopped the run, if one fired.
+    pub fn tell(&mut self, fitness: &[f64]) -> Result<Option<Termination>, CmaError> {
+        let Some(pending) = self.pending.take() else {
+            return Err(CmaError::NoPendingAsk);
+        };
+        let lambda = self.params.lambda;
+        if fitness.len() != lambda {
+            let err = CmaError::WrongCount {
+                expected: lambda,
+                got: fitness.len(),
+            };
+            self.pending = Some(pending);
+            return Err(err);
+        }
+        if let Some(index) = fitness.iter().position(|f| !f.is_finite()) {
+            self.pending = Some(pending);
+            return Err(CmaError::NotFinite {
+                index,
+                value: fitness[index],
+            });
+        }
+        let direction = self.options.direction;
+        let cost: Vec<f64> = fitness.iter().map(|&f| direction.cost(f)).collect();
+        // Rank by cost; ties keep candidate order, so the ranking is deterministic.
+        let mut order: Vec<usize> = (0..lambda).collect();
+        order.sort_by(|&a, &b| cost[a].total_cmp(&cost[b]));
+
+        let best = order[0];
+        if self
+            .best
+            .as_ref()
+            .is_none_or(|(_, f)| direction.better(fitness[best], *f))
+        {
+            let x = &self.mean + self.sigma * pending.y.column(best);
+            self.best = Some((x.as_slice().to_vec(), fitness[best]));
+        }
+        self.update(&pending, &order)?;
+        self.generation += 1;
+        self.local_generation += 1;
+        self.evaluations += lambda as u64;
+        let sorted_cost: Vec<f64> = order.iter().map(|&i| cost[i]).collect();
+        self.recent.push(sorted_cost[0]);
+
+        if let Some(reason) = self.check_termination(&sorted_cost) {
+            if reason.is_local() && self.restarts < self.options.restarts {
+                self.restart(reason);
+            } else {
+                self.stopped = Some(reason);
+            }
+        }
+        Ok(self.stopped.clone())
+    }
+
+    /// The tutorial's update equations, given the candidates ranked best first.
+    fn update(&mut self, pending: &Pending, order: &[usize]) -> Result<(), CmaError> {
+        let n = self.dimension();
+        let p = &self.params;
+        let nf = n as f64;
+        let mu = p.mu;
+        // Recombination of the mu best: y_w and z_w (z_w = C^-1/2 y_w before the B rotation).
+        let mut y_w = DVector::zeros(n);
+        let mut z_w = DVector::zeros(n);
+        for (rank, &k) in order.iter().take(mu).enumerate() {
+            y_w.axpy(p.weights[rank], &pending.y.column(k), 1.0);
+            z_w.axpy(p.weights[rank], &pending.z.column(k), 1.0);
+        }
+        self.mean.axpy(self.sigma, &y_w, 1.0);
+
+        // Step-size path: ps <- (1-cs) ps + sqrt(cs (2-cs) mueff) C^-1/2 y_w.
+        let c_inv_sqrt_yw = match &self.cov {
+            Covariance::Full { b, .. } => b * &z_w,
+            Covariance::Diagonal { .. } => z_w.clone(),
+        };
+        let cs_norm = (p.cs * (2.0 - p.cs) * p.mueff).sqrt();
+        self.ps = (1.0 - p.cs) * &self.ps + cs_norm * c_inv_sqrt_yw;
+        let ps_norm = self.ps.norm();
+        let correction = (1.0 - (1.0 - p.cs).powi(2 * (self.local_generation as i32 + 1))).sqrt();
+        let hsig = ps_norm / correction < (1.4 + 2.0 / (nf + 1.0)) * p.chi_n;
+
+        // Covariance path, stalled (hsig = 0) while ps is long, so C does not grow too fast.
+        let cc_norm = (p.cc * (2.0 - p.cc) * p.mueff).sqrt();
+        self.pc *= 1.0 - p.cc;
+        if hsig {
+            self.pc.axpy(cc_norm, &y_w, 1.0);
+        }
+        let delta_h = if hsig { 0.0 } else { p.cc * (2.0 - p.cc) };
+
+        // Rank-mu weights w°: negative ones rescaled by n / ||C^-1/2 y||^2 = n / ||z||^2.
+        let used: Vec<(usize, f64)> = order
+            .iter()
+            .enumerate()
+            .filter(|(rank, _)| p.weights[*rank] != 0.0)
+            .map(|(rank, &k)| {
+                let w = p.weights[rank];
+                let w = if w < 0.0 {
+                    w * nf / pending.z.column(k).norm_squared().max(1e-300)
+                } else {
+                    w
+                };
+                (k, w)
+            })
+            .collect();
+        let weight_sum: f64 = p.weights.iter().sum();
+        let decay = 1.0 + p.c1 * delta_h - p.c1 - p.cmu * weight_sum;
+
+        match &mut self.cov {
+            Covariance::Full {
+                c,
+                b,
+                d,
+                eigen_generation,
+            } => {
+                *c *= decay;
+                c.ger(p.c1, &self.pc, &self.pc, 1.0);
+                let mut yw = DMatrix::zeros(n, used.len());
+                let mut ys = DMatrix::zeros(n, used.len());
+                for (j, &(k, w)) in used.iter().enumerate() {
+                    ys.set_column(j, &pending.y.column(k));
+                    yw.set_column(j, &(pending.y.column(k) * w));
+                }
+                linalg::add_mul_transposed(c, p.cmu, &yw, &ys);
+                if self.generation + 1 - *eigen_generation >= p.eigen_gap {
+                    *eigen_generation = self.generation + 1;
+                    refresh_eigen(c, b, d, self.options.stop.max_condition)?;
+                }
+            }
+            Covariance::Diagonal { c } => {
+                let mut rank_mu = DVector::zeros(n);
+                for &(k, w) in &used {
+                    rank_mu += pending.y.column(k).map(|v| v * v) * w;
+                }
+                *c = &*c * decay + p.c1 * self.pc.map(|v| v * v) + p.cmu * rank_mu;
+                // Floor keeps sqrt(c) usable; the condition criterion stops the run first.
+                let floor = c.max() / self.options.stop.max_condition.max(1.0) * 1e-2;
+                c.apply(|v| *v = v.max(floor));
+            }
+        }
+
+        // CSA: sigma <- sigma exp(cs/damps (||ps|| / E||N(0,I)|| - 1)), the change capped at e.
+        let log_change = (p.cs / p.damps) * (ps_norm / p.chi_n - 1.0);
+        self.sigma *= log_change.min(1.0).exp();
+        if !self.sigma.is_finite() || self.sigma <= 0.0 {
+            return Err(CmaError::Numerical(format!(
+                "step size became {} at generation {}",
+                self.sigma, self.generation
+            )));
+        }
+        Ok(())
+    }
+
+    fn check_termination(&self, sorted_cost: &[f64]) -> Option<Termination> {
+        let stop = &self.options.stop;
+        if let (Some(target), Some((_, best))) = (stop.target_fitness, &self.best)
+            && !self.options.direction.better(target, *best)
+        {
+            return Some(Termination::TargetFitness);
+        }
+        if stop.max_evaluations.is_some_and(|m| self.evaluations >= m) {
+            return Some(Termination::MaxEvaluations);
+        }
+        if stop.max_generations.is_some_and(|m| self.generation >= m) {
+            return Some(Termination::MaxGenerations);
+        }
+        if self.condition_number() > stop.max_condition {
+            return Some(Termination::ConditionNumber);
+        }
+        let generation_range = sorted_cost[sorted_cost.len() - 1] - sorted_cost[0];
+        if self.recent.is_full()
+            && self.recent.range() < stop.tol_fun
+            && generation_range < stop.tol_fun
+        {
+            return Some(Termination::TolFun);
+        }
+        let diag = self.diag_c();
+        if diag
+            .iter()
+            .zip(self.pc.iter())
+            .all(|(c, pc)| self.sigma * c.sqrt().max(pc.abs()) < stop.tol_x)
+        {
+            return Some(Termination::TolX);
+        }
+        None
+    }
+
+    /// IPOP: a fresh start from x0 with a larger population; counters and RNG carry on.
+    fn restart(&mut self, reason: Termination) {
+        self.restarts += 1;
+        self.restart_reasons.push(reason);
+        let lambda = (self.params.lambda as f64 * self.options.restart_population_factor).round();
+        self.params = Params::new(self.dimension(), lambda as usize, &self.options);
+        self.reset_distribution();
+    }
+
+    /// Convenience loop: ask, evaluate each candidate with `f`, tell, until a criterion fires.
+    pub fn optimize(&mut self, mut f: impl FnMut(&[f64]) -> f64) -> Result<Termination, CmaError> {
+        loop {
+            if let Some(t) = &self.stopped {
+                return Ok(t.clone());
+            }
+            let xs = self.ask()?;
+            let fitness: Vec<f64> = xs.iter().map(|x| f(x)).collect();
+            self.tell(&fitness)?;
+        }
+    }
+}
+
+/// C = B diag(D^2) B^T, from C's lower triangle; eigenvalues floored so D stays usable.
+fn refresh_eigen(
+    c: &mut DMatrix<f64>,
+    b: &mut DMatrix<f64>,
+    d: &mut DVector<f64>,
+    max_condition: f64,
+) -> Result<(), CmaError> {
+    // Enforce symmetry: the rank-mu product is symmetric only up to rounding.
+    c.fill_upper_triangle_with_lower_triangle();
+    let (vectors, values) = linalg::symmetric_eigen(c).map_err(CmaError::Numerical)?;
+    let top = values.max();
+    if !(top.is_finite() && top > 0.0) {
+        return Err(CmaError::Numerical(format!(
+            "covariance matrix lost positive definiteness (largest eigenvalue {top})"
+        )));
+    }
+    // Floor below the condition bound: the ConditionNumber criterion fires before sqrt fails.
+    let floor = top / (max_condition.max(1.0) * 1e2);
+    *d = values.map(|v| v.max(floor).sqrt());
+    *b = vectors;
+    Ok(())
+}

@@ -1,0 +1,116 @@
+//! What a user chooses about a CMA-ES run: population, parent selection, variant, direction,
+//! stopping rules and restarts. Everything else is derived from these (see `params.rs`).
+
+use serde::{Deserialize, Serialize};
+
+/// Whether larger or smaller fitness is better. Explicit, so a driving return (larger is better)
+/// and a textbook test function (smaller is better) both read naturally.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum Direction {
+    #[default]
+    Minimize,
+    Maximize,
+}
+
+impl Direction {
+    /// Maps a fitness to the cost that CMA-ES minimises internally.
+    pub(crate) fn cost(self, fitness: f64) -> f64 {
+        match self {
+            Direction::Minimize => fitness,
+            Direction::Maximize => -fitness,
+        }
+    }
+
+    /// True when `a` is strictly better than `b`.
+    pub fn better(self, a: f64, b: f64) -> bool {
+        self.cost(a) < self.cost(b)
+    }
+}
+
+/// How parents are chosen from a generation of lambda candidates.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, Default)]
+pub enum Selection {
+    /// Hansen's default: mu = lambda / 2 parents with logarithmic weights
+    /// (plus negative weights for the rest when `Options::active` is on, as in pycma).
+    #[default]
+    Standard,
+    /// The paper's rule: the best `fraction` of the generation (0.2 = "best 20%") are parents,
+    /// with equal weights or logarithmic ones. No negative weights.
+    BestFraction { fraction: f64, equal_weights: bool },
+}
+
+impl Selection {
+    /// The paper's "keep the best 20%, equally weighted".
+    pub const PAPER: Selection = Selection::BestFraction {
+        fraction: 0.2,
+        equal_weights: true,
+    };
+}
+
+/// Stopping rules; each one that fires is reported by name (see [`crate::Termination`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StopCriteria {
+    /// Stop once a candidate reaches this fitness (at or below it when minimising, at or above
+    /// when maximising).
+    pub target_fitness: Option<f64>,
+    pub max_evaluations: Option<u64>,
+    pub max_generations: Option<u64>,
+    /// Stop when the recent best fitnesses and the current generation all lie within this range.
+    pub tol_fun: f64,
+    /// Stop when every coordinate's standard deviation (and evolution path) is below this.
+    pub tol_x: f64,
+    /// Stop when the covariance matrix's condition number exceeds this.
+    pub max_condition: f64,
+}
+
+impl Default for StopCriteria {
+    /// pycma's defaults.
+    fn default() -> Self {
+        StopCriteria {
+            target_fitness: None,
+            max_evaluations: None,
+            max_generations: None,
+            tol_fun: 1e-11,
+            tol_x: 1e-11,
+            max_condition: 1e14,
+        }
+    }
+}
+
+/// All choices of a CMA-ES run. `Options::default()` is Hansen's tutorial / pycma's default.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Options {
+    /// lambda; `None` means 4 + floor(3 ln n).
+    pub population: Option<usize>,
+    pub selection: Selection,
+    /// Active CMA: negative weights for the worst half in the rank-mu update (pycma's default).
+    /// Only used with [`Selection::Standard`].
+    pub active: bool,
+    /// Separable CMA-ES: a diagonal covariance matrix, O(n) per sample, for large n.
+    pub separable: bool,
+    pub direction: Direction,
+    /// The seed of every random draw of the run (the sampling of candidates).
+    pub seed: u64,
+    pub stop: StopCriteria,
+    /// IPOP: how many times to restart with a larger population when a local criterion
+    /// (tol_fun, tol_x, condition) fires.
+    pub restarts: u32,
+    /// IPOP: population growth factor at each restart.
+    pub restart_population_factor: f64,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Options {
+            population: None,
+            selection: Selection::Standard,
+            active: true,
+            separable: false,
+            direction: Direction::Minimize,
+            seed: 1,
+            stop: StopCriteria::default(),
+            restarts: 0,
+            restart_population_factor: 2.0,
+        }
+    }
+}

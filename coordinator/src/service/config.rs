@@ -1,0 +1,85 @@
+//! What a run optimises (RunConfig, saved in checkpoints) and how the service is exposed
+//! (ServiceConfig, chosen per process).
+
+use crate::cmaes::Options;
+use serde::{Deserialize, Serialize};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// The run: what is optimised, from where, with which CMA-ES options.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct RunConfig {
+    /// Names the run in tasks, logs and checkpoints.
+    pub run_id: String,
+    /// Passed to workers as is (e.g. "sphere", or an objective a driving worker knows).
+    pub objective: String,
+    /// Episodes per candidate (k); the fitness is their mean return.
+    pub episodes_per_candidate: usize,
+    /// Seed of the episode seeds (common random numbers per generation).
+    pub episode_seed: u64,
+    pub x0: Vec<f64>,
+    pub sigma0: f64,
+    pub cma: Options,
+}
+
+impl RunConfig {
+    pub fn dimension(&self) -> usize {
+        self.x0.len()
+    }
+}
+
+/// Server-side TLS material (PEM files).
+#[derive(Clone, Debug)]
+pub struct ServerTls {
+    pub cert_pem: PathBuf,
+    pub key_pem: PathBuf,
+}
+
+/// How the service runs: where it listens, who may call it, where it writes.
+#[derive(Clone, Debug)]
+pub struct ServiceConfig {
+    /// 127.0.0.1 unless told otherwise; port 0 picks a free one.
+    pub listen: SocketAddr,
+    /// Shared secret; when set, every call except health checks must carry it.
+    pub token: Option<String>,
+    pub tls: Option<ServerTls>,
+    /// A file or a flat folder of files served to workers (FetchBundle) and named by its hash.
+    pub bundle: Option<PathBuf>,
+    pub checkpoint: Option<PathBuf>,
+    /// Write a checkpoint every this many generations (and always at the end and on shutdown).
+    pub checkpoint_every: u64,
+    /// Per-generation history, JSON lines.
+    pub history: Option<PathBuf>,
+    /// PNG plot of the fitness curve, redrawn every `plot_every` generations and at the end.
+    pub plot: Option<PathBuf>,
+    pub plot_every: u64,
+    /// Prometheus metrics over HTTP (`/metrics`).
+    pub metrics_listen: Option<SocketAddr>,
+    pub lease: Duration,
+    /// Leases of one unfinished candidate at once (duplicates of a generation's tail).
+    pub max_copies: usize,
+    pub max_workers: usize,
+    pub max_message_bytes: usize,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        ServiceConfig {
+            listen: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            token: None,
+            tls: None,
+            bundle: None,
+            checkpoint: None,
+            checkpoint_every: 1,
+            history: None,
+            plot: None,
+            plot_every: 10,
+            metrics_listen: None,
+            lease: Duration::from_secs(120),
+            max_copies: 2,
+            max_workers: 1024,
+            max_message_bytes: 16 * 1024 * 1024,
+        }
+    }
+}

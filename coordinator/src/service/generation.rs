@@ -1,0 +1,111 @@
+//! One generation's bookkeeping: its candidates, the shared episode seeds, the leases handed to
+//! workers and the results that came back. Results are stored by candidate index, so the order in
+//! which they arrive never matters.
+
+use proto::EpisodeStats;
+use rand::{RngCore, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::time::Instant;
+
+/// Identifies one connected worker stream (a reconnecting worker gets a new key).
+pub type WorkerKey = u64;
+
+/// A task handed to a worker, valid until `deadline`.
+#[derive(Clone, Debug)]
+pub struct Lease {
+    pub task_id: u64,
+    pub worker: WorkerKey,
+    pub deadline: Instant,
+}
+
+/// The accepted result of one candidate.
+#[derive(Clone, Debug)]
+pub struct CandidateResult {
+    pub fitness: f64,
+    pub episodes: Vec<EpisodeStats>,
+}
+
+pub struct Generation {
+    pub index: u64,
+    pub candidates: Vec<Vec<f64>>,
+    pub seeds: Vec<u64>,
+    pub results: Vec<Option<CandidateResult>>,
+    /// Active leases per candidate (more than one while its tail is duplicated).
+    pub leases: Vec<Vec<Lease>>,
+    pub remaining: usize,
+    pub started: Instant,
+}
+
+/// The k episode seeds every candidate of generation `generation` shares (common random
+/// numbers): drawn from the run's `episode_seed`, on a ChaCha stream per generation.
+pub fn episode_seeds(episode_seed: u64, generation: u64, k: usize) -> Vec<u64> {
+    let mut rng = ChaCha8Rng::seed_from_u64(episode_seed);
+    rng.set_stream(generation);
+    (0..k).map(|_| rng.next_u64()).collect()
+}
+
+impl Generation {
+    pub fn new(index: u64, candidates: Vec<Vec<f64>>, seeds: Vec<u64>) -> Generation {
+        let lambda = candidates.len();
+        Generation {
+            index,
+            candidates,
+            seeds,
+            results: vec![None; lambda],
+            leases: vec![Vec::new(); lambda],
+            remaining: lambda,
+            started: Instant::now(),
+        }
+    }
+
+    /// The next candidate to give `worker`: the first one nobody holds; failing that (the
+    /// generation's tail), an unfinished one held by fewest other workers, up to `max_copies`
+    /// leases, so a slow worker cannot stall the generation (the first result wins).
+    pub fn pick(&self, worker: WorkerKey, max_copies: usize) -> Option<usize> {
+        let open = |i: &usize| self.results[*i].is_none();
+        if let Some(i) = (0..self.candidates.len()).find(|i| open(i) && self.leases[*i].is_empty()) {
+            return Some(i);
+        }
+        (0..self.candidates.len())
+            .filter(|i| {
+                open(i)
+                    && self.leases[*i].len() < max_copies
+                    && self.leases[*i].iter().all(|l| l.worker != worker)
+            })
+            .min_by_key(|i| self.leases[*i].len())
+    }
+
+    /// Drops leases past their deadline; returns how many.
+    pub fn expire(&mut self, now: Instant) -> usize {
+        let mut expired = 0;
+        for leases in &mut self.leases {
+            let before = leases.len();
+            leases.retain(|l| l.deadline > now);
+            expired += before - leases.len();
+        }
+        expired
+    }
+
+    /// Drops every lease of a worker that left; returns how many.
+    pub fn release_worker(&mut self, worker: WorkerKey) -> usize {
+        let mut released = 0;
+        for leases in &mut self.leases {
+            let before = leases.len();
+            leases.retain(|l| l.worker != worker);
+            released += before - leases.len();
+        }
+        released
+    }
+
+    pub fn in_flight(&self) -> usize {
+        self.leases.iter().map(Vec::len).sum()
+    }
+
+    /// Fitness of every candidate, in candidate order (only once all are in).
+    pub fn fitness(&self) -> Option<Vec<f64>> {
+        self.results
+            .iter()
+            .map(|r| r.as_ref().map(|r| r.fitness))
+            .collect()
+    }
+}

@@ -1,0 +1,448 @@
+//! The run's state machine, free of networking: hands out tasks under leases, validates results,
+//! and, once every candidate of a generation has a result, tells CMA-ES their fitness in candidate
+//! order, records the generation and checkpoints. The gRPC layer only moves messages in and out.
+
+use super::checkpoint::{Checkpoint, write_atomic};
+use super::config::{RunConfig, ServiceConfig};
+use super::generation::{CandidateResult, Generation, Lease, WorkerKey, episode_seeds};
+use super::history::{self, GenerationRecord};
+use crate::cmaes::{CmaEs, Direction, Termination};
+use anyhow::{Context, Result};
+use proto::{StatusReply, Task, TaskResult};
+use std::collections::{HashMap, HashSet};
+use std::time::{Duration, Instant};
+
+/// A connected worker and the task ids it holds.
+struct WorkerSlot {
+    id: String,
+    concurrency: usize,
+    outstanding: HashSet<u64>,
+}
+
+/// What became of a submitted result.
+#[derive(Debug, PartialEq)]
+pub enum Outcome {
+    Accepted,
+    /// Its candidate already had a result (a duplicate of the tail, or a late one): dropped.
+    Duplicate,
+    Rejected(String),
+}
+
+/// Counters for status and metrics.
+#[derive(Default, Clone, Debug)]
+pub struct Counters {
+    pub tasks_issued: u64,
+    pub tasks_reissued: u64,
+    pub results_accepted: u64,
+    pub results_duplicate: u64,
+    pub results_rejected: u64,
+    pub leases_expired: u64,
+}
+
+pub struct Run {
+    pub config: RunConfig,
+    service: ServiceConfig,
+    es: CmaEs,
+    generation: Option<Generation>,
+    /// Task id -> (generation, candidate, worker), for the current generation only.
+    tasks: HashMap<u64, (u64, usize, WorkerKey)>,
+    next_task_id: u64,
+    workers: HashMap<WorkerKey, WorkerSlot>,
+    next_worker: WorkerKey,
+    pub counters: Counters,
+    finished: Option<Termination>,
+    best_per_generation: Vec<f64>,
+    last: Option<GenerationRecord>,
+    started: Instant,
+    evaluations_at_start: u64,
+}
+
+impl Run {
+    /// A fresh run, or one resumed from `checkpoint` (the RunConfig then comes from it).
+    pub fn new(config: RunConfig, service: ServiceConfig) -> Result<Run> {
+        let es = CmaEs::new(config.x0.clone(), config.sigma0, config.cma.clone())
+            .context("creating CMA-ES")?;
+        if let Some(path) = &service.history {
+            // A fresh run starts a fresh history.
+            if path.exists() {
+                std::fs::remove_file(path)
+                    .with_context(|| format!("removing old history {}", path.display()))?;
+            }
+        }
+        Ok(Run::from_parts(config, service, es, Vec::new()))
+    }
+
+    pub fn resume(checkpoint: Checkpoint, service: ServiceConfig) -> Result<Run> {
+        if let Some(path) = &service.history {
+            history::truncate_after(path, checkpoint.es.generation())?;
+        }
+        Ok(Run::from_parts(
+            checkpoint.run,
+            service,
+            checkpoint.es,
+            checkpoint.best_per_generation,
+        ))
+    }
+
+    fn from_parts(config: RunConfig, service: ServiceConfig, es: CmaEs, best: Vec<f64>) -> Run {
+        let evaluations_at_start = es.evaluations();
+        let mut run = Run {
+            config,
+            service,
+            finished: es.stopped().cloned(),
+            es,
+            generation: None,
+            tasks: HashMap::new(),
+            next_task_id: 1,
+            workers: HashMap::new(),
+            next_worker: 1,
+            counters: Counters::default(),
+            best_per_generation: best,
+            last: None,
+            started: Instant::now(),
+            evaluations_at_start,
+        };
+        run.start_generation();
+        run
+    }
+
+    fn start_generation(&mut self) {
+        self.tasks.clear();
+        if self.finished.is_some() {
+            self.generation = None;
+            return;
+        }
+        match self.es.ask() {
+            Ok(candidates) => {
+                let index = self.es.generation();
+                let seeds = episode_seeds(
+                    self.config.episode_seed,
+                    index,
+                    self.config.episodes_per_candidate,
+                );
+                self.generation = Some(Generation::new(index, candidates, seeds));
+            }
+            Err(e) => {
+                self.finished = Some(Termination::External(format!("ask failed: {e}")));
+                self.generation = None;
+            }
+        }
+    }
+
+    pub fn es(&self) -> &CmaEs {
+        &self.es
+    }
+    pub fn finished(&self) -> Option<&Termination> {
+        self.finished.as_ref()
+    }
+    pub fn best_per_generation(&self) -> &[f64] {
+        &self.best_per_generation
+    }
+    pub fn worker_count(&self) -> usize {
+        self.workers.len()
+    }
+
+    /// Registers a worker stream; refuses past `max_workers`.
+    pub fn join(&mut self, id: &str, concurrency: usize) -> Result<WorkerKey, String> {
+        if self.workers.len() >= self.service.max_workers {
+            return Err(format!(
+                "coordinator already has {} workers (the limit)",
+                self.workers.len()
+            ));
+        }
+        let key = self.next_worker;
+        self.next_worker += 1;
+        self.workers.insert(
+            key,
+            WorkerSlot {
+                id: id.to_string(),
+                concurrency,
+                outstanding: HashSet::new(),
+            },
+        );
+        Ok(key)
+    }
+
+    /// A worker stream ended: its leases go back to the pool.
+    pub fn leave(&mut self, worker: WorkerKey) {
+        if let Some(slot) = self.workers.remove(&worker) {
+            let released = self
+                .generation
+                .as_mut()
+                .map_or(0, |g| g.release_worker(worker));
+            if released > 0 {
+                tracing::info!(worker = %slot.id, released, "worker left; its tasks will be re-issued");
+            }
+        }
+    }
+
+    /// New tasks for `worker`, up to its free concurrency.
+    pub fn next_tasks(&mut self, worker: WorkerKey) -> Vec<Task> {
+        let mut out = Vec::new();
+        let Some(slot) = self.workers.get_mut(&worker) else {
+            return out;
+        };
+        let Some(generation) = self.generation.as_mut() else {
+            return out;
+        };
+        while slot.outstanding.len() < slot.concurrency {
+            let Some(candidate) = generation.pick(worker, self.service.max_copies) else {
+                break;
+            };
+            let task_id = self.next_task_id;
+            self.next_task_id += 1;
+            if !generation.leases[candidate].is_empty() || self.tasks.values().any(|t| t.1 == candidate) {
+                self.counters.tasks_reissued += 1;
+            }
+            generation.leases[candidate].push(Lease {
+                task_id,
+                worker,
+                deadline: Instant::now() + self.service.lease,
+            });
+            self.tasks.insert(task_id, (generation.index, candidate, worker));
+            slot.outstanding.insert(task_id);
+            self.counters.tasks_issued += 1;
+            out.push(Task {
+                task_id,
+                run_id: self.config.run_id.clone(),
+                generation: generation.index,
+                candidate: candidate as u32,
+                parameters: generation.candidates[candidate].clone(),
+                episode_seeds: generation.seeds.clone(),
+            });
+        }
+        out
+    }
+
+    /// Drops leases past their deadline (their candidates are issued again); true if any.
+    pub fn expire_leases(&mut self, now: Instant) -> bool {
+        let expired = self.generation.as_mut().map_or(0, |g| g.expire(now));
+        self.counters.leases_expired += expired as u64;
+        if expired > 0 {
+            tracing::warn!(expired, "leases missed their deadline; re-issuing");
+        }
+        expired > 0
+    }
+
+    /// The earliest lease deadline, so the caller knows when to call `expire_leases`.
+    pub fn next_deadline(&self) -> Option<Instant> {
+        self.generation
+            .as_ref()?
+            .leases
+            .iter()
+            .flatten()
+            .map(|l| l.deadline)
+            .min()
+    }
+
+    /// Tasks `worker` holds whose results have not come back.
+    pub fn outstanding(&self, worker: WorkerKey) -> usize {
+        self.workers.get(&worker).map_or(0, |s| s.outstanding.len())
+    }
+
+    /// Validates and records a result. Completing the generation triggers tell(), the history
+    /// record and the checkpoint; an error there is returned (the run cannot continue safely).
+    pub fn submit(&mut self, worker: WorkerKey, result: &TaskResult) -> Result<Outcome> {
+        if let Some(slot) = self.workers.get_mut(&worker) {
+            slot.outstanding.remove(&result.task_id);
+        }
+        let outcome = self.check(worker, result);
+        match &outcome {
+            Outcome::Accepted => self.counters.results_accepted += 1,
+            Outcome::Duplicate => self.counters.results_duplicate += 1,
+            Outcome::Rejected(reason) => {
+                self.counters.results_rejected += 1;
+                let worker_id = self.workers.get(&worker).map_or("?", |s| s.id.as_str());
+                tracing::warn!(worker = %worker_id, task = result.task_id, %reason, "result rejected");
+            }
+        }
+        if outcome == Outcome::Accepted
+            && self.generation.as_ref().is_some_and(|g| g.remaining == 0)
+        {
+            self.complete_generation()?;
+        }
+        Ok(outcome)
+    }
+
+    fn check(&mut self, worker: WorkerKey, result: &TaskResult) -> Outcome {
+        let Some(generation) = self.generation.as_mut() else {
+            return Outcome::Rejected("the run has finished".into());
+        };
+        if result.generation < generation.index {
+            return Outcome::Rejected(format!(
+                "stale generation {} (current is {})",
+                result.generation, generation.index
+            ));
+        }
+        let Some(&(task_generation, candidate, task_worker)) = self.tasks.get(&result.task_id)
+        else {
+            return Outcome::Rejected(format!("unknown task id {}", result.task_id));
+        };
+        if task_worker != worker {
+            return Outcome::Rejected(format!(
+                "task {} was not issued to this worker",
+                result.task_id
+            ));
+        }
+        if result.generation != task_generation || result.candidate as usize != candidate {
+            return Outcome::Rejected(format!(
+                "task {} is generation {task_generation} candidate {candidate}, result says \
+                 generation {} candidate {}",
+                result.task_id, result.generation, result.candidate
+            ));
+        }
+        if let Err(reason) = validate_episodes(result, &generation.seeds) {
+            return Outcome::Rejected(reason);
+        }
+        if generation.results[candidate].is_some() {
+            return Outcome::Duplicate;
+        }
+        // The fitness is recomputed here rather than trusted, in one fixed order.
+        let fitness = result.episodes.iter().map(|e| e.episode_return).sum::<f64>()
+            / result.episodes.len() as f64;
+        generation.results[candidate] = Some(CandidateResult {
+            fitness,
+            episodes: result.episodes.clone(),
+        });
+        generation.leases[candidate].clear();
+        generation.remaining -= 1;
+        Outcome::Accepted
+    }
+
+    fn complete_generation(&mut self) -> Result<()> {
+        let generation = self.generation.take().expect("checked by caller");
+        let fitness = generation.fitness().expect("all results are in");
+        let told = self.es.tell(&fitness);
+        let maximize = self.config.cma.direction == Direction::Maximize;
+        let (best, mean, median, worst) = history::summarise(&fitness, maximize);
+        self.best_per_generation.push(best);
+        let record = GenerationRecord {
+            generation: self.es.generation(),
+            evaluations: self.es.evaluations(),
+            population: fitness.len(),
+            best,
+            mean,
+            median,
+            worst,
+            best_ever: self.es.best().map_or(best, |b| b.1),
+            sigma: self.es.sigma(),
+            restarts: self.es.restarts(),
+            seconds: generation.started.elapsed().as_secs_f64(),
+        };
+        tracing::info!(
+            generation = record.generation,
+            best = record.best,
+            median = record.median,
+            sigma = record.sigma,
+            seconds = record.seconds,
+            "generation complete"
+        );
+        match told {
+            Ok(Some(t)) => self.finished = Some(t),
+            Ok(None) => {}
+            Err(e) => self.finished = Some(Termination::External(format!("tell failed: {e}"))),
+        }
+        if let Some(t) = &self.finished {
+            tracing::info!(termination = %t, generations = record.generation, "run finished");
+        }
+        let due = record.generation % self.service.checkpoint_every.max(1) == 0;
+        if due || self.finished.is_some() {
+            self.write_checkpoint()?;
+        }
+        if let Some(path) = &self.service.history {
+            history::append(path, &record)?;
+        }
+        if let Some(path) = &self.service.plot {
+            let every = self.service.plot_every.max(1);
+            if record.generation % every == 0 || self.finished.is_some() {
+                if let Err(e) = crate::service::plot::draw(path, &self.best_per_generation, maximize) {
+                    tracing::warn!(error = %e, "could not draw the fitness plot");
+                }
+            }
+        }
+        self.last = Some(record);
+        self.start_generation();
+        Ok(())
+    }
+
+    /// Writes the state after the last completed generation (a partial generation is redone
+    /// identically after a resume, so it need not be saved).
+    pub fn write_checkpoint(&self) -> Result<()> {
+        let Some(path) = &self.service.checkpoint else {
+            return Ok(());
+        };
+        let cp = Checkpoint::new(
+            self.config.clone(),
+            self.es.clone(),
+            self.best_per_generation.clone(),
+        );
+        write_atomic(path, &cp.to_bytes()?)
+            .with_context(|| format!("writing checkpoint {}", path.display()))
+    }
+
+    /// Ends the run from outside (shutdown); the next generation is not started.
+    pub fn stop(&mut self, reason: &str) {
+        if self.finished.is_none() {
+            self.finished = Some(Termination::External(reason.into()));
+        }
+        self.generation = None;
+    }
+
+    pub fn status(&self) -> StatusReply {
+        let elapsed = self.started.elapsed().as_secs_f64().max(1e-9);
+        let last = self.last.as_ref();
+        StatusReply {
+            run_id: self.config.run_id.clone(),
+            objective: self.config.objective.clone(),
+            dimension: self.config.dimension() as u32,
+            population: self.es.population_size() as u32,
+            generation: self.es.generation(),
+            best_fitness: last.map_or(f64::NAN, |r| r.best),
+            mean_fitness: last.map_or(f64::NAN, |r| r.mean),
+            median_fitness: last.map_or(f64::NAN, |r| r.median),
+            best_ever_fitness: self.es.best().map_or(f64::NAN, |b| b.1),
+            sigma: self.es.sigma(),
+            workers_connected: self.workers.len() as u32,
+            evaluations_per_second: (self.es.evaluations() - self.evaluations_at_start) as f64
+                / elapsed,
+            tasks_in_flight: self.generation.as_ref().map_or(0, |g| g.in_flight()) as u32,
+            evaluations: self.es.evaluations(),
+            results_rejected: self.counters.results_rejected,
+            results_duplicate: self.counters.results_duplicate,
+            tasks_reissued: self.counters.tasks_reissued,
+            finished: self.finished.is_some(),
+            termination: self.finished.as_ref().map_or(String::new(), |t| t.name().to_string()),
+            restarts: self.es.restarts(),
+        }
+    }
+
+    pub fn lease(&self) -> Duration {
+        self.service.lease
+    }
+}
+
+/// One entry per episode seed, in order, with finite numbers.
+fn validate_episodes(result: &TaskResult, seeds: &[u64]) -> Result<(), String> {
+    if result.episodes.len() != seeds.len() {
+        return Err(format!(
+            "{} episodes, expected {}",
+            result.episodes.len(),
+            seeds.len()
+        ));
+    }
+    for (i, (e, seed)) in result.episodes.iter().zip(seeds).enumerate() {
+        if e.seed != *seed {
+            return Err(format!("episode {i} has seed {}, expected {seed}", e.seed));
+        }
+        if !e.episode_return.is_finite() {
+            return Err(format!("episode {i} return is not finite ({})", e.episode_return));
+        }
+        if let Some((name, v)) = e.metrics.iter().find(|(_, v)| !v.is_finite()) {
+            return Err(format!("episode {i} metric {name:?} is not finite ({v})"));
+        }
+    }
+    if !result.mean_return.is_finite() {
+        return Err(format!("mean return is not finite ({})", result.mean_return));
+    }
+    Ok(())
+}
