@@ -6,10 +6,16 @@
 pub mod bundle;
 pub mod config;
 pub mod controller;
+pub mod dataset;
+pub mod encode;
 pub mod fast;
 pub mod memory;
+pub mod npy;
 pub mod params;
 pub mod policy;
+pub mod progress;
+pub mod train_memory;
+pub mod train_vae;
 pub mod vae;
 
 pub use bundle::Bundle;
@@ -30,8 +36,11 @@ pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
 }
 
-/// Writes `value` as pretty JSON.
+/// Writes `value` as pretty JSON, atomically (a temporary file renamed over the target), so a
+/// crash never leaves a half-written config or checkpoint record.
 pub fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
     let text = serde_json::to_string_pretty(value)?;
-    std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, text + "\n").with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
 }

@@ -37,3 +37,35 @@ pub fn tempdir(name: &str) -> std::path::PathBuf {
     std::fs::create_dir_all(&d).unwrap();
     d
 }
+
+/// A toy road scene: a sky/ground split at a random horizon and a coloured box at a random
+/// place. Structured enough for a VAE to learn in a few hundred steps.
+pub fn synthetic_frame(rng: &mut ChaCha8Rng, side: usize) -> Vec<u8> {
+    let horizon = rng.random_range(side / 4..3 * side / 4);
+    let (bx, by) = (
+        rng.random_range(0..side - 12),
+        rng.random_range(0..side - 12),
+    );
+    let bw = rng.random_range(6..12);
+    let colour: [u8; 3] = [rng.random(), rng.random(), rng.random()];
+    let mut f = vec![0u8; side * side * 3];
+    for y in 0..side {
+        for x in 0..side {
+            let p = &mut f[(y * side + x) * 3..][..3];
+            let c = if (bx..bx + bw).contains(&x) && (by..by + bw).contains(&y) {
+                colour
+            } else if y < horizon {
+                [90, 140, 220]
+            } else {
+                [70, 70, 70]
+            };
+            p.copy_from_slice(&c);
+        }
+    }
+    f
+}
+
+pub fn synthetic_frames(n: usize, side: usize, seed: u64) -> Vec<Vec<u8>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..n).map(|_| synthetic_frame(&mut rng, side)).collect()
+}

@@ -1,0 +1,239 @@
+//! Training V on a frame data set (paper Algorithm 1, step 2): AdamW on mini-batches shuffled
+//! across shards, a held-out split, a per-epoch checkpoint and resume.
+
+use std::path::Path;
+
+use anyhow::{Context, Result, ensure};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::config::VaeConfig;
+use crate::dataset::{Dataset, KIND_FRAMES, split_shards};
+use crate::vae::{Vae, VaeLoss, frames_to_tensor};
+
+#[derive(Clone, Debug)]
+pub struct VaeTrainOptions {
+    pub epochs: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// Free bits per latent dimension (World Models: 0.5); 0 disables it.
+    pub kl_tolerance: f32,
+    pub seed: u64,
+    pub val_fraction: f64,
+    /// Shards held in memory at once; frames are shuffled across all of them.
+    pub shuffle_shards: usize,
+}
+
+impl Default for VaeTrainOptions {
+    fn default() -> Self {
+        Self {
+            epochs: 10,
+            batch: 32,
+            lr: 1e-3,
+            weight_decay: 0.0,
+            kl_tolerance: 0.5,
+            seed: 0,
+            val_fraction: 0.1,
+            shuffle_shards: 4,
+        }
+    }
+}
+
+/// A VAE with its optimiser: one call per mini-batch.
+pub struct VaeTrainer {
+    pub vae: Vae,
+    opt: AdamW,
+    kl_tolerance: f32,
+}
+
+impl VaeTrainer {
+    pub fn new(vae: Vae, lr: f64, weight_decay: f64, kl_tolerance: f32) -> Result<Self> {
+        let params = ParamsAdamW {
+            lr,
+            weight_decay,
+            ..Default::default()
+        };
+        let opt = AdamW::new(vae.params.vars(), params)?;
+        Ok(Self {
+            vae,
+            opt,
+            kl_tolerance,
+        })
+    }
+
+    /// One AdamW step on a batch of frames; returns the loss before the step.
+    pub fn step(&mut self, frames: &[&[u8]], rng: &mut ChaCha8Rng) -> Result<VaeLoss> {
+        let x = frames_to_tensor(frames, self.vae.config.image_size)?;
+        let (loss, report) = self.vae.loss(&x, self.kl_tolerance, Some(rng))?;
+        self.opt.backward_step(&loss)?;
+        Ok(report)
+    }
+
+    /// The loss with z = mu (no sampling), averaged over frames, in batches.
+    pub fn evaluate(&self, frames: &[&[u8]], batch: usize) -> Result<VaeLoss> {
+        evaluate(&self.vae, frames, batch, self.kl_tolerance)
+    }
+}
+
+pub fn evaluate(vae: &Vae, frames: &[&[u8]], batch: usize, kl_tolerance: f32) -> Result<VaeLoss> {
+    let mut sum = VaeLoss {
+        reconstruction: 0.0,
+        kl: 0.0,
+        total: 0.0,
+    };
+    for chunk in frames.chunks(batch.max(1)) {
+        let x = frames_to_tensor(chunk, vae.config.image_size)?;
+        let (_, l) = vae.loss(&x, kl_tolerance, None)?;
+        let w = chunk.len() as f32 / frames.len() as f32;
+        sum.reconstruction += l.reconstruction * w;
+        sum.kl += l.kl * w;
+        sum.total += l.total * w;
+    }
+    Ok(sum)
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct VaeEpoch {
+    pub epoch: usize,
+    pub train_loss: f32,
+    pub val_loss: f32,
+    pub val_reconstruction: f32,
+    pub val_kl: f32,
+    pub frames_per_s: f32,
+}
+
+/// What a checkpoint directory records besides the weights.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainState<E> {
+    pub epochs_done: usize,
+    pub history: Vec<E>,
+}
+
+pub const TRAIN_STATE: &str = "train_state.json";
+
+/// The frame buffers of some shards, to draw frames from.
+fn load_frames(data: &Dataset, shards: &[usize]) -> Result<Vec<Vec<u8>>> {
+    shards
+        .iter()
+        .map(|&i| Ok(data.read_shard(i)?.u8("frames")?.to_vec()))
+        .collect()
+}
+
+fn frames_of(buffers: &[Vec<u8>], frame_bytes: usize) -> Vec<&[u8]> {
+    buffers
+        .iter()
+        .flat_map(|b| b.chunks_exact(frame_bytes))
+        .collect()
+}
+
+/// Checks that a data set holds frames of this VAE's size.
+pub fn check_frames(data: &Dataset, config: &VaeConfig) -> Result<()> {
+    ensure!(
+        data.manifest.kind == KIND_FRAMES,
+        "{} holds {} data, not frames",
+        data.dir.display(),
+        data.manifest.kind
+    );
+    let spec = data
+        .array("frames")
+        .with_context(|| format!("{} has no `frames` array", data.dir.display()))?;
+    let s = config.image_size;
+    ensure!(
+        spec.row_shape == [s, s, 3],
+        "{} holds frames of shape {:?}, the VAE takes [{s}, {s}, 3]",
+        data.dir.display(),
+        spec.row_shape
+    );
+    Ok(())
+}
+
+/// Trains V and writes `vae.json`, `vae.safetensors` and `train_state.json` into `out` after
+/// every epoch. With `resume`, continues from the checkpoint in `out` (weights and epoch count;
+/// AdamW's moments start afresh).
+pub fn train_vae(
+    data: &Dataset,
+    out: &Path,
+    config: &VaeConfig,
+    opts: &VaeTrainOptions,
+    resume: bool,
+) -> Result<Vec<VaeEpoch>> {
+    check_frames(data, config)?;
+    let (train, val) = split_shards(data.shards(), opts.val_fraction)?;
+    let state_path = out.join(TRAIN_STATE);
+    let (vae, mut state) = if resume && state_path.exists() {
+        let vae = Vae::load(out)?;
+        ensure!(
+            &vae.config == config,
+            "checkpoint in {} has config {:?}, not {config:?}",
+            out.display(),
+            vae.config
+        );
+        (vae, crate::read_json::<TrainState<VaeEpoch>>(&state_path)?)
+    } else {
+        (
+            Vae::new(config, opts.seed)?,
+            TrainState {
+                epochs_done: 0,
+                history: Vec::new(),
+            },
+        )
+    };
+    let mut trainer = VaeTrainer::new(vae, opts.lr, opts.weight_decay, opts.kl_tolerance)?;
+    let fb = config.frame_bytes();
+    let train_rows: usize = train.iter().map(|&i| data.manifest.shards[i].rows).sum();
+    let val_buffers = load_frames(data, &val)?;
+    let val_frames = frames_of(&val_buffers, fb);
+    for epoch in state.epochs_done..opts.epochs {
+        let mut rng = ChaCha8Rng::seed_from_u64(opts.seed.wrapping_add(1 + epoch as u64));
+        let mut order = train.clone();
+        order.shuffle(&mut rng);
+        let pb = crate::progress::bar(
+            train_rows as u64,
+            &format!("V epoch {}/{}", epoch + 1, opts.epochs),
+            "frames",
+        );
+        let start = std::time::Instant::now();
+        let (mut loss_sum, mut batches) = (0.0f64, 0usize);
+        for group in order.chunks(opts.shuffle_shards.max(1)) {
+            let buffers = load_frames(data, group)?;
+            let mut frames = frames_of(&buffers, fb);
+            frames.shuffle(&mut rng);
+            for batch in frames.chunks(opts.batch.max(1)) {
+                let l = trainer.step(batch, &mut rng)?;
+                loss_sum += l.total as f64;
+                batches += 1;
+                pb.inc(batch.len() as u64);
+                pb.set_message(format!("loss {:.2}", l.total));
+            }
+        }
+        pb.finish_and_clear();
+        let secs = start.elapsed().as_secs_f32();
+        let v = trainer.evaluate(&val_frames, opts.batch)?;
+        let record = VaeEpoch {
+            epoch: epoch + 1,
+            train_loss: (loss_sum / batches.max(1) as f64) as f32,
+            val_loss: v.total,
+            val_reconstruction: v.reconstruction,
+            val_kl: v.kl,
+            frames_per_s: train_rows as f32 / secs.max(1e-9),
+        };
+        tracing::info!(
+            "V epoch {}: train loss {:.3}, held-out loss {:.3} (reconstruction {:.3}, KL {:.3}), {:.1} frames/s",
+            record.epoch,
+            record.train_loss,
+            record.val_loss,
+            record.val_reconstruction,
+            record.val_kl,
+            record.frames_per_s
+        );
+        state.history.push(record);
+        state.epochs_done = epoch + 1;
+        trainer.vae.save(out)?;
+        crate::write_json(&state_path, &state)?;
+    }
+    Ok(state.history)
+}

@@ -1,0 +1,248 @@
+//! The data set format, V's and M's training, and encoding.
+mod common;
+
+use common::*;
+use model::dataset::{
+    Dataset, DatasetWriter, KIND_FRAMES, KIND_LATENTS, MEASUREMENTS, Value, frame_arrays,
+    latent_arrays,
+};
+use model::fast::FastEncoder;
+use model::train_memory::{MemoryTrainOptions, train_memory};
+use model::train_vae::{VaeTrainOptions, VaeTrainer, train_vae};
+use model::{MemoryConfig, Vae};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// A frame data set of `n` synthetic frames, episodes of 10 frames.
+fn frame_dataset(name: &str, n: usize, shard_rows: usize) -> (std::path::PathBuf, Vec<Vec<u8>>) {
+    let dir = tempdir(name);
+    let frames = synthetic_frames(n, 64, 7);
+    let mut w = DatasetWriter::create(
+        &dir,
+        KIND_FRAMES,
+        frame_arrays(64),
+        shard_rows,
+        serde_json::json!({"image_size": 64}),
+    )
+    .unwrap();
+    for (i, f) in frames.iter().enumerate() {
+        let a = [(i as f32 * 0.1).sin(), 0.5];
+        let m = [20.0, 1.0, 0.0, 0.0, 0.0];
+        w.push(&[
+            Value::U8(f),
+            Value::F32(&a),
+            Value::F32(&m),
+            Value::U32(&[(i / 10) as u32]),
+            Value::U8(&[1]),
+        ])
+        .unwrap();
+    }
+    let manifest = w.finish().unwrap();
+    assert_eq!(manifest.rows(), n);
+    (dir, frames)
+}
+
+#[test]
+fn dataset_round_trip_and_errors() {
+    let (dir, frames) = frame_dataset("data", 25, 10);
+    let data = Dataset::open(&dir).unwrap();
+    assert_eq!((data.shards(), data.rows()), (3, 25));
+    let mut back = Vec::new();
+    for i in 0..3 {
+        let s = data.read_shard(i).unwrap();
+        back.extend(
+            s.u8("frames")
+                .unwrap()
+                .chunks(64 * 64 * 3)
+                .map(|c| c.to_vec()),
+        );
+        assert_eq!(s.row_len("measurements").unwrap(), MEASUREMENTS.len());
+        assert_eq!(s.u32("episode").unwrap()[0], (i * 10 / 10) as u32);
+    }
+    assert_eq!(back, frames);
+    // The header is plain NumPy: dtype, shape.
+    let bytes = std::fs::read(dir.join("shard-00002.frames.npy")).unwrap();
+    assert!(
+        String::from_utf8_lossy(&bytes[..128])
+            .contains("'descr': '|u1', 'fortran_order': False, 'shape': (5, 64, 64, 3)")
+    );
+
+    // A flipped byte: the shard read fails naming the file.
+    let path = dir.join("shard-00001.actions.npy");
+    let mut b = std::fs::read(&path).unwrap();
+    let last = b.len() - 1;
+    b[last] ^= 0x40;
+    std::fs::write(&path, &b).unwrap();
+    let e = format!("{:#}", data.read_shard(1).err().unwrap());
+    assert!(
+        e.contains("shard-00001.actions.npy") && e.contains("corrupt"),
+        "{e}"
+    );
+    // A truncated file: opening fails naming the file.
+    std::fs::write(&path, &b[..b.len() - 7]).unwrap();
+    let e = format!("{:#}", Dataset::open(&dir).err().unwrap());
+    assert!(
+        e.contains("shard-00001.actions.npy") && e.contains("truncated"),
+        "{e}"
+    );
+    // A missing manifest.
+    let e = format!("{:#}", Dataset::open(&dir.join("nowhere")).err().unwrap());
+    assert!(e.contains("manifest.json"), "{e}");
+    // Wrong values are rejected when writing.
+    let mut w = DatasetWriter::create(
+        &tempdir("bad-row"),
+        KIND_FRAMES,
+        frame_arrays(64),
+        4,
+        serde_json::Value::Null,
+    )
+    .unwrap();
+    let e = w.push(&[Value::U8(&[0; 5])]).unwrap_err().to_string();
+    assert!(e.contains("row has 1 values"), "{e}");
+}
+
+#[test]
+fn vae_training_lowers_held_out_loss() {
+    let cfg = tiny_vae();
+    let train = synthetic_frames(256, 64, 1);
+    let held_out = synthetic_frames(64, 64, 2);
+    let held: Vec<&[u8]> = held_out.iter().map(|f| f.as_slice()).collect();
+    let mut t = VaeTrainer::new(Vae::new(&cfg, 0).unwrap(), 3e-3, 0.0, 0.0).unwrap();
+    let before = t.evaluate(&held, 32).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    for step in 0..300 {
+        let batch: Vec<&[u8]> = (0..16)
+            .map(|i| train[(step * 16 + i) % train.len()].as_slice())
+            .collect();
+        let l = t.step(&batch, &mut rng).unwrap();
+        assert!(l.total.is_finite());
+    }
+    let after = t.evaluate(&held, 32).unwrap();
+    assert!(
+        after.total < 0.3 * before.total,
+        "held-out loss {} -> {} (reconstruction {} -> {})",
+        before.total,
+        after.total,
+        before.reconstruction,
+        after.reconstruction
+    );
+}
+
+#[test]
+fn train_vae_checkpoints_and_resumes() {
+    let (dir, _) = frame_dataset("vae-data", 40, 10);
+    let data = Dataset::open(&dir).unwrap();
+    let out = tempdir("vae-out");
+    let opts = VaeTrainOptions {
+        epochs: 1,
+        batch: 8,
+        val_fraction: 0.25,
+        ..Default::default()
+    };
+    let h = train_vae(&data, &out, &tiny_vae(), &opts, false).unwrap();
+    assert_eq!(h.len(), 1);
+    assert!(h[0].val_loss.is_finite() && h[0].frames_per_s > 0.0);
+    let opts2 = VaeTrainOptions { epochs: 2, ..opts };
+    let h = train_vae(&data, &out, &tiny_vae(), &opts2, true).unwrap();
+    assert_eq!(h.iter().map(|e| e.epoch).collect::<Vec<_>>(), vec![1, 2]);
+    Vae::load(&out).unwrap();
+
+    // Encoding keeps rows, shards, actions and episodes, and matches the fast encoder.
+    let vae = Vae::load(&out).unwrap();
+    let lat = tempdir("latents");
+    assert_eq!(
+        model::encode::encode_dataset(&vae, &data, &lat, 16).unwrap(),
+        40
+    );
+    let latents = Dataset::open(&lat).unwrap();
+    assert_eq!(
+        (latents.manifest.kind.as_str(), latents.shards()),
+        (KIND_LATENTS, 4)
+    );
+    let s = latents.read_shard(0).unwrap();
+    let frames = data.read_shard(0).unwrap();
+    let f0 = &frames.u8("frames").unwrap()[..64 * 64 * 3];
+    let z = FastEncoder::from_vae(&vae)
+        .unwrap()
+        .encode_mean(&[f0])
+        .unwrap();
+    assert_eq!(&s.f32("mu").unwrap()[..8], z.as_slice());
+    assert_eq!(s.f32("actions").unwrap(), frames.f32("actions").unwrap());
+
+    // A data set of another frame size is refused with both sizes named.
+    let e = train_vae(&data, &out, &model::VaeConfig::default(), &opts2, false)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("[64, 64, 3]") && e.contains("[128, 128, 3]"),
+        "{e}"
+    );
+}
+
+/// Latents with action-driven dynamics: z_{t+1} = 0.9 z_t rotated + B a_t, encoder sigma 0.2.
+fn latent_dataset(name: &str, cfg: &MemoryConfig) -> std::path::PathBuf {
+    let dir = tempdir(name);
+    let l = cfg.latent;
+    let mut w = DatasetWriter::create(
+        &dir,
+        KIND_LATENTS,
+        latent_arrays(l),
+        200,
+        serde_json::Value::Null,
+    )
+    .unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    for ep in 0..20u32 {
+        let mut z: Vec<f32> = (0..l).map(|_| rng.random_range(-1.0..1.0)).collect();
+        for _ in 0..50 {
+            let a = [
+                rng.random_range(-1.0f32..1.0),
+                rng.random_range(-1.0f32..1.0),
+            ];
+            let lv = vec![(0.2f32 * 0.2).ln(); l];
+            w.push(&[
+                Value::F32(&z),
+                Value::F32(&lv),
+                Value::F32(&a),
+                Value::U32(&[ep]),
+            ])
+            .unwrap();
+            let prev = z.clone();
+            for i in 0..l {
+                z[i] =
+                    0.9 * prev[(i + 1) % l] + 0.5 * a[i % 2] * if i < l / 2 { 1.0 } else { -1.0 };
+            }
+        }
+    }
+    w.finish().unwrap();
+    dir
+}
+
+#[test]
+fn memory_beats_the_naive_predictor() {
+    let cfg = MemoryConfig {
+        latent: 8,
+        action: 2,
+        hidden: 32,
+    };
+    let data = Dataset::open(&latent_dataset("latents-m", &cfg)).unwrap();
+    let out = tempdir("memory-out");
+    let opts = MemoryTrainOptions {
+        epochs: 30,
+        batch: 8,
+        seq: 16,
+        lr: 1e-2,
+        val_fraction: 0.2,
+        ..Default::default()
+    };
+    let h = train_memory(&data, &out, &cfg, &opts, false).unwrap();
+    let last = h.last().unwrap();
+    assert!(
+        last.val_kl < 0.5 * last.val_naive_kl,
+        "M's held-out KL {} vs naive {}",
+        last.val_kl,
+        last.val_naive_kl
+    );
+    assert!(last.val_kl < h[0].val_kl, "no progress: {h:?}");
+    model::Memory::load(&out).unwrap();
+}
