@@ -1,0 +1,216 @@
+//! The front camera: CARLA's benchmark mounting and the per-pixel rays it casts.
+//!
+//! The mounting is fixed relative to the car (field of view 100 degrees horizontally, 2.0 m ahead
+//! of the centre, 1.4 m up, pitched 15 degrees down), so every pixel's ray in the car's frame is
+//! computed once per camera and only rotated by the car's heading each frame.
+
+use crate::error::SimError;
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CameraConfig {
+    pub width: usize,
+    pub height: usize,
+    /// Horizontal field of view, degrees.
+    pub fov_deg: f32,
+    /// Mounting point ahead of the car's centre and above the ground, metres.
+    pub forward_m: f32,
+    pub height_m: f32,
+    /// Pitch, degrees, negative looks down.
+    pub pitch_deg: f32,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        Self::sized(128, 128)
+    }
+}
+
+impl CameraConfig {
+    /// CARLA's benchmark camera at the given resolution.
+    pub fn sized(width: usize, height: usize) -> Self {
+        CameraConfig { width, height, fov_deg: 100.0, forward_m: 2.0, height_m: 1.4, pitch_deg: -15.0 }
+    }
+
+    pub fn validate(&self) -> Result<(), SimError> {
+        let ok = |v: usize| (8..=4096).contains(&v);
+        if ok(self.width) && ok(self.height) {
+            Ok(())
+        } else {
+            Err(SimError::BadCameraSize { width: self.width, height: self.height })
+        }
+    }
+}
+
+/// An RGB image, rows top to bottom, 3 bytes a pixel.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Frame {
+    pub width: usize,
+    pub height: usize,
+    pub rgb: Vec<u8>,
+}
+
+impl Frame {
+    pub fn new(width: usize, height: usize) -> Frame {
+        Frame { width, height, rgb: vec![0; width * height * 3] }
+    }
+}
+
+/// Classes of the semantic-segmentation camera.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[repr(u8)]
+pub enum SegClass {
+    Road = 0,
+    LaneMarking = 1,
+    Sidewalk = 2,
+    Building = 3,
+    Vehicle = 4,
+    Pedestrian = 5,
+    Sky = 6,
+    Other = 7,
+}
+
+impl SegClass {
+    pub const ALL: [SegClass; 8] = [
+        SegClass::Road,
+        SegClass::LaneMarking,
+        SegClass::Sidewalk,
+        SegClass::Building,
+        SegClass::Vehicle,
+        SegClass::Pedestrian,
+        SegClass::Sky,
+        SegClass::Other,
+    ];
+    /// A colour per class for looking at segmentation images (CARLA-like palette).
+    pub fn palette(self) -> [u8; 3] {
+        match self {
+            SegClass::Road => [128, 64, 128],
+            SegClass::LaneMarking => [157, 234, 50],
+            SegClass::Sidewalk => [244, 35, 232],
+            SegClass::Building => [70, 70, 70],
+            SegClass::Vehicle => [0, 0, 142],
+            SegClass::Pedestrian => [220, 20, 60],
+            SegClass::Sky => [70, 130, 180],
+            SegClass::Other => [107, 142, 35],
+        }
+    }
+}
+
+/// A segmentation image: one `SegClass` id per pixel.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SegFrame {
+    pub width: usize,
+    pub height: usize,
+    pub classes: Vec<u8>,
+}
+
+impl SegFrame {
+    pub fn new(width: usize, height: usize) -> SegFrame {
+        SegFrame { width, height, classes: vec![0; width * height] }
+    }
+    pub fn to_rgb(&self) -> Frame {
+        let rgb = self.classes.iter().flat_map(|&c| SegClass::ALL[c as usize & 7].palette()).collect();
+        Frame { width: self.width, height: self.height, rgb }
+    }
+}
+
+/// One pixel's ray in the car's frame (x forward, y left, z up), from the camera.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct PixelRay {
+    pub dx: f32,
+    pub dy: f32,
+    pub dz: f32,
+    /// Length of the ray's horizontal part, for turning ray parameters into ground distances.
+    pub rho: f32,
+    /// Index of the wall-depth bin holding the ray's horizontal direction.
+    pub bin: u16,
+}
+
+/// The camera's rays, computed once per configuration.
+pub(crate) struct Rays {
+    pub cfg: CameraConfig,
+    pub pixels: Vec<PixelRay>,
+    /// Horizontal angle (relative to the car's heading) of each wall-depth bin.
+    pub bin_angles: Vec<f32>,
+    pub tan_half_h: f32,
+    pub tan_half_v: f32,
+    pitch: f32,
+}
+
+/// Wall-depth bins per image column: the bins are a third of a pixel wide.
+const BINS_PER_COLUMN: usize = 3;
+
+impl Rays {
+    pub fn new(cfg: &CameraConfig) -> Rays {
+        let (w, h) = (cfg.width, cfg.height);
+        let tan_half_h = (cfg.fov_deg.to_radians() / 2.0).tan();
+        let tan_half_v = tan_half_h * h as f32 / w as f32;
+        let pitch = cfg.pitch_deg.to_radians();
+        let (sp, cp) = pitch.sin_cos();
+        let mut raw = Vec::with_capacity(w * h);
+        let (mut lo, mut hi) = (f32::MAX, f32::MIN);
+        for i in 0..h {
+            for j in 0..w {
+                let cx = ((j as f32 + 0.5) / w as f32 * 2.0 - 1.0) * tan_half_h;
+                let cy = (1.0 - (i as f32 + 0.5) / h as f32 * 2.0) * tan_half_v;
+                // forward = (cos p, 0, sin p), up = (-sin p, 0, cos p), right = (0, -1, 0)
+                let (dx, dy, dz) = (cp - sp * cy, -cx, sp + cp * cy);
+                let phi = dy.atan2(dx);
+                lo = lo.min(phi);
+                hi = hi.max(phi);
+                raw.push((dx, dy, dz, phi));
+            }
+        }
+        let bins = BINS_PER_COLUMN * w;
+        let scale = (bins - 1) as f32 / (hi - lo);
+        let pixels = raw
+            .iter()
+            .map(|&(dx, dy, dz, phi)| PixelRay {
+                dx,
+                dy,
+                dz,
+                rho: (dx * dx + dy * dy).sqrt(),
+                bin: ((phi - lo) * scale).round() as u16,
+            })
+            .collect();
+        let bin_angles = (0..bins).map(|b| lo + b as f32 / scale).collect();
+        Rays { cfg: cfg.clone(), pixels, bin_angles, tan_half_h, tan_half_v, pitch }
+    }
+
+    /// Pixel coordinates of a point given relative to the camera in the car's frame, if it is in
+    /// front of the camera.
+    pub fn project(&self, p: [f32; 3]) -> Option<(f32, f32)> {
+        let (sp, cp) = self.pitch.sin_cos();
+        let fwd = p[0] * cp + p[2] * sp;
+        if fwd <= 0.05 {
+            return None;
+        }
+        let right = -p[1];
+        let up = -p[0] * sp + p[2] * cp;
+        let (w, h) = (self.cfg.width as f32, self.cfg.height as f32);
+        Some((w / 2.0 * (1.0 + right / fwd / self.tan_half_h), h / 2.0 * (1.0 - up / fwd / self.tan_half_v)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn centre_ray_looks_fifteen_degrees_down_and_projects_back() {
+        let rays = Rays::new(&CameraConfig::sized(129, 129));
+        let c = rays.pixels[64 * 129 + 64];
+        assert!((c.dz / c.rho + 15f32.to_radians().tan()).abs() < 1e-4);
+        assert!(c.dy.abs() < 1e-6);
+        let (u, v) = rays.project([c.dx * 10.0, c.dy * 10.0, c.dz * 10.0]).unwrap();
+        assert!((u - 64.5).abs() < 1e-3 && (v - 64.5).abs() < 1e-3);
+        // The top row looks above the horizon, the bottom row at the ground close ahead.
+        assert!(rays.pixels[0].dz > 0.0 && rays.pixels[129 * 128].dz < 0.0);
+    }
+
+    #[test]
+    fn bad_size_is_rejected() {
+        assert!(CameraConfig::sized(4, 128).validate().is_err());
+        assert!(CameraConfig::sized(64, 64).validate().is_ok());
+    }
+}

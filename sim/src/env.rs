@@ -1,0 +1,327 @@
+//! Episodes: a gym-like environment (`reset`, `step`) with CoRL2017's rules.
+//!
+//! An episode drives from a start spawn point to a goal spawn point along the planned route. It
+//! succeeds when the car comes within 2.0 m (straight line) of the goal; it times out after the
+//! route's length at 10 km/h plus 10 s of simulated time; and, by default, it ends on the first
+//! collision, as in the paper (`end_on_collision`). The observation is the camera frame, read
+//! with [`Env::frame`] after each call so that no frame is copied.
+
+use crate::camera::{CameraConfig, Frame, SegFrame};
+use crate::error::SimError;
+use crate::geom::Vec2;
+use crate::infraction::{OFFROAD_THRESHOLD, OTHERLANE_THRESHOLD, count_infractions};
+use crate::measure::{Collision, CollisionKind, Measurements, footprint_fractions};
+use crate::render::{ActorBox, Renderer};
+use crate::reward::RewardConfig;
+use crate::town::{Route, Town, TownId};
+use crate::traffic::{Traffic, TrafficConfig};
+use crate::vehicle::{Action, DT, Vehicle, VehicleParams};
+use crate::weather::{Look, Weather};
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+/// Success radius around the goal, metres.
+pub const SUCCESS_RADIUS_M: f32 = 2.0;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EnvConfig {
+    pub town: TownId,
+    pub weather: Weather,
+    /// The front camera; `None` skips rendering (the expert and tests of the rules need no frames).
+    pub camera: Option<CameraConfig>,
+    /// Also render the semantic-segmentation camera.
+    pub segmentation: bool,
+    pub reward: RewardConfig,
+    /// End the episode on the first collision (the paper does; CARLA's benchmark does not).
+    pub end_on_collision: bool,
+    pub vehicle: VehicleParams,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        EnvConfig {
+            town: TownId::Town01,
+            weather: Weather::CLEAR_NOON,
+            camera: Some(CameraConfig::default()),
+            segmentation: false,
+            reward: RewardConfig::default(),
+            end_on_collision: true,
+            vehicle: VehicleParams::default(),
+        }
+    }
+}
+
+/// Where an episode starts and ends, and who else is on the road.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EpisodeSpec {
+    pub start: usize,
+    pub goal: usize,
+    pub traffic: TrafficConfig,
+}
+
+/// Why an episode ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Outcome {
+    Success,
+    Collision(CollisionKind),
+    TimeOut,
+}
+
+/// What one step returns; the observation is [`Env::frame`].
+#[derive(Clone, Copy, Debug)]
+pub struct StepResult {
+    pub reward: f32,
+    /// The episode ended by its rules (goal reached, collision).
+    pub terminated: bool,
+    /// The episode ran out of time.
+    pub truncated: bool,
+    pub outcome: Option<Outcome>,
+    pub measurements: Measurements,
+}
+
+/// An ended (or running) episode in the terms of CARLA's benchmark.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeSummary {
+    pub spec: EpisodeSpec,
+    pub outcome: Option<Outcome>,
+    pub success: bool,
+    pub steps: u32,
+    pub time_s: f32,
+    pub return_: f32,
+    pub route_km: f32,
+    pub final_distance_km: f32,
+    pub km_driven: f32,
+    pub offroad_infractions: usize,
+    pub otherlane_infractions: usize,
+    pub collisions_vehicles: usize,
+    pub collisions_pedestrians: usize,
+    pub collisions_other: usize,
+}
+
+struct Episode {
+    spec: EpisodeSpec,
+    route: Route,
+    goal: Vec2,
+    time_limit_s: f32,
+    vehicle: Vehicle,
+    m: Measurements,
+    s_hint: f32,
+    traffic: Traffic,
+    seed: u64,
+    offroad: Vec<f32>,
+    otherlane: Vec<f32>,
+    collisions: [usize; 3],
+    return_: f32,
+    outcome: Option<Outcome>,
+    trajectory: Vec<Vec2>,
+}
+
+pub struct Env {
+    cfg: EnvConfig,
+    town: Arc<Town>,
+    look: Look,
+    renderer: Option<Renderer>,
+    frame: Frame,
+    seg: Option<SegFrame>,
+    actors: Vec<ActorBox>,
+    scratch: Vec<Vec2>,
+    ep: Option<Episode>,
+}
+
+impl Env {
+    pub fn new(cfg: EnvConfig) -> Result<Env, SimError> {
+        let renderer = cfg.camera.as_ref().map(Renderer::new).transpose()?;
+        let (w, h) = cfg.camera.as_ref().map_or((0, 0), |c| (c.width, c.height));
+        Ok(Env {
+            town: Town::get(cfg.town),
+            look: cfg.weather.look(),
+            renderer,
+            frame: Frame::new(w, h),
+            seg: cfg.segmentation.then(|| SegFrame::new(w, h)),
+            actors: Vec::new(),
+            scratch: Vec::new(),
+            ep: None,
+            cfg,
+        })
+    }
+
+    pub fn config(&self) -> &EnvConfig {
+        &self.cfg
+    }
+    pub fn town(&self) -> &Arc<Town> {
+        &self.town
+    }
+
+    /// Changes the weather for the following episodes.
+    pub fn set_weather(&mut self, weather: Weather) {
+        self.cfg.weather = weather;
+        self.look = weather.look();
+    }
+
+    /// Starts an episode. `seed` draws everything random in it (traffic, rain streaks).
+    pub fn reset(&mut self, spec: EpisodeSpec, seed: u64) -> Result<&Frame, SimError> {
+        let route = self.town.plan(spec.start, spec.goal)?;
+        let start = self.town.spawn_point(spec.start)?.pose;
+        let goal = self.town.spawn_point(spec.goal)?.pose.position;
+        let route_km = route.length_m() / 1000.0;
+        let vehicle = Vehicle::new(start, self.cfg.vehicle);
+        let traffic = Traffic::spawn(&self.town, spec.traffic, start.position, seed);
+        let mut ep = Episode {
+            spec,
+            time_limit_s: route_km / 10.0 * 3600.0 + 10.0,
+            goal,
+            vehicle,
+            m: Measurements::default(),
+            s_hint: 0.0,
+            traffic,
+            seed,
+            offroad: Vec::new(),
+            otherlane: Vec::new(),
+            collisions: [0; 3],
+            return_: 0.0,
+            outcome: None,
+            trajectory: vec![start.position],
+            route,
+        };
+        ep.m = self.measure(&mut ep, None);
+        ep.offroad.push(ep.m.offroad);
+        ep.otherlane.push(ep.m.otherlane);
+        self.ep = Some(ep);
+        self.render();
+        Ok(&self.frame)
+    }
+
+    fn measure(&mut self, ep: &mut Episode, prev: Option<&Measurements>) -> Measurements {
+        let v = &ep.vehicle;
+        let fp = v.footprint();
+        let (offroad, otherlane, building) = footprint_fractions(&self.town.ground, &fp, &mut self.scratch);
+        let path = &ep.route.path;
+        let pr = path.project_window(v.pose.position, ep.s_hint - 10.0, ep.s_hint + 30.0);
+        ep.s_hint = pr.s;
+        let mut m = prev.copied().unwrap_or_default();
+        m.collision = None;
+        let kind = if building { Some(CollisionKind::Other) } else { ep.traffic.collision(&fp) };
+        if let Some(kind) = kind {
+            let intensity = v.params.mass_kg * v.speed.max(0.1);
+            m.collision = Some(Collision { kind, intensity });
+            match kind {
+                CollisionKind::Vehicle => m.collision_vehicles += intensity,
+                CollisionKind::Pedestrian => m.collision_pedestrians += intensity,
+                CollisionKind::Other => m.collision_other += intensity,
+            }
+        }
+        if let Some(p) = prev {
+            m.step = p.step + 1;
+            m.time_s = m.step as f32 * DT;
+            m.distance_travelled_m = p.distance_travelled_m + p.pose.position.distance(v.pose.position);
+        }
+        m.pose = v.pose;
+        m.speed_kmh = v.speed * 3.6;
+        m.distance_to_goal_km = (path.length() - pr.s).max(0.0) / 1000.0;
+        m.goal_distance_m = v.pose.position.distance(ep.goal);
+        m.offroad = offroad;
+        m.otherlane = otherlane;
+        m.lane_offset_m = pr.lateral;
+        m.heading_error_rad = crate::geom::wrap_angle(v.pose.yaw - path.tangent_at(pr.s).angle());
+        m
+    }
+
+    fn render(&mut self) {
+        let (Some(r), Some(ep)) = (self.renderer.as_mut(), self.ep.as_ref()) else { return };
+        ep.traffic.actors(&mut self.actors);
+        let noise = ep.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ ep.m.step as u64;
+        r.render(&self.town, &self.look, ep.m.pose, &self.actors, noise, &mut self.frame, self.seg.as_mut());
+    }
+
+    /// Advances the episode by one 0.1 s step.
+    pub fn step(&mut self, action: Action) -> Result<StepResult, SimError> {
+        let action = action.validated()?;
+        let mut ep = self.ep.take().ok_or(SimError::EpisodeNotRunning)?;
+        if ep.outcome.is_some() {
+            self.ep = Some(ep);
+            return Err(SimError::EpisodeNotRunning);
+        }
+        ep.vehicle.step(action, self.cfg.weather.grip());
+        let fp = ep.vehicle.footprint();
+        ep.traffic.step(&self.town, &fp, DT);
+        let prev = ep.m;
+        let m = self.measure(&mut ep, Some(&prev));
+        let reward = self.cfg.reward.reward(&prev, &m);
+        ep.return_ += reward;
+        ep.offroad.push(m.offroad);
+        ep.otherlane.push(m.otherlane);
+        ep.trajectory.push(m.pose.position);
+        if let Some(c) = m.collision
+            && prev.collision.is_none()
+        {
+            ep.collisions[c.kind as usize] += 1;
+        }
+        let outcome = if m.goal_distance_m < SUCCESS_RADIUS_M {
+            Some(Outcome::Success)
+        } else if let (Some(c), true) = (m.collision, self.cfg.end_on_collision) {
+            Some(Outcome::Collision(c.kind))
+        } else if m.time_s >= ep.time_limit_s {
+            Some(Outcome::TimeOut)
+        } else {
+            None
+        };
+        ep.outcome = outcome;
+        ep.m = m;
+        self.ep = Some(ep);
+        self.render();
+        Ok(StepResult {
+            reward,
+            terminated: matches!(outcome, Some(Outcome::Success | Outcome::Collision(_))),
+            truncated: outcome == Some(Outcome::TimeOut),
+            outcome,
+            measurements: m,
+        })
+    }
+
+    /// The camera frame of the current state (empty when the camera is off).
+    pub fn frame(&self) -> &Frame {
+        &self.frame
+    }
+    pub fn segmentation(&self) -> Option<&SegFrame> {
+        self.seg.as_ref()
+    }
+    pub fn measurements(&self) -> Option<&Measurements> {
+        self.ep.as_ref().map(|e| &e.m)
+    }
+    pub fn route(&self) -> Option<&Route> {
+        self.ep.as_ref().map(|e| &e.route)
+    }
+    pub fn vehicle(&self) -> Option<&Vehicle> {
+        self.ep.as_ref().map(|e| &e.vehicle)
+    }
+    pub fn traffic(&self) -> Option<&Traffic> {
+        self.ep.as_ref().map(|e| &e.traffic)
+    }
+    pub fn trajectory(&self) -> &[Vec2] {
+        self.ep.as_ref().map_or(&[], |e| &e.trajectory)
+    }
+    pub fn done(&self) -> bool {
+        self.ep.as_ref().is_none_or(|e| e.outcome.is_some())
+    }
+
+    /// The episode so far in the benchmark's terms.
+    pub fn summary(&self) -> Option<EpisodeSummary> {
+        let ep = self.ep.as_ref()?;
+        Some(EpisodeSummary {
+            spec: ep.spec,
+            outcome: ep.outcome,
+            success: ep.outcome == Some(Outcome::Success),
+            steps: ep.m.step,
+            time_s: ep.m.time_s,
+            return_: ep.return_,
+            route_km: ep.route.length_m() / 1000.0,
+            final_distance_km: ep.m.distance_to_goal_km,
+            km_driven: ep.m.distance_travelled_m / 1000.0,
+            offroad_infractions: count_infractions(&ep.offroad, OFFROAD_THRESHOLD),
+            otherlane_infractions: count_infractions(&ep.otherlane, OTHERLANE_THRESHOLD),
+            collisions_other: ep.collisions[CollisionKind::Other as usize],
+            collisions_vehicles: ep.collisions[CollisionKind::Vehicle as usize],
+            collisions_pedestrians: ep.collisions[CollisionKind::Pedestrian as usize],
+        })
+    }
+}

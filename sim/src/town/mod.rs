@@ -1,0 +1,156 @@
+//! Towns: the road network, the ground map, the buildings and the route planner.
+//!
+//! A town is built once per process from its blueprint and shared (`Town::get` hands out an
+//! `Arc`), because every environment in a worker drives in one of two fixed towns.
+
+mod ground;
+mod network;
+mod polyline;
+pub(crate) mod route;
+mod style;
+
+pub use ground::{Building, CELLS_PER_M, GroundMap, Surface, lane_heading, opposite, quantize_heading};
+pub use network::{Connector, Junction, Lane, Network, Road, SpawnPoint, Turn};
+pub use polyline::{Polyline, Projection};
+pub use route::Route;
+pub use style::{Rgb, TownId, TownStyle};
+
+use crate::error::SimError;
+use crate::geom::{Aabb, Vec2};
+use std::sync::{Arc, OnceLock};
+
+/// Land around the road network that is painted and built on, so the camera never sees the edge.
+const MARGIN: f32 = 60.0;
+/// Side of the buckets of the building index used to cull buildings before rendering.
+const BUCKET: f32 = 32.0;
+
+pub struct Town {
+    pub id: TownId,
+    pub style: TownStyle,
+    pub network: Network,
+    pub ground: GroundMap,
+    pub buildings: Vec<Building>,
+    buckets: Vec<Vec<u32>>,
+    buckets_x: usize,
+    buckets_y: usize,
+}
+
+impl Town {
+    /// The town, built on first use and shared afterwards.
+    pub fn get(id: TownId) -> Arc<Town> {
+        static CACHE: [OnceLock<Arc<Town>>; 2] = [OnceLock::new(), OnceLock::new()];
+        CACHE[id as usize].get_or_init(|| Arc::new(Town::build(id))).clone()
+    }
+
+    pub fn by_name(name: &str) -> Result<Arc<Town>, SimError> {
+        Ok(Town::get(name.parse()?))
+    }
+
+    fn build(id: TownId) -> Town {
+        let bp = style::blueprint(id);
+        let network = Network::build(&bp);
+        let (ground, buildings) = GroundMap::paint(&network, &bp.style, MARGIN);
+        let bounds = ground.bounds();
+        let buckets_x = ((bounds.max.x - bounds.min.x) / BUCKET).ceil() as usize;
+        let buckets_y = ((bounds.max.y - bounds.min.y) / BUCKET).ceil() as usize;
+        let mut buckets = vec![Vec::new(); buckets_x * buckets_y];
+        for (i, b) in buildings.iter().enumerate() {
+            let (x0, x1, y0, y1) = bucket_range(&bounds, b.rect.min, b.rect.max, buckets_x, buckets_y);
+            for by in y0..=y1 {
+                for bx in x0..=x1 {
+                    buckets[by * buckets_x + bx].push(i as u32);
+                }
+            }
+        }
+        Town { id, style: bp.style, network, ground, buildings, buckets, buckets_x, buckets_y }
+    }
+
+    pub fn spawn_points(&self) -> &[network::SpawnPoint] {
+        &self.network.spawn_points
+    }
+
+    pub fn spawn_point(&self, index: usize) -> Result<&network::SpawnPoint, SimError> {
+        self.network.spawn_points.get(index).ok_or_else(|| SimError::SpawnOutOfRange {
+            town: self.id.to_string(),
+            index,
+            count: self.network.spawn_points.len(),
+        })
+    }
+
+    /// Indices of the buildings that may lie within `radius` of `p`, each once, in index order.
+    pub fn buildings_near(&self, p: Vec2, radius: f32, out: &mut Vec<u32>) {
+        out.clear();
+        let bounds = self.ground.bounds();
+        let r = Vec2::new(radius, radius);
+        let (x0, x1, y0, y1) = bucket_range(&bounds, p - r, p + r, self.buckets_x, self.buckets_y);
+        for by in y0..=y1 {
+            for bx in x0..=x1 {
+                out.extend_from_slice(&self.buckets[by * self.buckets_x + bx]);
+            }
+        }
+        out.sort_unstable();
+        out.dedup();
+    }
+}
+
+fn bucket_range(bounds: &Aabb, min: Vec2, max: Vec2, nx: usize, ny: usize) -> (usize, usize, usize, usize) {
+    let f = |v: f32, o: f32, n: usize| (((v - o) / BUCKET).floor().max(0.0) as usize).min(n - 1);
+    (
+        f(min.x, bounds.min.x, nx),
+        f(max.x, bounds.min.x, nx),
+        f(min.y, bounds.min.y, ny),
+        f(max.y, bounds.min.y, ny),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geom::{OrientedBox, Pose};
+
+    #[test]
+    fn towns_differ_and_have_junctions_of_both_kinds() {
+        let (a, b) = (Town::get(TownId::Town01), Town::get(TownId::Town02));
+        assert!(a.ground.width * a.ground.height > 2 * b.ground.width * b.ground.height);
+        for t in [&a, &b] {
+            let four = t.network.junctions.iter().filter(|j| j.arms.iter().all(|&x| x)).count();
+            let three = t.network.junctions.iter().filter(|j| j.arms.iter().filter(|&&x| x).count() == 3).count();
+            assert!(four >= 1 && three >= 2, "{}: {four} four-way and {three} T junctions", t.id);
+            assert!(t.buildings.len() > 40, "{} has {} buildings", t.id, t.buildings.len());
+            assert!(t.spawn_points().len() > 40);
+            // Every lane can be left at its end: no dead ends.
+            assert!(t.network.lane_out.iter().all(|o| !o.is_empty()));
+        }
+        assert_ne!(a.style.lane_width, b.style.lane_width);
+    }
+
+    #[test]
+    fn spawn_points_sit_in_their_lane() {
+        for id in TownId::ALL {
+            let t = Town::get(id);
+            for sp in t.spawn_points() {
+                let code = t.ground.code_at(sp.pose.position);
+                assert_eq!(Surface::from_code(code), Surface::Lane, "{id} spawn at {:?}", sp.pose);
+                assert!(!opposite(lane_heading(code).unwrap(), quantize_heading(sp.pose.yaw)));
+            }
+        }
+    }
+
+    #[test]
+    fn footprint_in_lane_touches_no_sidewalk() {
+        let t = Town::get(TownId::Town01);
+        let sp = t.spawn_points()[3];
+        let fp = OrientedBox { pose: sp.pose, length: 4.5, width: 2.0 };
+        let mut pts = Vec::new();
+        fp.sample_points(0.25, &mut pts);
+        assert!(pts.iter().all(|&p| t.ground.surface_at(p).is_road()));
+        let moved = Pose { position: sp.pose.to_world(Vec2::new(0.0, -t.style.lane_width)), ..sp.pose };
+        assert_ne!(t.ground.surface_at(moved.position), Surface::Lane);
+    }
+
+    #[test]
+    fn unknown_town_is_a_clear_error() {
+        let err = Town::by_name("Town07").err().unwrap();
+        assert_eq!(err.to_string(), "unknown town 'Town07': expected Town01 or Town02");
+    }
+}

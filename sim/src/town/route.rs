@@ -1,0 +1,173 @@
+//! The shortest-route planner over the lane graph (Dijkstra), used for the distance to the goal,
+//! the time-out and the expert's path.
+
+use super::Town;
+use super::network::Turn;
+use super::polyline::Polyline;
+use crate::error::SimError;
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+
+/// A planned route from a spawn point to a goal spawn point.
+#[derive(Clone, Debug)]
+pub struct Route {
+    pub path: Polyline,
+    /// Lanes driven, in order (the first and last only in part).
+    pub lanes: Vec<usize>,
+    /// Connectors taken across junctions, in order.
+    pub connectors: Vec<usize>,
+    /// Turns: junction turns plus bends of the road of more than 45 degrees.
+    pub turns: usize,
+}
+
+impl Route {
+    pub fn length_m(&self) -> f32 {
+        self.path.length()
+    }
+}
+
+/// Costs and predecessor connectors of a single-source search from a spawn point.
+pub(crate) struct Search {
+    /// Route length (m) to the start of each lane.
+    pub dist: Vec<f32>,
+    pub via: Vec<usize>,
+}
+
+/// Total order on costs for the heap (costs are finite, non-negative lengths).
+#[derive(PartialEq, PartialOrd)]
+struct Cost(f32);
+impl Eq for Cost {}
+impl Ord for Cost {
+    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
+        self.0.total_cmp(&o.0)
+    }
+}
+
+impl Town {
+    pub(crate) fn search(&self, start: usize) -> Search {
+        let net = &self.network;
+        let sp = &net.spawn_points[start];
+        let n = net.lanes.len();
+        let (mut dist, mut via) = (vec![f32::INFINITY; n], vec![usize::MAX; n]);
+        let mut heap = BinaryHeap::new();
+        let to_end = net.lanes[sp.lane].path.length() - sp.s;
+        let relax = |lane: usize, base: f32, dist: &mut Vec<f32>, via: &mut Vec<usize>, heap: &mut BinaryHeap<_>| {
+            for &c in &net.lane_out[lane] {
+                let con = &net.connectors[c];
+                let d = base + con.path.length();
+                if d < dist[con.to_lane] {
+                    dist[con.to_lane] = d;
+                    via[con.to_lane] = c;
+                    heap.push((Reverse(Cost(d)), con.to_lane));
+                }
+            }
+        };
+        relax(sp.lane, to_end, &mut dist, &mut via, &mut heap);
+        while let Some((Reverse(Cost(d)), lane)) = heap.pop() {
+            if d > dist[lane] {
+                continue;
+            }
+            relax(lane, d + net.lanes[lane].path.length(), &mut dist, &mut via, &mut heap);
+        }
+        Search { dist, via }
+    }
+
+    /// Length (m) of the shortest route from spawn point `start` to `goal`, from a finished search.
+    pub(crate) fn route_length(&self, search: &Search, start: usize, goal: usize) -> f32 {
+        let (a, b) = (&self.network.spawn_points[start], &self.network.spawn_points[goal]);
+        if a.lane == b.lane && b.s > a.s {
+            return b.s - a.s;
+        }
+        search.dist[b.lane] + b.s
+    }
+
+    /// The shortest route from spawn point `start` to spawn point `goal`.
+    pub fn plan(&self, start: usize, goal: usize) -> Result<Route, SimError> {
+        self.spawn_point(start)?;
+        self.spawn_point(goal)?;
+        let net = &self.network;
+        let (a, b) = (net.spawn_points[start], net.spawn_points[goal]);
+        if a.lane == b.lane && b.s > a.s {
+            return Ok(self.assemble(&[a.lane], &[], a.s, b.s));
+        }
+        let search = self.search(start);
+        if !search.dist[b.lane].is_finite() {
+            return Err(SimError::NoRoute { town: self.id.to_string(), start, goal });
+        }
+        let (mut lanes, mut cons) = (vec![b.lane], Vec::new());
+        let mut lane = b.lane;
+        // Walk the predecessors back to the start lane (which the route may also re-enter).
+        loop {
+            let c = search.via[lane];
+            cons.push(c);
+            lane = net.connectors[c].from_lane;
+            lanes.push(lane);
+            if lane == a.lane {
+                break;
+            }
+        }
+        lanes.reverse();
+        cons.reverse();
+        Ok(self.assemble(&lanes, &cons, a.s, b.s))
+    }
+
+    fn assemble(&self, lanes: &[usize], cons: &[usize], s0: f32, s1: f32) -> Route {
+        let net = &self.network;
+        let mut path = Polyline::default();
+        let mut turns = 0;
+        for (i, &l) in lanes.iter().enumerate() {
+            let lane = &net.lanes[l].path;
+            let from = if i == 0 { s0 } else { 0.0 };
+            let to = if i + 1 == lanes.len() { s1 } else { lane.length() };
+            turns += (lane.turning(from, to) / std::f32::consts::FRAC_PI_4).floor() as usize / 2;
+            path.extend(&lane.slice(from, to));
+            if let Some(&c) = cons.get(i) {
+                path.extend(&net.connectors[c].path);
+                turns += (net.connectors[c].turn != Turn::Straight) as usize;
+            }
+        }
+        Route { path, lanes: lanes.to_vec(), connectors: cons.to_vec(), turns }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::town::{Town, TownId};
+
+    #[test]
+    fn route_within_one_lane_is_the_gap_between_spawn_points() {
+        let t = Town::get(TownId::Town01);
+        let sps = t.spawn_points();
+        let i = (0..sps.len() - 1).find(|&i| sps[i].lane == sps[i + 1].lane).unwrap();
+        let r = t.plan(i, i + 1).unwrap();
+        assert!((r.length_m() - 25.0).abs() < 0.01, "{}", r.length_m());
+        assert_eq!(r.turns, 0);
+    }
+
+    #[test]
+    fn routes_are_at_least_as_long_as_the_straight_line_and_consistent() {
+        for id in TownId::ALL {
+            let t = Town::get(id);
+            let n = t.spawn_points().len();
+            for (a, b) in [(0, n - 1), (n / 3, n / 2), (n - 2, 1), (5, 4)] {
+                let r = t.plan(a, b).unwrap();
+                let (pa, pb) = (t.spawn_points()[a].pose.position, t.spawn_points()[b].pose.position);
+                assert!(r.length_m() + 0.01 >= pa.distance(pb));
+                let search = t.search(a);
+                assert!((t.route_length(&search, a, b) - r.length_m()).abs() < 0.5);
+                assert!(r.path.points[0].distance(pa) < 0.01);
+                assert!(r.path.points.last().unwrap().distance(pb) < 0.01);
+            }
+        }
+    }
+
+    #[test]
+    fn going_backwards_needs_a_loop_around_the_block() {
+        let t = Town::get(TownId::Town02);
+        let sps = t.spawn_points();
+        let i = (0..sps.len() - 1).find(|&i| sps[i].lane == sps[i + 1].lane).unwrap();
+        let r = t.plan(i + 1, i).unwrap();
+        assert!(r.length_m() > 100.0, "{}", r.length_m());
+        assert!(r.turns >= 2);
+    }
+}
