@@ -1,1 +1,343 @@
-//! End-to-end tests of the coordinator service (written below).
+//! End-to-end tests of the coordinator service over real sockets on 127.0.0.1: solving over gRPC,
+//! determinism whatever the workers do, resume, refusals and malformed results.
+
+use coordinator::client::{self, BuiltinEvaluator, ConnectOptions, run_worker};
+use coordinator::service::bundle;
+use coordinator::{Coordinator, Objective, Termination};
+use e2e::*;
+use proto::coordinator_message::Kind as FromCoordinator;
+use proto::worker_message::Kind as ToCoordinator;
+use proto::{CoordinatorMessage, EpisodeStats, Hello, Task, TaskResult, WorkerMessage};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::Streaming;
+
+/// A hand-driven worker stream, for behaving badly on purpose.
+struct RawWorker {
+    tx: mpsc::Sender<WorkerMessage>,
+    rx: Streaming<CoordinatorMessage>,
+}
+
+impl RawWorker {
+    async fn connect(c: &Coordinator, concurrency: u32) -> RawWorker {
+        let mut client = client::connect(&ConnectOptions::new(c.url()))
+            .await
+            .unwrap();
+        let (tx, out) = mpsc::channel(64);
+        let hello = Hello {
+            protocol_version: proto::PROTOCOL_VERSION,
+            worker_id: "raw".into(),
+            worker_version: "test".into(),
+            concurrency,
+            bundle_sha256: String::new(),
+        };
+        tx.send(WorkerMessage {
+            kind: Some(ToCoordinator::Hello(hello)),
+        })
+        .await
+        .unwrap();
+        let mut rx = client
+            .work(ReceiverStream::new(out))
+            .await
+            .unwrap()
+            .into_inner();
+        let first = rx.message().await.unwrap().unwrap();
+        assert!(matches!(first.kind, Some(FromCoordinator::Welcome(_))));
+        RawWorker { tx, rx }
+    }
+
+    async fn next(&mut self) -> FromCoordinator {
+        tokio::time::timeout(Duration::from_secs(20), self.rx.message())
+            .await
+            .expect("coordinator went silent")
+            .unwrap()
+            .unwrap()
+            .kind
+            .unwrap()
+    }
+
+    async fn task(&mut self) -> Task {
+        match self.next().await {
+            FromCoordinator::Task(t) => t,
+            other => panic!("expected a task, got {other:?}"),
+        }
+    }
+
+    async fn send(&self, result: TaskResult) {
+        self.tx
+            .send(WorkerMessage {
+                kind: Some(ToCoordinator::Result(result)),
+            })
+            .await
+            .unwrap();
+    }
+}
+
+/// A correct result for `task` of the sphere objective.
+fn sphere_result(task: &Task) -> TaskResult {
+    let f = Objective::Sphere.evaluate(&task.parameters);
+    TaskResult {
+        task_id: task.task_id,
+        generation: task.generation,
+        candidate: task.candidate,
+        mean_return: f,
+        episodes: task
+            .episode_seeds
+            .iter()
+            .map(|&seed| EpisodeStats {
+                seed,
+                episode_return: f,
+                steps: 1,
+                metrics: Default::default(),
+            })
+            .collect(),
+        wall_seconds: 0.0,
+    }
+}
+
+async fn join_all(workers: Vec<tokio::task::JoinHandle<anyhow::Result<client::WorkerReport>>>) {
+    for w in workers {
+        let report = w.await.unwrap().unwrap();
+        assert!(!report.finish_reason.is_empty());
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_workers_solve_rosenbrock_n10() {
+    let mut run = run_config(Objective::Rosenbrock, 10, 5_000, 1);
+    run.x0 = vec![0.0; 10];
+    run.sigma0 = 0.5;
+    run.cma.stop.target_fitness = Some(1e-8);
+    run.cma.stop.max_evaluations = Some(40_000);
+    let c = Coordinator::start(run, service_config()).await.unwrap();
+    let workers = spawn_workers(&c, 2, 4);
+    let summary = c.wait().await.unwrap();
+    join_all(workers).await;
+    assert_eq!(
+        summary.termination,
+        Termination::TargetFitness,
+        "{summary:?}"
+    );
+    assert!(summary.best.unwrap().1 < 1e-8);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_or_four_workers_end_in_the_state_of_a_plain_ask_tell_loop() {
+    let run = run_config(Objective::Ellipsoid, 8, 30, 3);
+    let expected = state_bytes(&reference_state(&run));
+    for (count, concurrency) in [(1, 1), (4, 3)] {
+        let c = Coordinator::start(run.clone(), service_config())
+            .await
+            .unwrap();
+        let workers = spawn_workers(&c, count, concurrency);
+        let summary = c.wait().await.unwrap();
+        join_all(workers).await;
+        assert_eq!(summary.generations, 30);
+        assert!(
+            state_bytes(&summary.state) == expected,
+            "{count} workers ended elsewhere"
+        );
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn workers_cut_or_hung_mid_generation_change_nothing() {
+    let run = run_config(Objective::Sphere, 6, 20, 2);
+    let expected = state_bytes(&reference_state(&run));
+    let mut service = service_config();
+    service.lease = Duration::from_millis(300);
+    let c = Coordinator::start(run, service).await.unwrap();
+    // One worker takes three tasks and vanishes; another takes two and never answers.
+    let mut cut = RawWorker::connect(&c, 3).await;
+    for _ in 0..3 {
+        cut.task().await;
+    }
+    drop(cut);
+    let mut hung = RawWorker::connect(&c, 2).await;
+    hung.task().await;
+    hung.task().await;
+    let workers = spawn_workers(&c, 2, 2);
+    let summary = c.wait().await.unwrap();
+    join_all(workers).await;
+    drop(hung);
+    assert!(state_bytes(&summary.state) == expected);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stopped_and_resumed_coordinator_ends_identical() {
+    let dir = scratch_dir("resume");
+    let run = run_config(Objective::Rosenbrock, 6, 150, 1);
+    let expected = state_bytes(&reference_state(&run));
+    let mut service = service_config();
+    service.checkpoint = Some(dir.join("run.ckpt"));
+    service.history = Some(dir.join("history.jsonl"));
+    let c = Coordinator::start(run, service.clone()).await.unwrap();
+    let workers = spawn_workers(&c, 2, 2);
+    while c.status().generation < 12 {
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    let stopped = c.shutdown("test stop").await.unwrap();
+    assert!(
+        stopped.generations < 150,
+        "stopped too late to test a resume"
+    );
+    for w in workers {
+        let _ = w.await.unwrap(); // They give up reconnecting or are told to stop: either is fine.
+    }
+    let c = Coordinator::resume(&dir.join("run.ckpt"), service)
+        .await
+        .unwrap();
+    let workers = spawn_workers(&c, 3, 1);
+    let summary = c.wait().await.unwrap();
+    join_all(workers).await;
+    assert_eq!(summary.termination, Termination::MaxGenerations);
+    assert!(state_bytes(&summary.state) == expected);
+    let history = coordinator::service::history::read(&dir.join("history.jsonl")).unwrap();
+    let generations: Vec<u64> = history.iter().map(|r| r.generation).collect();
+    assert_eq!(
+        generations,
+        (1..=150).collect::<Vec<_>>(),
+        "history has each generation once"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn wrong_token_or_bundle_is_refused_and_the_bundle_can_be_fetched() {
+    let dir = scratch_dir("auth");
+    std::fs::create_dir_all(dir.join("bundle")).unwrap();
+    std::fs::write(dir.join("bundle/vae.bin"), vec![7u8; 3 << 20]).unwrap();
+    std::fs::write(dir.join("bundle/memory.bin"), b"lstm weights").unwrap();
+    let mut service = service_config();
+    service.token = Some("s3cret".into());
+    service.bundle = Some(dir.join("bundle"));
+    let c = Coordinator::start(run_config(Objective::Sphere, 4, 5, 1), service)
+        .await
+        .unwrap();
+    let evaluator = Arc::new(BuiltinEvaluator::default());
+
+    let mut w = worker_options(&c, "no-token", 1);
+    let err = run_worker(w.clone(), evaluator.clone()).await.unwrap_err();
+    assert!(format!("{err:#}").contains("requires a token"), "{err:#}");
+    w.connect.token = Some("guess".into());
+    let err = run_worker(w.clone(), evaluator.clone()).await.unwrap_err();
+    assert!(format!("{err:#}").contains("wrong token"), "{err:#}");
+    let err = client::status(&w.connect).await.unwrap_err();
+    assert!(format!("{err:#}").contains("wrong token"), "{err:#}");
+
+    w.connect.token = Some("s3cret".into());
+    w.bundle_sha256 = "0".repeat(64);
+    let err = run_worker(w.clone(), evaluator.clone()).await.unwrap_err();
+    assert!(format!("{err:#}").contains("model bundle"), "{err:#}");
+
+    // A worker without the files fetches them; the hash matches the coordinator's own rule.
+    let fetched = client::fetch_bundle(&w.connect, &dir.join("fetched"))
+        .await
+        .unwrap();
+    assert_eq!(fetched, bundle::hash_path(&dir.join("bundle")).unwrap());
+    assert_eq!(
+        std::fs::read(dir.join("fetched/vae.bin")).unwrap().len(),
+        3 << 20
+    );
+    w.bundle_sha256 = fetched;
+    let report = run_worker(w.clone(), evaluator).await.unwrap();
+    assert_eq!(report.finish_reason, "max_generations");
+    assert!(client::status(&w.connect).await.unwrap().finished);
+
+    // Health checks need no token (probes carry none).
+    let channel = tonic::transport::Endpoint::from_shared(c.url())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let reply = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .unwrap();
+    assert_eq!(
+        reply.into_inner().status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+    c.wait().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_results_are_rejected_and_the_run_completes() {
+    let run = run_config(Objective::Sphere, 5, 15, 2);
+    let expected = state_bytes(&reference_state(&run));
+    let c = Coordinator::start(run, service_config()).await.unwrap();
+    let mut bad = RawWorker::connect(&c, 6).await;
+    let mut tasks = Vec::new();
+    for _ in 0..6 {
+        tasks.push(bad.task().await);
+    }
+    let mut wrong_length = sphere_result(&tasks[0]);
+    wrong_length.episodes.pop();
+    let mut nan = sphere_result(&tasks[1]);
+    nan.episodes[1].episode_return = f64::NAN;
+    let mut unknown = sphere_result(&tasks[2]);
+    unknown.task_id = 999_999;
+    let mut stale = sphere_result(&tasks[3]);
+    stale.generation = 0;
+    stale.task_id = 999_998;
+    let mut wrong_candidate = sphere_result(&tasks[4]);
+    wrong_candidate.candidate += 1;
+    let mut bad_seed = sphere_result(&tasks[5]);
+    bad_seed.episodes[0].seed ^= 1;
+    let cases = [
+        (wrong_length, "episodes, expected"),
+        (nan, "not finite"),
+        (unknown, "unknown task"),
+        (stale, "unknown task"),
+        (wrong_candidate, "result says"),
+        (bad_seed, "has seed"),
+    ];
+    for (result, why) in cases {
+        bad.send(result).await;
+        // A rejection frees the worker's slot, so a new task may come first.
+        loop {
+            match bad.next().await {
+                FromCoordinator::Rejection(r) => {
+                    assert!(r.reason.contains(why), "{} vs {why}", r.reason);
+                    break;
+                }
+                FromCoordinator::Task(_) => {}
+                other => panic!("expected a rejection ({why}), got {other:?}"),
+            }
+        }
+    }
+    assert_eq!(c.status().results_rejected, 6);
+    drop(bad);
+    let workers = spawn_workers(&c, 2, 2);
+    let summary = c.wait().await.unwrap();
+    join_all(workers).await;
+    assert!(state_bytes(&summary.state) == expected);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_result_from_an_older_generation_is_rejected_as_stale() {
+    let run = run_config(Objective::Sphere, 3, 4, 1);
+    let c = Coordinator::start(run, service_config()).await.unwrap();
+    let mut raw = RawWorker::connect(&c, 1).await;
+    let lambda = c.status().population;
+    let mut first = None;
+    for _ in 0..lambda {
+        let t = raw.task().await;
+        first.get_or_insert_with(|| t.clone());
+        raw.send(sphere_result(&t)).await;
+    }
+    let next = raw.task().await;
+    assert_eq!(next.generation, 1);
+    raw.send(sphere_result(&first.unwrap())).await;
+    match raw.next().await {
+        FromCoordinator::Rejection(r) => {
+            assert!(r.reason.contains("stale generation"), "{}", r.reason)
+        }
+        other => panic!("expected a rejection, got {other:?}"),
+    }
+    c.shutdown("test over").await.unwrap();
+}

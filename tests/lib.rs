@@ -1,1 +1,94 @@
-//! Shared helpers for the end-to-end tests in this folder (coordinator and workers in one process).
+//! Shared helpers for the end-to-end tests in this folder (coordinator and workers in one process,
+//! real sockets on 127.0.0.1): runs, workers, scratch folders, and the reference run that the
+//! service must reproduce bit for bit.
+
+use coordinator::client::{
+    BuiltinEvaluator, ConnectOptions, WorkerOptions, WorkerReport, run_worker,
+};
+use coordinator::{CmaEs, Coordinator, Objective, Options, RunConfig, ServiceConfig};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+use tokio::task::JoinHandle;
+
+/// A run of a built-in objective that stops after `generations`.
+pub fn run_config(objective: Objective, n: usize, generations: u64, episodes: usize) -> RunConfig {
+    let mut cma = Options {
+        seed: 11,
+        ..Options::default()
+    };
+    cma.stop.max_generations = Some(generations);
+    RunConfig {
+        run_id: format!("test-{objective}"),
+        objective: objective.name().into(),
+        episodes_per_candidate: episodes,
+        episode_seed: 5,
+        x0: vec![1.5; n],
+        sigma0: 0.8,
+        cma,
+    }
+}
+
+/// Service settings for tests: a free port on 127.0.0.1, short leases.
+pub fn service_config() -> ServiceConfig {
+    ServiceConfig {
+        listen: "127.0.0.1:0".parse().unwrap(),
+        lease: Duration::from_secs(5),
+        ..ServiceConfig::default()
+    }
+}
+
+/// What the service must end in: the same run driven by ask/tell in one thread, with the
+/// fitness computed exactly as the coordinator does (mean of the episodes' returns).
+pub fn reference_state(run: &RunConfig) -> CmaEs {
+    let objective: Objective = run.objective.parse().unwrap();
+    let mut es = CmaEs::new(run.x0.clone(), run.sigma0, run.cma.clone()).unwrap();
+    let k = run.episodes_per_candidate;
+    es.optimize(|x| {
+        let f = objective.evaluate(x);
+        (0..k).map(|_| f).sum::<f64>() / k as f64
+    })
+    .unwrap();
+    es
+}
+
+/// The exact bytes of an optimiser state, for bit-identical comparisons.
+pub fn state_bytes(es: &CmaEs) -> Vec<u8> {
+    postcard::to_stdvec(es).unwrap()
+}
+
+pub fn worker_options(c: &Coordinator, id: &str, concurrency: u32) -> WorkerOptions {
+    let mut w = WorkerOptions::new(ConnectOptions::new(c.url()), id);
+    w.concurrency = concurrency;
+    w.backoff_initial = Duration::from_millis(50);
+    w.max_attempts = Some(5);
+    w
+}
+
+/// Starts `count` built-in workers against `c`.
+pub fn spawn_workers(
+    c: &Coordinator,
+    count: usize,
+    concurrency: u32,
+) -> Vec<JoinHandle<anyhow::Result<WorkerReport>>> {
+    (0..count)
+        .map(|i| {
+            let options = worker_options(c, &format!("worker-{i}"), concurrency);
+            tokio::spawn(run_worker(options, Arc::new(BuiltinEvaluator::default())))
+        })
+        .collect()
+}
+
+/// A fresh, empty scratch folder under the system temp dir.
+pub fn scratch_dir(name: &str) -> PathBuf {
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let dir = std::env::temp_dir().join(format!(
+        "e2e-{name}-{}-{}",
+        std::process::id(),
+        COUNTER.fetch_add(1, Ordering::Relaxed)
+    ));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}

@@ -2,8 +2,12 @@
 //! streams candidate vectors to workers, which send back their fitness. It knows nothing about
 //! what the vectors mean (driving or otherwise): it optimises any vector against any fitness.
 
+pub mod client;
 pub mod cmaes;
 pub mod objectives;
 
 pub use cmaes::{CmaError, CmaEs, Direction, Options, Selection, StopCriteria, Termination};
 pub use objectives::Objective;
+pub mod service;
+
+pub use service::{Coordinator, RunConfig, RunSummary, ServiceConfig};

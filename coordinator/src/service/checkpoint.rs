@@ -42,7 +42,10 @@ impl Checkpoint {
 
     pub fn from_bytes(bytes: &[u8], origin: &Path) -> Result<Checkpoint> {
         let cp: Checkpoint = postcard::from_bytes(bytes).with_context(|| {
-            format!("{} is not a readable coordinator checkpoint", origin.display())
+            format!(
+                "{} is not a readable coordinator checkpoint",
+                origin.display()
+            )
         })?;
         if cp.magic != MAGIC || cp.format_version != FORMAT_VERSION {
             bail!(

@@ -63,7 +63,8 @@ impl Generation {
     /// leases, so a slow worker cannot stall the generation (the first result wins).
     pub fn pick(&self, worker: WorkerKey, max_copies: usize) -> Option<usize> {
         let open = |i: &usize| self.results[*i].is_none();
-        if let Some(i) = (0..self.candidates.len()).find(|i| open(i) && self.leases[*i].is_empty()) {
+        if let Some(i) = (0..self.candidates.len()).find(|i| open(i) && self.leases[*i].is_empty())
+        {
             return Some(i);
         }
         (0..self.candidates.len())

@@ -32,7 +32,7 @@ pub fn summarise(fitness: &[f64], maximize: bool) -> (f64, f64, f64, f64) {
     }
     let mean = sorted.iter().sum::<f64>() / sorted.len() as f64;
     let mid = sorted.len() / 2;
-    let median = if sorted.len() % 2 == 0 {
+    let median = if sorted.len().is_multiple_of(2) {
         (sorted[mid - 1] + sorted[mid]) / 2.0
     } else {
         sorted[mid]

@@ -191,7 +191,9 @@ impl Run {
             };
             let task_id = self.next_task_id;
             self.next_task_id += 1;
-            if !generation.leases[candidate].is_empty() || self.tasks.values().any(|t| t.1 == candidate) {
+            if !generation.leases[candidate].is_empty()
+                || self.tasks.values().any(|t| t.1 == candidate)
+            {
                 self.counters.tasks_reissued += 1;
             }
             generation.leases[candidate].push(Lease {
@@ -199,7 +201,8 @@ impl Run {
                 worker,
                 deadline: Instant::now() + self.service.lease,
             });
-            self.tasks.insert(task_id, (generation.index, candidate, worker));
+            self.tasks
+                .insert(task_id, (generation.index, candidate, worker));
             slot.outstanding.insert(task_id);
             self.counters.tasks_issued += 1;
             out.push(Task {
@@ -243,15 +246,23 @@ impl Run {
     /// Validates and records a result. Completing the generation triggers tell(), the history
     /// record and the checkpoint; an error there is returned (the run cannot continue safely).
     pub fn submit(&mut self, worker: WorkerKey, result: &TaskResult) -> Result<Outcome> {
-        if let Some(slot) = self.workers.get_mut(&worker) {
-            slot.outstanding.remove(&result.task_id);
-        }
-        let outcome = self.check(worker, result);
+        let was_outstanding = self
+            .workers
+            .get_mut(&worker)
+            .is_some_and(|slot| slot.outstanding.remove(&result.task_id));
+        let outcome = self.check(worker, result, was_outstanding);
         match &outcome {
             Outcome::Accepted => self.counters.results_accepted += 1,
             Outcome::Duplicate => self.counters.results_duplicate += 1,
             Outcome::Rejected(reason) => {
                 self.counters.results_rejected += 1;
+                // Its candidate goes back to the pool now rather than at the lease's deadline.
+                if let (Some(&(_, candidate, owner)), Some(g)) =
+                    (self.tasks.get(&result.task_id), self.generation.as_mut())
+                    && owner == worker
+                {
+                    g.leases[candidate].retain(|l| l.task_id != result.task_id);
+                }
                 let worker_id = self.workers.get(&worker).map_or("?", |s| s.id.as_str());
                 tracing::warn!(worker = %worker_id, task = result.task_id, %reason, "result rejected");
             }
@@ -264,10 +275,14 @@ impl Run {
         Ok(outcome)
     }
 
-    fn check(&mut self, worker: WorkerKey, result: &TaskResult) -> Outcome {
+    fn check(&mut self, worker: WorkerKey, result: &TaskResult, was_outstanding: bool) -> Outcome {
         let Some(generation) = self.generation.as_mut() else {
             return Outcome::Rejected("the run has finished".into());
         };
+        if result.generation < generation.index && was_outstanding {
+            // A duplicate of an earlier generation's tail, finished after the generation was.
+            return Outcome::Duplicate;
+        }
         if result.generation < generation.index {
             return Outcome::Rejected(format!(
                 "stale generation {} (current is {})",
@@ -298,7 +313,11 @@ impl Run {
             return Outcome::Duplicate;
         }
         // The fitness is recomputed here rather than trusted, in one fixed order.
-        let fitness = result.episodes.iter().map(|e| e.episode_return).sum::<f64>()
+        let fitness = result
+            .episodes
+            .iter()
+            .map(|e| e.episode_return)
+            .sum::<f64>()
             / result.episodes.len() as f64;
         generation.results[candidate] = Some(CandidateResult {
             fitness,
@@ -345,7 +364,9 @@ impl Run {
         if let Some(t) = &self.finished {
             tracing::info!(termination = %t, generations = record.generation, "run finished");
         }
-        let due = record.generation % self.service.checkpoint_every.max(1) == 0;
+        let due = record
+            .generation
+            .is_multiple_of(self.service.checkpoint_every.max(1));
         if due || self.finished.is_some() {
             self.write_checkpoint()?;
         }
@@ -354,10 +375,9 @@ impl Run {
         }
         if let Some(path) = &self.service.plot {
             let every = self.service.plot_every.max(1);
-            if record.generation % every == 0 || self.finished.is_some() {
-                if let Err(e) = crate::service::plot::draw(path, &self.best_per_generation, maximize) {
-                    tracing::warn!(error = %e, "could not draw the fitness plot");
-                }
+            let due = record.generation.is_multiple_of(every) || self.finished.is_some();
+            if due && let Err(e) = super::plot::draw(path, &self.best_per_generation, maximize) {
+                tracing::warn!(error = %e, "could not draw the fitness plot");
             }
         }
         self.last = Some(record);
@@ -411,7 +431,10 @@ impl Run {
             results_duplicate: self.counters.results_duplicate,
             tasks_reissued: self.counters.tasks_reissued,
             finished: self.finished.is_some(),
-            termination: self.finished.as_ref().map_or(String::new(), |t| t.name().to_string()),
+            termination: self
+                .finished
+                .as_ref()
+                .map_or(String::new(), |t| t.name().to_string()),
             restarts: self.es.restarts(),
         }
     }
@@ -435,14 +458,20 @@ fn validate_episodes(result: &TaskResult, seeds: &[u64]) -> Result<(), String> {
             return Err(format!("episode {i} has seed {}, expected {seed}", e.seed));
         }
         if !e.episode_return.is_finite() {
-            return Err(format!("episode {i} return is not finite ({})", e.episode_return));
+            return Err(format!(
+                "episode {i} return is not finite ({})",
+                e.episode_return
+            ));
         }
         if let Some((name, v)) = e.metrics.iter().find(|(_, v)| !v.is_finite()) {
             return Err(format!("episode {i} metric {name:?} is not finite ({v})"));
         }
     }
     if !result.mean_return.is_finite() {
-        return Err(format!("mean return is not finite ({})", result.mean_return));
+        return Err(format!(
+            "mean return is not finite ({})",
+            result.mean_return
+        ));
     }
     Ok(())
 }

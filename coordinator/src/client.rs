@@ -1,0 +1,451 @@
+//! The worker side of the protocol, for any kind of worker: implement [`Evaluator`] and call
+//! [`run_worker`]. The loop connects, says Hello, evaluates the tasks it receives (up to its
+//! concurrency at once, on blocking threads) and sends back results, reconnecting with backoff
+//! when the connection breaks, until the coordinator reports the run finished.
+
+use crate::objectives::Objective;
+use crate::service::bundle::{manifest_sha256, safe_name};
+use anyhow::{Context, Result, anyhow, bail};
+use proto::coordinator_message::Kind as In;
+use proto::evolution_client::EvolutionClient;
+use proto::worker_message::Kind as Out;
+use proto::{
+    BundleRequest, EpisodeStats, Hello, StatusReply, StatusRequest, Task, TaskResult, Welcome,
+    WorkerMessage,
+};
+use sha2::{Digest, Sha256};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::io::AsyncWriteExt;
+use tokio::sync::mpsc;
+use tokio::task::JoinSet;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::service::Interceptor;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
+use tonic::{Code, Request, Status};
+
+/// Computes the episodes of a task. Implemented by built-in objective workers here and by
+/// driving workers elsewhere; called on a blocking thread, several at once up to the concurrency.
+pub trait Evaluator: Send + Sync + 'static {
+    /// Called once per connection with the run's description; an error (e.g. an objective this
+    /// worker does not know, a wrong dimension) stops the worker with that message.
+    fn prepare(&self, run: &Welcome) -> Result<()> {
+        let _ = run;
+        Ok(())
+    }
+
+    /// One [`EpisodeStats`] per seed of `task.episode_seeds`, in that order, with `seed` set.
+    /// Must depend only on the task (parameters and seeds), never on timing or the worker.
+    /// An error stops the worker: an evaluator that fails once would fail again.
+    fn evaluate(&self, run: &Welcome, task: &Task) -> Result<Vec<EpisodeStats>>;
+}
+
+/// TLS settings of a client.
+#[derive(Clone, Debug)]
+pub struct ClientTls {
+    /// PEM of the CA (or self-signed certificate) that signed the coordinator's certificate.
+    pub ca_pem: PathBuf,
+    /// Name to verify the certificate against; defaults to the URL's host.
+    pub domain: Option<String>,
+}
+
+/// Where the coordinator is and how to talk to it.
+#[derive(Clone, Debug)]
+pub struct ConnectOptions {
+    /// e.g. `http://127.0.0.1:50051` (or `https://...` with TLS).
+    pub url: String,
+    pub token: Option<String>,
+    pub tls: Option<ClientTls>,
+    pub max_message_bytes: usize,
+}
+
+impl ConnectOptions {
+    pub fn new(url: impl Into<String>) -> ConnectOptions {
+        ConnectOptions {
+            url: url.into(),
+            token: None,
+            tls: None,
+            max_message_bytes: 16 * 1024 * 1024,
+        }
+    }
+}
+
+/// Adds `authorization: Bearer <token>` to every call.
+#[derive(Clone)]
+pub struct TokenInterceptor(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
+
+impl Interceptor for TokenInterceptor {
+    fn call(&mut self, mut request: Request<()>) -> Result<Request<()>, Status> {
+        if let Some(v) = &self.0 {
+            request
+                .metadata_mut()
+                .insert(crate::service::auth::AUTHORIZATION, v.clone());
+        }
+        Ok(request)
+    }
+}
+
+/// A connected gRPC client of the evolution service.
+pub type Client = EvolutionClient<InterceptedService<Channel, TokenInterceptor>>;
+
+/// Opens a connection.
+pub async fn connect(options: &ConnectOptions) -> Result<Client> {
+    let mut endpoint = Endpoint::from_shared(options.url.clone())
+        .with_context(|| format!("invalid coordinator URL {:?}", options.url))?
+        .connect_timeout(Duration::from_secs(10))
+        .tcp_nodelay(true)
+        .http2_keep_alive_interval(Duration::from_secs(20));
+    if let Some(tls) = &options.tls {
+        let ca = std::fs::read(&tls.ca_pem)
+            .with_context(|| format!("reading CA certificate {}", tls.ca_pem.display()))?;
+        let mut config = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca));
+        if let Some(d) = &tls.domain {
+            config = config.domain_name(d.clone());
+        }
+        endpoint = endpoint.tls_config(config).context("configuring TLS")?;
+    }
+    let channel = endpoint
+        .connect()
+        .await
+        .with_context(|| format!("connecting to coordinator at {}", options.url))?;
+    let token = match &options.token {
+        Some(t) => Some(
+            format!("Bearer {t}")
+                .parse()
+                .context("the token must be printable ASCII")?,
+        ),
+        None => None,
+    };
+    Ok(
+        EvolutionClient::with_interceptor(channel, TokenInterceptor(token))
+            .max_decoding_message_size(options.max_message_bytes)
+            .max_encoding_message_size(options.max_message_bytes),
+    )
+}
+
+/// The coordinator's Status RPC.
+pub async fn status(options: &ConnectOptions) -> Result<StatusReply> {
+    let mut client = connect(options).await?;
+    let reply = client
+        .status(StatusRequest {})
+        .await
+        .map_err(|s| anyhow!("status from {}: {}", options.url, s.message()))?;
+    Ok(reply.into_inner())
+}
+
+/// Downloads the run's model bundle into folder `dest` (created if needed) and checks its
+/// SHA-256 against the coordinator's; returns that hash, which is what the worker then
+/// announces in Hello. Files are written under a temporary name and renamed once all check out.
+pub async fn fetch_bundle(options: &ConnectOptions, dest: &Path) -> Result<String> {
+    let mut client = connect(options).await?;
+    let mut stream = client
+        .fetch_bundle(BundleRequest {})
+        .await
+        .map_err(|s| anyhow!("fetching the bundle from {}: {}", options.url, s.message()))?
+        .into_inner();
+    tokio::fs::create_dir_all(dest)
+        .await
+        .with_context(|| format!("creating {}", dest.display()))?;
+    // (name, expected size, hasher, file, written)
+    let mut files: Vec<(String, u64, Sha256, tokio::fs::File, u64)> = Vec::new();
+    let mut announced = None;
+    while let Some(chunk) = stream
+        .message()
+        .await
+        .map_err(|s| anyhow!("bundle stream broke: {}", s.message()))?
+    {
+        announced.get_or_insert_with(|| chunk.sha256.clone());
+        let name = safe_name(&chunk.file_name)?.to_string();
+        if files.last().is_none_or(|f| f.0 != name) {
+            let tmp = dest.join(format!(".{name}.part"));
+            let file = tokio::fs::File::create(&tmp)
+                .await
+                .with_context(|| format!("creating {}", tmp.display()))?;
+            files.push((name.clone(), chunk.file_bytes, Sha256::new(), file, 0));
+        }
+        let entry = files.last_mut().expect("pushed above");
+        if chunk.offset != entry.4 {
+            bail!(
+                "bundle chunk of {name} at offset {} out of order",
+                chunk.offset
+            );
+        }
+        entry.2.update(&chunk.data);
+        entry.3.write_all(&chunk.data).await?;
+        entry.4 += chunk.data.len() as u64;
+    }
+    let announced = announced.context("the coordinator sent an empty bundle")?;
+    let mut manifest = Vec::new();
+    for (name, expected, hasher, file, written) in files {
+        file.sync_all().await?;
+        if written != expected {
+            bail!("bundle file {name}: received {written} bytes, expected {expected}");
+        }
+        manifest.push((name, written, hex::encode(hasher.finalize())));
+    }
+    let sha = manifest_sha256(&manifest);
+    if sha != announced {
+        bail!(
+            "bundle hash mismatch: received data hashes to {sha}, coordinator announced {announced}"
+        );
+    }
+    for (name, ..) in &manifest {
+        tokio::fs::rename(dest.join(format!(".{name}.part")), dest.join(name)).await?;
+    }
+    Ok(sha)
+}
+
+/// How a worker connects and behaves.
+#[derive(Clone, Debug)]
+pub struct WorkerOptions {
+    pub connect: ConnectOptions,
+    /// Unique per process, used in the coordinator's logs.
+    pub worker_id: String,
+    /// Tasks evaluated at once.
+    pub concurrency: u32,
+    /// The hash of the bundle this worker holds ([`fetch_bundle`]'s result, or
+    /// `service::bundle::hash_path` of local files); empty when the run has none.
+    pub bundle_sha256: String,
+    /// First wait before reconnecting; doubled after each failed attempt up to `backoff_max`.
+    pub backoff_initial: Duration,
+    pub backoff_max: Duration,
+    /// Give up after this many failed connection attempts in a row (None: never).
+    pub max_attempts: Option<u32>,
+}
+
+impl WorkerOptions {
+    pub fn new(connect: ConnectOptions, worker_id: impl Into<String>) -> WorkerOptions {
+        WorkerOptions {
+            connect,
+            worker_id: worker_id.into(),
+            concurrency: 1,
+            bundle_sha256: String::new(),
+            backoff_initial: Duration::from_millis(200),
+            backoff_max: Duration::from_secs(10),
+            max_attempts: Some(30),
+        }
+    }
+}
+
+/// What a worker did before the run finished.
+#[derive(Clone, Debug, Default)]
+pub struct WorkerReport {
+    pub tasks_done: u64,
+    pub rejections: u64,
+    pub sessions: u32,
+    /// The run's termination criterion, by name.
+    pub finish_reason: String,
+}
+
+enum SessionEnd {
+    Finished(String),
+    /// Worth reconnecting (the connection broke, the coordinator restarts).
+    Transient(anyhow::Error),
+}
+
+/// Codes that mean "you will never be let in" rather than "try again".
+fn is_permanent(code: Code) -> bool {
+    matches!(
+        code,
+        Code::Unauthenticated
+            | Code::PermissionDenied
+            | Code::FailedPrecondition
+            | Code::InvalidArgument
+            | Code::Unimplemented
+    )
+}
+
+/// Serves the coordinator until the run finishes. Returns an error when the coordinator refuses
+/// this worker (wrong token, bundle hash or protocol version: the message says which), when the
+/// evaluator fails, or after `max_attempts` failed connections in a row.
+pub async fn run_worker(
+    options: WorkerOptions,
+    evaluator: Arc<dyn Evaluator>,
+) -> Result<WorkerReport> {
+    let mut report = WorkerReport::default();
+    let mut failures = 0u32;
+    let mut backoff = options.backoff_initial;
+    loop {
+        let mut welcomed = false;
+        match session(&options, &evaluator, &mut report, &mut welcomed).await? {
+            SessionEnd::Finished(reason) => {
+                report.finish_reason = reason;
+                return Ok(report);
+            }
+            SessionEnd::Transient(e) => {
+                if welcomed {
+                    failures = 0;
+                    backoff = options.backoff_initial;
+                }
+                failures += 1;
+                if options.max_attempts.is_some_and(|m| failures >= m) {
+                    return Err(e.context(format!(
+                        "worker {} gave up after {failures} failed attempts",
+                        options.worker_id
+                    )));
+                }
+                tracing::warn!(worker = %options.worker_id, error = %format!("{e:#}"), ?backoff, "reconnecting");
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(options.backoff_max);
+            }
+        }
+    }
+}
+
+async fn session(
+    options: &WorkerOptions,
+    evaluator: &Arc<dyn Evaluator>,
+    report: &mut WorkerReport,
+    welcomed: &mut bool,
+) -> Result<SessionEnd> {
+    let mut client = match connect(&options.connect).await {
+        Ok(c) => c,
+        Err(e) => return Ok(SessionEnd::Transient(e)),
+    };
+    let concurrency = options.concurrency.max(1) as usize;
+    let (out_tx, out_rx) = mpsc::channel::<WorkerMessage>(2 * concurrency + 4);
+    let hello = Hello {
+        protocol_version: proto::PROTOCOL_VERSION,
+        worker_id: options.worker_id.clone(),
+        worker_version: env!("CARGO_PKG_VERSION").to_string(),
+        concurrency: concurrency as u32,
+        bundle_sha256: options.bundle_sha256.clone(),
+    };
+    out_tx
+        .send(WorkerMessage {
+            kind: Some(Out::Hello(hello)),
+        })
+        .await
+        .map_err(|_| anyhow!("outbound stream closed"))?;
+    let mut inbound = match client.work(ReceiverStream::new(out_rx)).await {
+        Ok(r) => r.into_inner(),
+        Err(s) if is_permanent(s.code()) => {
+            bail!(
+                "coordinator {} refused worker {}: {}",
+                options.connect.url,
+                options.worker_id,
+                s.message()
+            )
+        }
+        Err(s) => {
+            return Ok(SessionEnd::Transient(anyhow!(
+                "opening the work stream: {}",
+                s.message()
+            )));
+        }
+    };
+    report.sessions += 1;
+    let welcome = match inbound.message().await {
+        Ok(Some(proto::CoordinatorMessage {
+            kind: Some(In::Welcome(w)),
+        })) => w,
+        Ok(_) => bail!("coordinator did not start the stream with Welcome"),
+        Err(s) => {
+            return Ok(SessionEnd::Transient(anyhow!(
+                "waiting for Welcome: {}",
+                s.message()
+            )));
+        }
+    };
+    *welcomed = true;
+    evaluator.prepare(&welcome).with_context(|| {
+        format!(
+            "worker {} cannot serve run {:?}",
+            options.worker_id, welcome.run_id
+        )
+    })?;
+    let welcome = Arc::new(welcome);
+    let mut running: JoinSet<Result<TaskResult>> = JoinSet::new();
+    loop {
+        tokio::select! {
+            incoming = inbound.message() => match incoming {
+                Ok(Some(proto::CoordinatorMessage { kind: Some(kind) })) => match kind {
+                    In::Task(task) => {
+                        let (ev, run) = (evaluator.clone(), welcome.clone());
+                        running.spawn_blocking(move || evaluate(&*ev, &run, task));
+                    }
+                    In::Rejection(r) => {
+                        report.rejections += 1;
+                        tracing::warn!(task = r.task_id, reason = %r.reason, "coordinator rejected a result");
+                    }
+                    In::Finished(f) => return Ok(SessionEnd::Finished(f.reason)),
+                    In::Welcome(_) => bail!("coordinator sent Welcome twice"),
+                },
+                Ok(Some(_)) => {}
+                Ok(None) => return Ok(SessionEnd::Transient(anyhow!("coordinator closed the stream"))),
+                Err(s) => return Ok(SessionEnd::Transient(anyhow!("work stream: {}", s.message()))),
+            },
+            Some(done) = running.join_next() => {
+                let result = done.context("evaluation thread panicked")??;
+                report.tasks_done += 1;
+                if out_tx.send(WorkerMessage { kind: Some(Out::Result(result)) }).await.is_err() {
+                    return Ok(SessionEnd::Transient(anyhow!("outbound stream closed")));
+                }
+            }
+        }
+    }
+}
+
+fn evaluate(evaluator: &dyn Evaluator, run: &Welcome, task: Task) -> Result<TaskResult> {
+    let start = Instant::now();
+    let episodes = evaluator.evaluate(run, &task).with_context(|| {
+        format!(
+            "evaluating generation {} candidate {}",
+            task.generation, task.candidate
+        )
+    })?;
+    let mean_return = if episodes.is_empty() {
+        f64::NAN
+    } else {
+        episodes.iter().map(|e| e.episode_return).sum::<f64>() / episodes.len() as f64
+    };
+    Ok(TaskResult {
+        task_id: task.task_id,
+        generation: task.generation,
+        candidate: task.candidate,
+        mean_return,
+        episodes,
+        wall_seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// Evaluates the built-in textbook objectives (the run's objective names one of them); every
+/// episode returns f(x), so the fitness is f(x). `delay` simulates a costlier evaluation.
+#[derive(Clone, Debug, Default)]
+pub struct BuiltinEvaluator {
+    pub delay: Duration,
+}
+
+impl Evaluator for BuiltinEvaluator {
+    fn prepare(&self, run: &Welcome) -> Result<()> {
+        run.objective.parse::<Objective>().map_err(|e| anyhow!(e))?;
+        Ok(())
+    }
+
+    fn evaluate(&self, run: &Welcome, task: &Task) -> Result<Vec<EpisodeStats>> {
+        let objective: Objective = run.objective.parse().map_err(|e: String| anyhow!(e))?;
+        if task.parameters.len() != run.dimension as usize {
+            bail!(
+                "task has {} parameters, the run's dimension is {}",
+                task.parameters.len(),
+                run.dimension
+            );
+        }
+        if !self.delay.is_zero() {
+            std::thread::sleep(self.delay);
+        }
+        let f = objective.evaluate(&task.parameters);
+        Ok(task
+            .episode_seeds
+            .iter()
+            .map(|&seed| EpisodeStats {
+                seed,
+                episode_return: f,
+                steps: 1,
+                metrics: Default::default(),
+            })
+            .collect())
+    }
+}

@@ -1,0 +1,15 @@
+//! The coordinator service: a run (CMA-ES plus leases, validation, checkpoints) served over gRPC.
+
+pub mod auth;
+pub mod bundle;
+pub mod checkpoint;
+pub mod config;
+pub mod generation;
+pub mod history;
+mod metrics;
+mod plot;
+pub mod run;
+mod server;
+
+pub use config::{RunConfig, ServerTls, ServiceConfig};
+pub use server::{Coordinator, RunSummary};

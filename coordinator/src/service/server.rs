@@ -1,0 +1,500 @@
+//! The gRPC side of the coordinator: one task per worker stream moving tasks out and results in,
+//! a lease timer, the bundle and status RPCs, health, and start/stop of the whole service.
+
+use super::bundle::Bundle;
+use super::checkpoint::Checkpoint;
+use super::config::{RunConfig, ServiceConfig};
+use super::generation::WorkerKey;
+use super::run::{Outcome, Run};
+use crate::cmaes::{CmaEs, Termination};
+use anyhow::{Context, Result, anyhow};
+use proto::coordinator_message::Kind as Out;
+use proto::evolution_server::{Evolution, EvolutionServer};
+use proto::worker_message::Kind as In;
+use proto::{
+    BundleChunk, BundleRequest, CoordinatorMessage, Hello, Rejection, RunFinished, StatusReply,
+    StatusRequest, Welcome, WorkerMessage,
+};
+use std::net::SocketAddr;
+use std::path::Path;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+use tokio::io::AsyncReadExt;
+use tokio::sync::{mpsc, watch};
+use tokio::task::JoinHandle;
+use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Identity, Server, ServerTlsConfig};
+use tonic::{Request, Response, Status, Streaming};
+
+/// Bundle chunk size: well below any message limit.
+const CHUNK_BYTES: usize = 1 << 20;
+/// How long a new stream may take to say Hello.
+const HELLO_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// State shared by every stream.
+pub(crate) struct Shared {
+    run: Mutex<Run>,
+    /// Bumped whenever work may have become available (new generation, leases released).
+    changed: watch::Sender<u64>,
+    /// Set once to stop every stream.
+    stopping: watch::Sender<bool>,
+    bundle: Option<Bundle>,
+    /// A failure that stopped the run (e.g. a checkpoint that could not be written).
+    fatal: Mutex<Option<String>>,
+}
+
+impl Shared {
+    pub(crate) fn lock(&self) -> MutexGuard<'_, Run> {
+        // A panic while holding the lock is a bug; the state is still the last consistent one.
+        self.run.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn bump(&self) {
+        self.changed.send_modify(|v| *v += 1);
+    }
+
+    fn fail(&self, error: anyhow::Error) {
+        tracing::error!(error = %format!("{error:#}"), "run stopped by an error");
+        *self.fatal.lock().unwrap_or_else(|e| e.into_inner()) = Some(format!("{error:#}"));
+        self.lock().stop("error");
+        self.bump();
+    }
+}
+
+#[derive(Clone)]
+struct EvolutionService {
+    shared: Arc<Shared>,
+}
+
+fn message(kind: Out) -> Result<CoordinatorMessage, Status> {
+    Ok(CoordinatorMessage { kind: Some(kind) })
+}
+
+impl EvolutionService {
+    fn check_hello(&self, hello: &Hello) -> Result<usize, Status> {
+        if hello.protocol_version != proto::PROTOCOL_VERSION {
+            return Err(Status::failed_precondition(format!(
+                "worker {:?} speaks protocol {}, this coordinator speaks {}",
+                hello.worker_id,
+                hello.protocol_version,
+                proto::PROTOCOL_VERSION
+            )));
+        }
+        let ours = self
+            .shared
+            .bundle
+            .as_ref()
+            .map_or("", |b| b.sha256.as_str());
+        if hello.bundle_sha256 != ours {
+            return Err(Status::failed_precondition(format!(
+                "worker {:?} holds model bundle {:?} but this run uses {:?}; fetch it with \
+                 FetchBundle",
+                hello.worker_id, hello.bundle_sha256, ours
+            )));
+        }
+        if hello.concurrency == 0 || hello.concurrency > 4096 {
+            return Err(Status::invalid_argument(format!(
+                "concurrency must be 1..=4096, got {}",
+                hello.concurrency
+            )));
+        }
+        Ok(hello.concurrency as usize)
+    }
+}
+
+#[tonic::async_trait]
+impl Evolution for EvolutionService {
+    type WorkStream = ReceiverStream<Result<CoordinatorMessage, Status>>;
+    type FetchBundleStream = ReceiverStream<Result<BundleChunk, Status>>;
+
+    async fn work(
+        &self,
+        request: Request<Streaming<WorkerMessage>>,
+    ) -> Result<Response<Self::WorkStream>, Status> {
+        let mut inbound = request.into_inner();
+        let first = tokio::time::timeout(HELLO_TIMEOUT, inbound.message())
+            .await
+            .map_err(|_| Status::deadline_exceeded("no Hello within 30 s"))??;
+        let Some(WorkerMessage {
+            kind: Some(In::Hello(hello)),
+        }) = first
+        else {
+            return Err(Status::invalid_argument(
+                "the first message of a Work stream must be Hello",
+            ));
+        };
+        let concurrency = self.check_hello(&hello)?;
+        let (key, welcome) = {
+            let mut run = self.shared.lock();
+            let key = run
+                .join(&hello.worker_id, concurrency)
+                .map_err(Status::resource_exhausted)?;
+            let welcome = Welcome {
+                protocol_version: proto::PROTOCOL_VERSION,
+                run_id: run.config.run_id.clone(),
+                objective: run.config.objective.clone(),
+                dimension: run.config.dimension() as u32,
+                episodes_per_candidate: run.config.episodes_per_candidate as u32,
+                bundle_sha256: hello.bundle_sha256.clone(),
+                lease_seconds: run.lease().as_secs_f64(),
+            };
+            (key, welcome)
+        };
+        tracing::info!(worker = %hello.worker_id, version = %hello.worker_version, concurrency, "worker joined");
+        let (tx, rx) = mpsc::channel(concurrency + 8);
+        let _ = tx.send(message(Out::Welcome(welcome))).await;
+        let shared = self.shared.clone();
+        tokio::spawn(async move {
+            serve_worker(&shared, key, inbound, tx).await;
+            shared.lock().leave(key);
+            shared.bump();
+            tracing::info!(worker = %hello.worker_id, "worker stream closed");
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    async fn status(&self, _: Request<StatusRequest>) -> Result<Response<StatusReply>, Status> {
+        Ok(Response::new(self.shared.lock().status()))
+    }
+
+    async fn fetch_bundle(
+        &self,
+        _: Request<BundleRequest>,
+    ) -> Result<Response<Self::FetchBundleStream>, Status> {
+        let Some(bundle) = self.shared.bundle.clone() else {
+            return Err(Status::not_found("this run has no model bundle"));
+        };
+        let (tx, rx) = mpsc::channel(4);
+        tokio::spawn(async move {
+            if let Err(e) = send_bundle(&bundle, &tx).await {
+                let _ = tx.send(Err(Status::internal(format!("{e:#}")))).await;
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+}
+
+async fn send_bundle(
+    bundle: &Bundle,
+    tx: &mpsc::Sender<Result<BundleChunk, Status>>,
+) -> Result<()> {
+    for file in &bundle.files {
+        let mut f = tokio::fs::File::open(&file.path)
+            .await
+            .with_context(|| format!("opening {}", file.path.display()))?;
+        let mut offset = 0u64;
+        loop {
+            let mut data = vec![0u8; CHUNK_BYTES];
+            let n = f.read(&mut data).await?;
+            data.truncate(n);
+            // Empty files still get one (empty) chunk, so the worker creates them.
+            if n == 0 && offset > 0 {
+                break;
+            }
+            let chunk = BundleChunk {
+                sha256: bundle.sha256.clone(),
+                total_bytes: bundle.total_bytes,
+                file_name: file.name.clone(),
+                offset,
+                data,
+                file_bytes: file.bytes,
+            };
+            offset += n as u64;
+            if tx.send(Ok(chunk)).await.is_err() {
+                return Ok(());
+            }
+            if n == 0 {
+                break;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// One worker's stream: keep it supplied with up to `concurrency` tasks, take its results.
+/// The stream stays open until the run finishes (so no buffered result is ever dropped).
+async fn serve_worker(
+    shared: &Shared,
+    key: WorkerKey,
+    mut inbound: Streaming<WorkerMessage>,
+    tx: mpsc::Sender<Result<CoordinatorMessage, Status>>,
+) {
+    let mut changed = shared.changed.subscribe();
+    let mut stopping = shared.stopping.subscribe();
+    loop {
+        let (tasks, finished) = {
+            let mut run = shared.lock();
+            (run.next_tasks(key), run.finished().cloned())
+        };
+        for task in tasks {
+            if tx.send(message(Out::Task(task))).await.is_err() {
+                return;
+            }
+        }
+        if let Some(t) = finished {
+            let generations = shared.lock().es().generation();
+            let _ = tx
+                .send(message(Out::Finished(RunFinished {
+                    generations,
+                    reason: t.name().to_string(),
+                })))
+                .await;
+            return;
+        }
+        tokio::select! {
+            incoming = inbound.message() => match incoming {
+                Ok(Some(WorkerMessage { kind: Some(In::Result(result)) })) => {
+                    let (outcome, advanced) = {
+                        let mut run = shared.lock();
+                        let before = run.es().generation();
+                        let outcome = run.submit(key, &result);
+                        let advanced = run.es().generation() != before || run.finished().is_some();
+                        (outcome, advanced)
+                    };
+                    match outcome {
+                        Ok(Outcome::Rejected(reason)) => {
+                            let rejection = Rejection { task_id: result.task_id, reason };
+                            if tx.send(message(Out::Rejection(rejection))).await.is_err() {
+                                return;
+                            }
+                        }
+                        Ok(_) => {}
+                        Err(e) => shared.fail(e),
+                    }
+                    if advanced {
+                        shared.bump();
+                    }
+                }
+                Ok(Some(_)) => {
+                    let _ = tx.send(Err(Status::invalid_argument("only results may follow Hello"))).await;
+                    return;
+                }
+                // The worker closed its side or the connection broke: its leases are released.
+                Ok(None) | Err(_) => return,
+            },
+            _ = changed.changed() => {}
+            _ = stopping.changed() => {
+                let _ = tx.send(Err(Status::unavailable("coordinator is shutting down"))).await;
+                return;
+            }
+        }
+    }
+}
+
+/// Expires leases at their deadlines so their candidates go to other workers.
+async fn lease_timer(shared: Arc<Shared>) {
+    let mut stopping = shared.stopping.subscribe();
+    loop {
+        let wake = shared
+            .lock()
+            .next_deadline()
+            .unwrap_or_else(|| Instant::now() + Duration::from_secs(1))
+            .min(Instant::now() + Duration::from_secs(1));
+        tokio::select! {
+            _ = tokio::time::sleep_until(wake.into()) => {}
+            _ = stopping.changed() => return,
+        }
+        if shared.lock().expire_leases(Instant::now()) {
+            shared.bump();
+        }
+    }
+}
+
+/// How a run ended.
+#[derive(Clone, Debug)]
+pub struct RunSummary {
+    pub termination: Termination,
+    pub generations: u64,
+    pub evaluations: u64,
+    /// The best candidate ever evaluated and its fitness.
+    pub best: Option<(Vec<f64>, f64)>,
+    /// The final optimiser state (compare two runs bit for bit with `postcard::to_stdvec`).
+    pub state: CmaEs,
+}
+
+/// A running coordinator service.
+pub struct Coordinator {
+    shared: Arc<Shared>,
+    addr: SocketAddr,
+    tls: bool,
+    server: JoinHandle<Result<(), tonic::transport::Error>>,
+    metrics: Option<JoinHandle<()>>,
+    health: tonic_health::server::HealthReporter,
+}
+
+impl Coordinator {
+    /// Starts a fresh run and serves it.
+    pub async fn start(run: RunConfig, config: ServiceConfig) -> Result<Coordinator> {
+        let run = Run::new(run, config.clone())?;
+        Coordinator::serve(run, config).await
+    }
+
+    /// Continues the run saved in `checkpoint`.
+    pub async fn resume(checkpoint: &Path, config: ServiceConfig) -> Result<Coordinator> {
+        let cp = Checkpoint::load(checkpoint)?;
+        tracing::info!(
+            path = %checkpoint.display(),
+            generation = cp.es.generation(),
+            "resuming from checkpoint"
+        );
+        let run = Run::resume(cp, config.clone())?;
+        Coordinator::serve(run, config).await
+    }
+
+    async fn serve(run: Run, config: ServiceConfig) -> Result<Coordinator> {
+        let bundle = match &config.bundle {
+            Some(path) => Some(Bundle::open(path)?),
+            None => None,
+        };
+        if let Some(b) = &bundle {
+            tracing::info!(sha256 = %b.sha256, bytes = b.total_bytes, files = b.files.len(), "serving model bundle");
+        }
+        let listener = tokio::net::TcpListener::bind(config.listen)
+            .await
+            .with_context(|| format!("listening on {}", config.listen))?;
+        let addr = listener.local_addr()?;
+        let shared = Arc::new(Shared {
+            run: Mutex::new(run),
+            changed: watch::channel(0).0,
+            stopping: watch::channel(false).0,
+            bundle,
+            fatal: Mutex::new(None),
+        });
+
+        let (health, health_service) = tonic_health::server::health_reporter();
+        health
+            .set_serving::<EvolutionServer<EvolutionService>>()
+            .await;
+        let service = EvolutionServer::new(EvolutionService {
+            shared: shared.clone(),
+        })
+        .max_decoding_message_size(config.max_message_bytes)
+        .max_encoding_message_size(config.max_message_bytes);
+        let service =
+            InterceptedService::new(service, super::auth::check_token(config.token.clone()));
+
+        let mut builder = Server::builder()
+            .tcp_nodelay(true)
+            .http2_keepalive_interval(Some(Duration::from_secs(20)))
+            .max_concurrent_streams(Some(config.max_workers.min(u32::MAX as usize) as u32 + 16));
+        let tls = config.tls.is_some();
+        if let Some(t) = &config.tls {
+            let cert = std::fs::read(&t.cert_pem)
+                .with_context(|| format!("reading TLS certificate {}", t.cert_pem.display()))?;
+            let key = std::fs::read(&t.key_pem)
+                .with_context(|| format!("reading TLS key {}", t.key_pem.display()))?;
+            builder = builder
+                .tls_config(ServerTlsConfig::new().identity(Identity::from_pem(cert, key)))
+                .context("configuring TLS")?;
+        }
+        let mut stop = shared.stopping.subscribe();
+        let server = tokio::spawn(
+            builder
+                .add_service(health_service)
+                .add_service(service)
+                .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async move {
+                    let _ = stop.wait_for(|s| *s).await;
+                }),
+        );
+        tokio::spawn(lease_timer(shared.clone()));
+        let metrics = match config.metrics_listen {
+            Some(at) => Some(super::metrics::serve(shared.clone(), at).await?),
+            None => None,
+        };
+        tracing::info!(%addr, tls, token = config.token.is_some(), "coordinator listening");
+        Ok(Coordinator {
+            shared,
+            addr,
+            tls,
+            server,
+            metrics,
+            health,
+        })
+    }
+
+    pub fn local_addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    /// The address workers connect to, e.g. `http://127.0.0.1:50051`.
+    pub fn url(&self) -> String {
+        let scheme = if self.tls { "https" } else { "http" };
+        format!("{scheme}://{}", self.addr)
+    }
+
+    pub fn status(&self) -> StatusReply {
+        self.shared.lock().status()
+    }
+
+    /// A copy of the optimiser's current state.
+    pub fn state(&self) -> CmaEs {
+        self.shared.lock().es().clone()
+    }
+
+    /// Waits until the run finishes (a termination criterion, or an error).
+    pub async fn finished(&self) {
+        let mut changed = self.shared.changed.subscribe();
+        while self.shared.lock().finished().is_none() {
+            if changed.changed().await.is_err() {
+                return;
+            }
+        }
+    }
+
+    /// Waits for the run to finish, then stops serving.
+    pub async fn wait(self) -> Result<RunSummary> {
+        self.finished().await;
+        self.close().await
+    }
+
+    /// Stops now (as on SIGTERM): checkpoints the last completed generation, closes every
+    /// stream and stops serving.
+    pub async fn shutdown(self, reason: &str) -> Result<RunSummary> {
+        {
+            let mut run = self.shared.lock();
+            if run.finished().is_none() {
+                tracing::info!(%reason, "shutting down; writing checkpoint");
+                run.write_checkpoint()?;
+                run.stop(reason);
+            }
+        }
+        self.shared.bump();
+        self.close().await
+    }
+
+    async fn close(self) -> Result<RunSummary> {
+        self.health
+            .set_not_serving::<EvolutionServer<EvolutionService>>()
+            .await;
+        // Let streams deliver RunFinished before the server goes away.
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        self.shared.stopping.send_replace(true);
+        let served = self.server.await;
+        if let Some(m) = self.metrics {
+            m.abort();
+        }
+        if let Some(e) = self
+            .shared
+            .fatal
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .take()
+        {
+            return Err(anyhow!(e));
+        }
+        served.context("server task")?.context("serving gRPC")?;
+        let run = self.shared.lock();
+        let es = run.es().clone();
+        Ok(RunSummary {
+            termination: run
+                .finished()
+                .cloned()
+                .unwrap_or_else(|| Termination::External("stopped".into())),
+            generations: es.generation(),
+            evaluations: es.evaluations(),
+            best: es.best().map(|(x, f)| (x.to_vec(), f)),
+            state: es,
+        })
+    }
+}

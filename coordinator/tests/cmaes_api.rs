@@ -1,0 +1,157 @@
+//! The ask/tell API's contracts: exact checkpoints, both directions, the variants, clear errors.
+
+use coordinator::{CmaError, CmaEs, Direction, Objective, Options, Selection, Termination};
+
+fn options(seed: u64) -> Options {
+    Options {
+        seed,
+        ..Options::default()
+    }
+}
+
+fn step(es: &mut CmaEs, f: Objective) {
+    let xs = es.ask().unwrap();
+    let fit: Vec<f64> = xs.iter().map(|x| f.evaluate(x)).collect();
+    es.tell(&fit).unwrap();
+}
+
+#[test]
+fn serde_state_resumes_bit_identically() {
+    let mut a = CmaEs::new(vec![1.0; 12], 0.5, options(7)).unwrap();
+    for _ in 0..15 {
+        step(&mut a, Objective::Ellipsoid);
+    }
+    let saved = postcard::to_stdvec(&a).unwrap();
+    let json = serde_json::to_string(&a).unwrap();
+    let mut b: CmaEs = postcard::from_bytes(&saved).unwrap();
+    let mut c: CmaEs = serde_json::from_str(&json).unwrap();
+    for _ in 0..15 {
+        step(&mut a, Objective::Ellipsoid);
+        step(&mut b, Objective::Ellipsoid);
+        step(&mut c, Objective::Ellipsoid);
+    }
+    let bytes = postcard::to_stdvec(&a).unwrap();
+    assert_eq!(bytes, postcard::to_stdvec(&b).unwrap());
+    assert_eq!(bytes, postcard::to_stdvec(&c).unwrap());
+}
+
+#[test]
+fn same_seed_same_run_other_seed_other_run() {
+    let run = |seed| {
+        let mut es = CmaEs::new(vec![2.0; 6], 1.0, options(seed)).unwrap();
+        for _ in 0..5 {
+            step(&mut es, Objective::Sphere);
+        }
+        es.mean().to_vec()
+    };
+    assert_eq!(run(3), run(3));
+    assert_ne!(run(3), run(4));
+}
+
+#[test]
+fn maximising_is_minimising_the_negation() {
+    let mut opt = options(5);
+    opt.direction = Direction::Maximize;
+    opt.stop.target_fitness = Some(-1e-8);
+    let mut es = CmaEs::new(vec![3.0; 5], 2.0, opt).unwrap();
+    let end = es.optimize(|x| -Objective::Sphere.evaluate(x)).unwrap();
+    assert_eq!(end, Termination::TargetFitness);
+    assert!(es.best().unwrap().1 >= -1e-8);
+}
+
+#[test]
+fn separable_variant_solves_the_ellipsoid() {
+    let mut opt = options(2);
+    opt.separable = true;
+    opt.stop.target_fitness = Some(1e-8);
+    opt.stop.max_evaluations = Some(100_000);
+    let mut es = CmaEs::new(vec![3.0; 20], 2.0, opt).unwrap();
+    let end = es.optimize(|x| Objective::Ellipsoid.evaluate(x)).unwrap();
+    assert_eq!(
+        end,
+        Termination::TargetFitness,
+        "after {} evaluations",
+        es.evaluations()
+    );
+}
+
+#[test]
+fn paper_selection_solves_the_sphere() {
+    for selection in [
+        Selection::PAPER,
+        Selection::BestFraction {
+            fraction: 0.2,
+            equal_weights: false,
+        },
+    ] {
+        let mut opt = options(9);
+        opt.selection = selection;
+        opt.population = Some(20);
+        opt.stop.target_fitness = Some(1e-8);
+        opt.stop.max_evaluations = Some(100_000);
+        let mut es = CmaEs::new(vec![3.0; 10], 2.0, opt).unwrap();
+        assert_eq!(es.params().mu, 4);
+        let end = es.optimize(|x| Objective::Sphere.evaluate(x)).unwrap();
+        assert_eq!(end, Termination::TargetFitness, "{selection:?}");
+    }
+}
+
+#[test]
+fn ipop_restarts_with_a_larger_population() {
+    let mut opt = options(4);
+    opt.restarts = 3;
+    opt.stop.target_fitness = Some(1e-8);
+    opt.stop.max_evaluations = Some(200_000);
+    opt.stop.tol_fun = 1e-6;
+    let mut es = CmaEs::new(vec![3.0; 5], 2.0, opt).unwrap();
+    let lambda0 = es.population_size();
+    let end = es.optimize(|x| Objective::Rastrigin.evaluate(x)).unwrap();
+    assert!(
+        es.restarts() >= 1,
+        "Rastrigin from x0 = 3 should need a restart ({end})"
+    );
+    assert!(es.population_size() >= 2 * lambda0);
+    assert!(es.restart_reasons().iter().all(Termination::is_local));
+}
+
+#[test]
+fn criteria_fire_by_name() {
+    let mut opt = options(1);
+    opt.stop.max_generations = Some(3);
+    let mut es = CmaEs::new(vec![0.0; 3], 1.0, opt).unwrap();
+    assert_eq!(es.optimize(|x| x[0]).unwrap().name(), "max_generations");
+    assert!(matches!(es.ask(), Err(CmaError::Stopped(_))));
+
+    let mut es = CmaEs::new(vec![1.0; 4], 1.0, options(1)).unwrap();
+    let end = es.optimize(|x| Objective::Sphere.evaluate(x)).unwrap();
+    assert!(
+        matches!(end, Termination::TolFun | Termination::TolX),
+        "{end}"
+    );
+}
+
+#[test]
+fn misuse_gives_clear_errors() {
+    assert!(CmaEs::new(vec![], 1.0, options(1)).is_err());
+    assert!(CmaEs::new(vec![f64::NAN], 1.0, options(1)).is_err());
+    assert!(CmaEs::new(vec![0.0], -1.0, options(1)).is_err());
+    let mut es = CmaEs::new(vec![0.0; 4], 1.0, options(1)).unwrap();
+    assert_eq!(es.tell(&[1.0]), Err(CmaError::NoPendingAsk));
+    let xs = es.ask().unwrap();
+    assert_eq!(
+        es.ask().unwrap(),
+        xs,
+        "a second ask() before tell() repeats the candidates"
+    );
+    let err = es.tell(&[1.0]).unwrap_err();
+    assert!(err.to_string().contains("1 fitness values"), "{err}");
+    let mut fit = vec![1.0; xs.len()];
+    fit[2] = f64::NAN;
+    assert!(matches!(
+        es.tell(&fit),
+        Err(CmaError::NotFinite { index: 2, .. })
+    ));
+    // The failed tell() keeps the pending candidates: a corrected tell() succeeds.
+    fit[2] = 0.5;
+    es.tell(&fit).unwrap();
+}
