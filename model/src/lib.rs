@@ -12,6 +12,7 @@ pub mod fast;
 pub mod memory;
 pub mod npy;
 pub mod params;
+pub mod picture;
 pub mod policy;
 pub mod progress;
 pub mod train_memory;

@@ -1,0 +1,302 @@
+//! The `model` command: train V and M, encode data sets, build the frozen bundle, draw
+//! reconstructions. Run `model <command> --help` for each command's options.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, ensure};
+use clap::{Parser, Subcommand};
+use model::dataset::Dataset;
+use model::train_memory::{MemoryTrainOptions, train_memory};
+use model::train_vae::{VaeTrainOptions, train_vae};
+use model::{Bundle, Memory, MemoryConfig, Vae, VaeConfig};
+
+#[derive(Parser)]
+#[command(
+    name = "model",
+    about = "World Models' V and M for driving: training, encoding, bundles"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train V, the VAE, on a frame data set (paper Algorithm 1, step 2).
+    TrainVae {
+        /// Frame data set directory (with manifest.json).
+        #[arg(long)]
+        data: PathBuf,
+        /// Output directory: vae.json, vae.safetensors, train_state.json (rewritten every epoch).
+        #[arg(long)]
+        out: PathBuf,
+        /// Frame side in pixels (64 or 128); must match the data set.
+        #[arg(long, default_value_t = 128)]
+        image_size: usize,
+        #[arg(long, default_value_t = 128)]
+        latent: usize,
+        #[arg(long, default_value_t = 10)]
+        epochs: usize,
+        #[arg(long, default_value_t = 32)]
+        batch: usize,
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        #[arg(long, default_value_t = 0.0)]
+        weight_decay: f64,
+        /// Free bits per latent dimension (World Models' KL tolerance); 0 turns it off.
+        #[arg(long, default_value_t = 0.5)]
+        kl_tolerance: f32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Fraction of shards held out for validation.
+        #[arg(long, default_value_t = 0.1)]
+        val_fraction: f64,
+        /// Shards held in memory at once and shuffled together.
+        #[arg(long, default_value_t = 4)]
+        shuffle_shards: usize,
+        /// Continue from the checkpoint in --out.
+        #[arg(long)]
+        resume: bool,
+    },
+    /// Encode a frame data set into latents (mean, log-variance) for M's training.
+    Encode {
+        /// Directory with vae.json and vae.safetensors (or a bundle).
+        #[arg(long)]
+        vae: PathBuf,
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+    },
+    /// Train M, the LSTM memory, on encoded latents (paper Algorithm 1, step 3).
+    TrainMemory {
+        /// Latent data set directory (the output of `model encode`).
+        #[arg(long)]
+        data: PathBuf,
+        /// Output directory: memory.json, memory.safetensors, train_state.json.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 256)]
+        hidden: usize,
+        #[arg(long, default_value_t = 20)]
+        epochs: usize,
+        #[arg(long, default_value_t = 32)]
+        batch: usize,
+        /// Steps per training window.
+        #[arg(long, default_value_t = 32)]
+        seq: usize,
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        #[arg(long, default_value_t = 0.0)]
+        weight_decay: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 0.1)]
+        val_fraction: f64,
+        #[arg(long)]
+        resume: bool,
+    },
+    /// Put trained V and M into one hashed bundle directory; prints the bundle hash.
+    Bundle {
+        #[arg(long)]
+        vae: PathBuf,
+        #[arg(long)]
+        memory: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Verify a bundle (hashes, shapes) and print its hash and dimensions.
+    Inspect { bundle: PathBuf },
+    /// Write a PNG of frames and their reconstructions: one pair of rows per --data set.
+    Recon {
+        #[arg(long)]
+        vae: PathBuf,
+        /// Frame data sets, e.g. training weathers then held-out weathers (repeatable).
+        #[arg(long, required = true)]
+        data: Vec<PathBuf>,
+        /// Frames per row, spread evenly over each data set.
+        #[arg(long, default_value_t = 8)]
+        frames: usize,
+        #[arg(long, default_value = "reconstructions.png")]
+        out: PathBuf,
+    },
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    if let Err(e) = run(Cli::parse()) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::TrainVae {
+            data,
+            out,
+            image_size,
+            latent,
+            epochs,
+            batch,
+            lr,
+            weight_decay,
+            kl_tolerance,
+            seed,
+            val_fraction,
+            shuffle_shards,
+            resume,
+        } => {
+            let data = Dataset::open(&data)?;
+            let config = VaeConfig {
+                image_size,
+                latent,
+                ..VaeConfig::default()
+            };
+            let opts = VaeTrainOptions {
+                epochs,
+                batch,
+                lr,
+                weight_decay,
+                kl_tolerance,
+                seed,
+                val_fraction,
+                shuffle_shards,
+            };
+            let h = train_vae(&data, &out, &config, &opts, resume)?;
+            if let Some(last) = h.last() {
+                println!(
+                    "trained V: held-out loss {:.3}, weights in {}",
+                    last.val_loss,
+                    out.display()
+                );
+            }
+        }
+        Command::Encode {
+            vae,
+            data,
+            out,
+            batch,
+        } => {
+            let vae = Vae::load(&vae)?;
+            let n = model::encode::encode_dataset(&vae, &Dataset::open(&data)?, &out, batch)?;
+            println!("encoded {n} frames into {}", out.display());
+        }
+        Command::TrainMemory {
+            data,
+            out,
+            hidden,
+            epochs,
+            batch,
+            seq,
+            lr,
+            weight_decay,
+            seed,
+            val_fraction,
+            resume,
+        } => {
+            let data = Dataset::open(&data)?;
+            let latent = data
+                .array("mu")
+                .and_then(|a| a.row_shape.first().copied())
+                .with_context(|| {
+                    format!(
+                        "{} has no `mu` array: not a latent data set",
+                        data.dir.display()
+                    )
+                })?;
+            let config = MemoryConfig {
+                latent,
+                action: 2,
+                hidden,
+            };
+            let opts = MemoryTrainOptions {
+                epochs,
+                batch,
+                seq,
+                lr,
+                weight_decay,
+                seed,
+                val_fraction,
+            };
+            let h = train_memory(&data, &out, &config, &opts, resume)?;
+            if let Some(last) = h.last() {
+                println!(
+                    "trained M: held-out KL {:.4} (naive predictor {:.4}), weights in {}",
+                    last.val_kl,
+                    last.val_naive_kl,
+                    out.display()
+                );
+            }
+        }
+        Command::Bundle { vae, memory, out } => {
+            let hash = Bundle::write(&out, &Vae::load(&vae)?, &Memory::load(&memory)?)?;
+            Bundle::load(&out)?;
+            println!("{hash}");
+        }
+        Command::Inspect { bundle } => {
+            let b = Bundle::load(&bundle)?;
+            let m = &b.manifest;
+            println!("hash {}", b.hash());
+            println!(
+                "vae {}x{}x3 latent {} channels {:?}",
+                m.vae.image_size, m.vae.image_size, m.vae.latent, m.vae.channels
+            );
+            println!(
+                "memory hidden {} action {}",
+                m.memory.hidden, m.memory.action
+            );
+            println!("controller_params {}", m.controller_params);
+        }
+        Command::Recon {
+            vae,
+            data,
+            frames,
+            out,
+        } => {
+            let vae = Vae::load(&vae)?;
+            ensure!(frames > 0, "--frames must be positive");
+            let mut groups = Vec::new();
+            for dir in &data {
+                groups.push(pick_frames(&Dataset::open(dir)?, &vae.config, frames)?);
+            }
+            model::picture::reconstruction_grid(&vae, &groups, &out)?;
+            println!("wrote {}", out.display());
+        }
+    }
+    Ok(())
+}
+
+/// `n` frames spread evenly over a data set (reads only the shards it needs).
+fn pick_frames(data: &Dataset, config: &VaeConfig, n: usize) -> Result<Vec<Vec<u8>>> {
+    model::train_vae::check_frames(data, config)?;
+    let total = data.rows();
+    ensure!(total > 0, "{} holds no frames", data.dir.display());
+    let fb = config.frame_bytes();
+    let wanted: Vec<usize> = (0..n.min(total))
+        .map(|i| i * total / n.min(total))
+        .collect();
+    let mut out = Vec::new();
+    let mut first = 0;
+    for (s, entry) in data.manifest.shards.iter().enumerate() {
+        let here: Vec<usize> = wanted
+            .iter()
+            .filter(|&&r| r >= first && r < first + entry.rows)
+            .map(|r| r - first)
+            .collect();
+        if !here.is_empty() {
+            let shard = data.read_shard(s)?;
+            let bytes = shard.u8("frames")?;
+            out.extend(here.iter().map(|&r| bytes[r * fb..(r + 1) * fb].to_vec()));
+        }
+        first += entry.rows;
+    }
+    Ok(out)
+}

@@ -1,0 +1,143 @@
+//! The `model` command end to end on a tiny data set: train V, encode, train M, bundle, inspect,
+//! reconstruction picture, and a clear error on bad input.
+mod common;
+
+use std::process::Command;
+
+use common::*;
+use model::dataset::{DatasetWriter, KIND_FRAMES, Value, frame_arrays};
+
+fn model(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_model"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+#[test]
+fn pipeline_from_frames_to_bundle() {
+    let root = tempdir("cli");
+    let data = root.join("frames");
+    let mut w = DatasetWriter::create(
+        &data,
+        KIND_FRAMES,
+        frame_arrays(64),
+        12,
+        serde_json::Value::Null,
+    )
+    .unwrap();
+    for (i, f) in synthetic_frames(36, 64, 5).iter().enumerate() {
+        let a = [0.1, 0.5];
+        w.push(&[
+            Value::U8(f),
+            Value::F32(&a),
+            Value::F32(&[0.0; 5]),
+            Value::U32(&[(i / 12) as u32]),
+            Value::U8(&[1]),
+        ])
+        .unwrap();
+    }
+    w.finish().unwrap();
+    let p = |name: &str| root.join(name).display().to_string();
+    let d = data.display().to_string();
+
+    let (ok, out, err) = model(&[
+        "train-vae",
+        "--data",
+        &d,
+        "--out",
+        &p("vae"),
+        "--image-size",
+        "64",
+        "--latent",
+        "8",
+        "--epochs",
+        "1",
+        "--batch",
+        "12",
+        "--val-fraction",
+        "0.34",
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("trained V"), "{out}");
+    assert!(
+        err.contains("V epoch 1: train loss"),
+        "per-epoch log line missing: {err}"
+    );
+
+    let (ok, _, err) = model(&[
+        "encode",
+        "--vae",
+        &p("vae"),
+        "--data",
+        &d,
+        "--out",
+        &p("latents"),
+    ]);
+    assert!(ok, "{err}");
+    let (ok, out, err) = model(&[
+        "train-memory",
+        "--data",
+        &p("latents"),
+        "--out",
+        &p("memory"),
+        "--hidden",
+        "16",
+        "--epochs",
+        "2",
+        "--seq",
+        "4",
+        "--val-fraction",
+        "0.34",
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("naive predictor"), "{out}");
+
+    let (ok, hash, err) = model(&[
+        "bundle",
+        "--vae",
+        &p("vae"),
+        "--memory",
+        &p("memory"),
+        "--out",
+        &p("bundle"),
+    ]);
+    assert!(ok, "{err}");
+    let (ok, out, err) = model(&["inspect", &p("bundle")]);
+    assert!(ok, "{err}");
+    assert!(out.contains(&format!("hash {}", hash.trim())), "{out}");
+    assert!(out.contains("controller_params 75"), "{out}");
+
+    let png = p("recon.png");
+    let (ok, _, err) = model(&[
+        "recon",
+        "--vae",
+        &p("vae"),
+        "--data",
+        &d,
+        "--data",
+        &d,
+        "--frames",
+        "4",
+        "--out",
+        &png,
+    ]);
+    assert!(ok, "{err}");
+    let img = image::open(&png).unwrap();
+    assert_eq!((img.width(), img.height()), (4 * 66 + 2, 4 * 66 + 2));
+
+    // Bad input: a clear message naming the file, exit code 1, no panic.
+    std::fs::write(root.join("bundle/manifest.json"), "{ not json").unwrap();
+    let (ok, _, err) = model(&["inspect", &p("bundle")]);
+    assert!(
+        !ok && err.contains("manifest.json") && !err.contains("panicked"),
+        "{err}"
+    );
+    let (ok, _, err) = model(&["train-vae", "--help"]);
+    assert!(ok && err.is_empty());
+}
