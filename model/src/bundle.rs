@@ -215,6 +215,35 @@ impl Bundle {
         })
     }
 
+    /// Loads a bundle and checks that it is the one named `hash` (what a worker does with the
+    /// coordinator's hash).
+    pub fn load_expecting(dir: &Path, hash: &str) -> Result<Self> {
+        let b = Self::load(dir)?;
+        if b.hash() != hash {
+            bail!(
+                "bundle {} has hash {}, expected {hash}",
+                dir.display(),
+                b.hash()
+            );
+        }
+        Ok(b)
+    }
+
+    /// Writes an untrained bundle (seeded random weights): for tests and smoke runs of the
+    /// driving pipeline that need a bundle but not a good one.
+    pub fn write_untrained(
+        dir: &Path,
+        vae: &VaeConfig,
+        memory: &MemoryConfig,
+        seed: u64,
+    ) -> Result<String> {
+        Self::write(
+            dir,
+            &Vae::new(vae, seed)?,
+            &Memory::new(memory, seed.wrapping_add(1))?,
+        )
+    }
+
     /// The hash that names this bundle.
     pub fn hash(&self) -> &str {
         &self.manifest.hash

@@ -140,4 +140,29 @@ fn pipeline_from_frames_to_bundle() {
     );
     let (ok, _, err) = model(&["train-vae", "--help"]);
     assert!(ok && err.is_empty());
+
+    // An untrained bundle for smoke tests of the driving side.
+    let (ok, hash, err) = model(&[
+        "init-bundle",
+        "--out",
+        &p("untrained"),
+        "--image-size",
+        "64",
+        "--latent",
+        "8",
+        "--channels",
+        "8,16,16,32",
+        "--hidden",
+        "16",
+    ]);
+    assert!(ok, "{err}");
+    model::Bundle::load_expecting(&root.join("untrained"), hash.trim()).unwrap();
+    let e = model::Bundle::load_expecting(&root.join("untrained"), "abc")
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("expected abc"), "{e}");
+    let (ok, _, err) = model(&["init-bundle", "--out", &p("bad"), "--channels", "1,2"]);
+    assert!(!ok && err.contains("--channels takes 4 numbers"), "{err}");
+    let _ = std::fs::remove_dir_all(&root);
 }

@@ -35,6 +35,9 @@ enum Command {
         image_size: usize,
         #[arg(long, default_value_t = 128)]
         latent: usize,
+        /// Filters of the four encoder convolutions (the decoder mirrors them).
+        #[arg(long, value_delimiter = ',', default_values_t = [32, 64, 128, 256])]
+        channels: Vec<usize>,
         #[arg(long, default_value_t = 10)]
         epochs: usize,
         #[arg(long, default_value_t = 32)]
@@ -107,6 +110,22 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Write an untrained bundle (seeded random weights) for tests and smoke runs; prints its hash.
+    InitBundle {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 128)]
+        image_size: usize,
+        #[arg(long, default_value_t = 128)]
+        latent: usize,
+        /// Filters of the four encoder convolutions.
+        #[arg(long, value_delimiter = ',', default_values_t = [32, 64, 128, 256])]
+        channels: Vec<usize>,
+        #[arg(long, default_value_t = 256)]
+        hidden: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Verify a bundle (hashes, shapes) and print its hash and dimensions.
     Inspect { bundle: PathBuf },
     /// Write a PNG of frames and their reconstructions: one pair of rows per --data set.
@@ -144,6 +163,7 @@ fn run(cli: Cli) -> Result<()> {
             out,
             image_size,
             latent,
+            channels,
             epochs,
             batch,
             lr,
@@ -158,7 +178,7 @@ fn run(cli: Cli) -> Result<()> {
             let config = VaeConfig {
                 image_size,
                 latent,
-                ..VaeConfig::default()
+                channels: four(&channels)?,
             };
             let opts = VaeTrainOptions {
                 epochs,
@@ -241,6 +261,26 @@ fn run(cli: Cli) -> Result<()> {
             Bundle::load(&out)?;
             println!("{hash}");
         }
+        Command::InitBundle {
+            out,
+            image_size,
+            latent,
+            channels,
+            hidden,
+            seed,
+        } => {
+            let vae = VaeConfig {
+                image_size,
+                latent,
+                channels: four(&channels)?,
+            };
+            let memory = MemoryConfig {
+                latent,
+                action: 2,
+                hidden,
+            };
+            println!("{}", Bundle::write_untrained(&out, &vae, &memory, seed)?);
+        }
         Command::Inspect { bundle } => {
             let b = Bundle::load(&bundle)?;
             let m = &b.manifest;
@@ -272,6 +312,12 @@ fn run(cli: Cli) -> Result<()> {
         }
     }
     Ok(())
+}
+
+fn four(channels: &[usize]) -> Result<[usize; 4]> {
+    channels
+        .try_into()
+        .map_err(|_| anyhow::anyhow!("--channels takes 4 numbers, got {}", channels.len()))
 }
 
 /// `n` frames spread evenly over a data set (reads only the shards it needs).
