@@ -152,11 +152,15 @@ impl Metrics {
 }
 
 /// Serves `/metrics` on `at` until the task is aborted.
-pub(crate) async fn serve(shared: Arc<Shared>, at: SocketAddr) -> Result<JoinHandle<()>> {
+pub(crate) async fn serve(
+    shared: Arc<Shared>,
+    at: SocketAddr,
+) -> Result<(JoinHandle<()>, SocketAddr)> {
     let listener = tokio::net::TcpListener::bind(at)
         .await
         .with_context(|| format!("listening for metrics on {at}"))?;
-    tracing::info!(addr = %listener.local_addr()?, "metrics at /metrics");
+    let addr = listener.local_addr()?;
+    tracing::info!(%addr, "metrics at /metrics");
     let metrics = Arc::new(Metrics::new());
     let app = Router::new()
         .route(
@@ -164,9 +168,10 @@ pub(crate) async fn serve(shared: Arc<Shared>, at: SocketAddr) -> Result<JoinHan
             get(|State((m, s)): State<(Arc<Metrics>, Arc<Shared>)>| async move { m.render(&s) }),
         )
         .with_state((metrics, shared));
-    Ok(tokio::spawn(async move {
+    let task = tokio::spawn(async move {
         if let Err(e) = axum::serve(listener, app).await {
             tracing::warn!(error = %e, "metrics server stopped");
         }
-    }))
+    });
+    Ok((task, addr))
 }

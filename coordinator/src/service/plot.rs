@@ -19,7 +19,11 @@ pub fn draw(path: &Path, best_per_generation: &[f64], maximize: bool) -> Result<
         .iter()
         .fold((f64::MAX, f64::MIN), |(lo, hi), v| (lo.min(*v), hi.max(*v)));
     let pad = ((hi - lo) * 0.05).max(1e-9);
-    let tmp = path.with_extension("png.tmp");
+    // The encoder picks the format from the extension, so the temporary name ends in .png too.
+    let name = path
+        .file_name()
+        .map_or("plot".into(), |n| n.to_string_lossy().into_owned());
+    let tmp = path.with_file_name(format!(".{name}.tmp.png"));
     {
         let root = BitMapBackend::new(&tmp, (800, 500)).into_drawing_area();
         let err = |e: DrawingAreaErrorKind<_>| anyhow!("drawing {}: {e:?}", path.display());

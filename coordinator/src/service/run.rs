@@ -277,6 +277,10 @@ impl Run {
 
     fn check(&mut self, worker: WorkerKey, result: &TaskResult, was_outstanding: bool) -> Outcome {
         let Some(generation) = self.generation.as_mut() else {
+            // Work still in flight when the run ended is simply no longer needed.
+            if was_outstanding {
+                return Outcome::Duplicate;
+            }
             return Outcome::Rejected("the run has finished".into());
         };
         if result.generation < generation.index && was_outstanding {

@@ -319,7 +319,7 @@ pub struct Coordinator {
     addr: SocketAddr,
     tls: bool,
     server: JoinHandle<Result<(), tonic::transport::Error>>,
-    metrics: Option<JoinHandle<()>>,
+    metrics: Option<(JoinHandle<()>, SocketAddr)>,
     health: tonic_health::server::HealthReporter,
 }
 
@@ -417,6 +417,11 @@ impl Coordinator {
         self.addr
     }
 
+    /// Where `/metrics` is served, when it is.
+    pub fn metrics_addr(&self) -> Option<SocketAddr> {
+        self.metrics.as_ref().map(|m| m.1)
+    }
+
     /// The address workers connect to, e.g. `http://127.0.0.1:50051`.
     pub fn url(&self) -> String {
         let scheme = if self.tls { "https" } else { "http" };
@@ -471,7 +476,7 @@ impl Coordinator {
         tokio::time::sleep(Duration::from_millis(50)).await;
         self.shared.stopping.send_replace(true);
         let served = self.server.await;
-        if let Some(m) = self.metrics {
+        if let Some((m, _)) = self.metrics {
             m.abort();
         }
         if let Some(e) = self

@@ -1,0 +1,461 @@
+//! Command-line interface of the `coordinator` binary (clap). Secrets never come from flags:
+//! the token is read from an environment variable or a file.
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use coordinator::client::{
+    self, BuiltinEvaluator, ClientTls, ConnectOptions, WorkerOptions, run_worker,
+};
+use coordinator::service::auth::load_token;
+use coordinator::service::{ServerTls, ServiceConfig};
+use coordinator::{Coordinator, Direction, Options, RunConfig, Selection};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// CMA-ES evolution service: a coordinator holds the search distribution and streams candidate
+/// vectors to workers over gRPC; workers return each candidate's fitness (mean episode return).
+///
+/// Smoke test on one machine:  coordinator serve --objective rosenbrock --dimension 10
+/// --target 1e-8 --local-workers 2
+#[derive(Parser, Debug)]
+#[command(version, about, long_about)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+    /// Log format on stderr (level from RUST_LOG, default info).
+    #[arg(long, value_enum, default_value_t = LogFormat::Plain, global = true)]
+    pub log_format: LogFormat,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum LogFormat {
+    Plain,
+    Json,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Serve a run until a termination criterion fires (or SIGTERM/Ctrl-C: checkpoint, then stop).
+    Serve(Box<ServeArgs>),
+    /// Evaluate a built-in objective (sphere, ellipsoid, rosenbrock, rastrigin) for a coordinator.
+    Worker(WorkerArgs),
+    /// Print a running coordinator's status.
+    Status(StatusArgs),
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum SelectionArg {
+    /// mu = lambda/2, log weights, negative weights for the rest (Hansen's/pycma's default).
+    Standard,
+    /// The paper: best 20% as parents, equal weights.
+    Paper,
+    /// Best 20% with log weights.
+    PaperLog,
+}
+
+#[derive(Args, Debug)]
+pub struct ServeArgs {
+    /// What workers compute; built-in workers know sphere, ellipsoid, rosenbrock, rastrigin.
+    #[arg(long)]
+    pub objective: String,
+    /// Length of the parameter vector (ignored with --x0-file).
+    #[arg(long, required_unless_present_any = ["x0_file", "resume"])]
+    pub dimension: Option<usize>,
+    /// Start point: every coordinate set to this value.
+    #[arg(long, default_value_t = 0.0)]
+    pub x0: f64,
+    /// Start point from a JSON array of numbers.
+    #[arg(long)]
+    pub x0_file: Option<PathBuf>,
+    #[arg(long, default_value_t = 0.5)]
+    pub sigma0: f64,
+    /// lambda (default 4 + 3 ln n).
+    #[arg(long)]
+    pub population: Option<usize>,
+    #[arg(long, value_enum, default_value_t = SelectionArg::Standard)]
+    pub selection: SelectionArg,
+    /// Turn off negative weights (active CMA).
+    #[arg(long)]
+    pub no_active: bool,
+    /// Diagonal covariance (sep-CMA-ES), for large dimensions.
+    #[arg(long)]
+    pub separable: bool,
+    /// Larger fitness is better (e.g. a return); default: smaller is better.
+    #[arg(long)]
+    pub maximize: bool,
+    /// Seed of the candidates' sampling.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Episodes per candidate; all candidates of a generation share their seeds.
+    #[arg(long, default_value_t = 1)]
+    pub episodes: usize,
+    /// Seed of the episode seeds.
+    #[arg(long, default_value_t = 1)]
+    pub episode_seed: u64,
+    #[arg(long)]
+    pub target: Option<f64>,
+    #[arg(long)]
+    pub max_generations: Option<u64>,
+    #[arg(long)]
+    pub max_evaluations: Option<u64>,
+    #[arg(long, default_value_t = 1e-11)]
+    pub tol_fun: f64,
+    #[arg(long, default_value_t = 1e-11)]
+    pub tol_x: f64,
+    /// IPOP restarts (population doubled each time).
+    #[arg(long, default_value_t = 0)]
+    pub restarts: u32,
+    #[arg(long, default_value = "run")]
+    pub run_id: String,
+
+    /// Address to listen on; 127.0.0.1 keeps the service local. Port 0 picks a free port.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub listen: SocketAddr,
+    /// Environment variable holding the shared token (checked on every call when set).
+    #[arg(long, default_value = "COORDINATOR_TOKEN")]
+    pub token_env: String,
+    /// File holding the shared token (takes precedence over the environment variable).
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+    /// TLS certificate chain (PEM); with --tls-key, serves https.
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// Model bundle (a file or a flat folder) served to workers and named by its SHA-256.
+    #[arg(long)]
+    pub bundle: Option<PathBuf>,
+    /// Checkpoint file, written atomically after each generation.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    #[arg(long, default_value_t = 1)]
+    pub checkpoint_every: u64,
+    /// Continue the run saved in --checkpoint (its run settings win over the flags above).
+    #[arg(long, requires = "checkpoint")]
+    pub resume: bool,
+    /// Per-generation history, JSON lines.
+    #[arg(long)]
+    pub history: Option<PathBuf>,
+    /// PNG of the best fitness per generation.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Serve Prometheus metrics at http://ADDR/metrics.
+    #[arg(long)]
+    pub metrics_listen: Option<SocketAddr>,
+    /// Seconds a task stays leased before it is issued again.
+    #[arg(long, default_value_t = 120.0)]
+    pub lease_seconds: f64,
+    #[arg(long, default_value_t = 1024)]
+    pub max_workers: usize,
+    #[arg(long, default_value_t = 16)]
+    pub max_message_mb: usize,
+    /// Also run N built-in workers in this process (one-machine runs and smoke tests).
+    #[arg(long, default_value_t = 0)]
+    pub local_workers: usize,
+    /// Tasks each local worker evaluates at once.
+    #[arg(long, default_value_t = 1)]
+    pub local_concurrency: u32,
+}
+
+#[derive(Args, Debug)]
+pub struct ConnectArgs {
+    /// Coordinator URL (https:// with TLS).
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    pub connect: String,
+    #[arg(long, default_value = "COORDINATOR_TOKEN")]
+    pub token_env: String,
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+    /// CA certificate (PEM) to verify the coordinator's TLS certificate.
+    #[arg(long)]
+    pub tls_ca: Option<PathBuf>,
+    /// Name to verify the certificate against (default: the URL's host).
+    #[arg(long)]
+    pub tls_domain: Option<String>,
+}
+
+impl ConnectArgs {
+    fn options(&self) -> Result<ConnectOptions> {
+        let mut c = ConnectOptions::new(self.connect.clone());
+        c.token = load_token(&self.token_env, self.token_file.as_deref())?;
+        c.tls = self.tls_ca.clone().map(|ca_pem| ClientTls {
+            ca_pem,
+            domain: self.tls_domain.clone(),
+        });
+        Ok(c)
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct WorkerArgs {
+    #[command(flatten)]
+    pub connect: ConnectArgs,
+    #[arg(long, default_value_t = 1)]
+    pub concurrency: u32,
+    /// Defaults to host name and process id.
+    #[arg(long)]
+    pub worker_id: Option<String>,
+    /// Fetch the run's model bundle into this folder first and announce its hash.
+    #[arg(long)]
+    pub fetch_bundle: Option<PathBuf>,
+    /// Extra seconds per evaluation, to simulate a costlier objective.
+    #[arg(long, default_value_t = 0.0)]
+    pub delay_seconds: f64,
+}
+
+#[derive(Args, Debug)]
+pub struct StatusArgs {
+    #[command(flatten)]
+    pub connect: ConnectArgs,
+    /// Print JSON instead of aligned text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn init_logging(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    match format {
+        LogFormat::Plain => builder.init(),
+        LogFormat::Json => builder.json().init(),
+    }
+}
+
+pub async fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Serve(args) => serve(*args).await,
+        Command::Worker(args) => worker(args).await,
+        Command::Status(args) => status(args).await,
+    }
+}
+
+fn run_config(a: &ServeArgs) -> Result<RunConfig> {
+    let x0 = match &a.x0_file {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading --x0-file {}", path.display()))?;
+            serde_json::from_str::<Vec<f64>>(&text)
+                .with_context(|| format!("{}: expected a JSON array of numbers", path.display()))?
+        }
+        None => vec![a.x0; a.dimension.context("--dimension is required")?],
+    };
+    let mut cma = Options {
+        population: a.population,
+        selection: match a.selection {
+            SelectionArg::Standard => Selection::Standard,
+            SelectionArg::Paper => Selection::PAPER,
+            SelectionArg::PaperLog => Selection::BestFraction {
+                fraction: 0.2,
+                equal_weights: false,
+            },
+        },
+        active: !a.no_active,
+        separable: a.separable,
+        direction: if a.maximize {
+            Direction::Maximize
+        } else {
+            Direction::Minimize
+        },
+        seed: a.seed,
+        restarts: a.restarts,
+        ..Options::default()
+    };
+    cma.stop.target_fitness = a.target;
+    cma.stop.max_generations = a.max_generations;
+    cma.stop.max_evaluations = a.max_evaluations;
+    cma.stop.tol_fun = a.tol_fun;
+    cma.stop.tol_x = a.tol_x;
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    Ok(RunConfig {
+        run_id: a.run_id.clone(),
+        objective: a.objective.clone(),
+        episodes_per_candidate: a.episodes,
+        episode_seed: a.episode_seed,
+        x0,
+        sigma0: a.sigma0,
+        cma,
+    })
+}
+
+fn service_config(a: &ServeArgs) -> Result<ServiceConfig> {
+    if !(a.lease_seconds.is_finite() && a.lease_seconds > 0.0) {
+        bail!("--lease-seconds must be positive, got {}", a.lease_seconds);
+    }
+    Ok(ServiceConfig {
+        listen: a.listen,
+        token: load_token(&a.token_env, a.token_file.as_deref())?,
+        tls: match (&a.tls_cert, &a.tls_key) {
+            (Some(cert_pem), Some(key_pem)) => Some(ServerTls {
+                cert_pem: cert_pem.clone(),
+                key_pem: key_pem.clone(),
+            }),
+            _ => None,
+        },
+        bundle: a.bundle.clone(),
+        checkpoint: a.checkpoint.clone(),
+        checkpoint_every: a.checkpoint_every,
+        history: a.history.clone(),
+        plot: a.plot.clone(),
+        metrics_listen: a.metrics_listen,
+        lease: Duration::from_secs_f64(a.lease_seconds),
+        max_workers: a.max_workers,
+        max_message_bytes: a.max_message_mb * 1024 * 1024,
+        ..ServiceConfig::default()
+    })
+}
+
+async fn serve(a: ServeArgs) -> Result<()> {
+    let service = service_config(&a)?;
+    let coordinator = if a.resume {
+        let path = a
+            .checkpoint
+            .as_ref()
+            .context("--resume needs --checkpoint")?;
+        Coordinator::resume(path, service.clone()).await?
+    } else {
+        Coordinator::start(run_config(&a)?, service.clone()).await?
+    };
+    let mut locals = Vec::new();
+    for i in 0..a.local_workers {
+        let mut connect = ConnectOptions::new(coordinator.url());
+        connect.token = service.token.clone();
+        if let Some(t) = &service.tls {
+            connect.tls = Some(ClientTls {
+                ca_pem: t.cert_pem.clone(),
+                domain: None,
+            });
+        }
+        let mut w = WorkerOptions::new(connect, format!("local-{i}"));
+        w.concurrency = a.local_concurrency;
+        if let Some(b) = &service.bundle {
+            w.bundle_sha256 = coordinator::service::bundle::hash_path(b)?;
+        }
+        locals.push(tokio::spawn(run_worker(
+            w,
+            Arc::new(BuiltinEvaluator::default()),
+        )));
+    }
+    let summary = tokio::select! {
+        _ = coordinator.finished() => coordinator.wait().await?,
+        reason = shutdown_signal() => coordinator.shutdown(reason).await?,
+    };
+    for l in locals {
+        l.abort();
+    }
+    let best = summary
+        .best
+        .as_ref()
+        .map_or("none".to_string(), |b| format!("{:e}", b.1));
+    println!(
+        "finished: {} after {} generations, {} evaluations, best fitness {best}",
+        summary.termination, summary.generations, summary.evaluations
+    );
+    Ok(())
+}
+
+/// Resolves on SIGTERM or Ctrl-C, naming which.
+async fn shutdown_signal() -> &'static str {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => tokio::select! {
+                _ = term.recv() => "SIGTERM",
+                _ = tokio::signal::ctrl_c() => "Ctrl-C",
+            },
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+                "Ctrl-C"
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+        "Ctrl-C"
+    }
+}
+
+async fn worker(a: WorkerArgs) -> Result<()> {
+    let connect = a.connect.options()?;
+    let id = a.worker_id.clone().unwrap_or_else(|| {
+        let host = std::fs::read_to_string("/etc/hostname").unwrap_or_else(|_| "worker".into());
+        format!("{}-{}", host.trim(), std::process::id())
+    });
+    let mut options = WorkerOptions::new(connect.clone(), id);
+    options.concurrency = a.concurrency;
+    options.max_attempts = None;
+    if let Some(dir) = &a.fetch_bundle {
+        options.bundle_sha256 = client::fetch_bundle(&connect, dir).await?;
+        tracing::info!(sha256 = %options.bundle_sha256, dir = %dir.display(), "bundle fetched");
+    }
+    if !(a.delay_seconds.is_finite() && a.delay_seconds >= 0.0) {
+        bail!("--delay-seconds must be >= 0, got {}", a.delay_seconds);
+    }
+    let evaluator = BuiltinEvaluator {
+        delay: Duration::from_secs_f64(a.delay_seconds),
+    };
+    let report = run_worker(options, Arc::new(evaluator)).await?;
+    println!(
+        "run finished ({}); this worker evaluated {} tasks",
+        report.finish_reason, report.tasks_done
+    );
+    Ok(())
+}
+
+async fn status(a: StatusArgs) -> Result<()> {
+    let s = client::status(&a.connect.options()?).await?;
+    if a.json {
+        let v = serde_json::json!({
+            "run_id": s.run_id, "objective": s.objective, "dimension": s.dimension,
+            "population": s.population, "generation": s.generation,
+            "best_fitness": s.best_fitness, "mean_fitness": s.mean_fitness,
+            "median_fitness": s.median_fitness, "best_ever_fitness": s.best_ever_fitness,
+            "sigma": s.sigma, "workers_connected": s.workers_connected,
+            "evaluations_per_second": s.evaluations_per_second,
+            "tasks_in_flight": s.tasks_in_flight, "evaluations": s.evaluations,
+            "results_rejected": s.results_rejected, "results_duplicate": s.results_duplicate,
+            "tasks_reissued": s.tasks_reissued, "finished": s.finished,
+            "termination": s.termination, "restarts": s.restarts,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    let state = if s.finished {
+        format!("finished ({})", s.termination)
+    } else {
+        "running".to_string()
+    };
+    println!(
+        "run            {} ({}, n = {}, lambda = {})",
+        s.run_id, s.objective, s.dimension, s.population
+    );
+    println!("state          {state}");
+    println!(
+        "generation     {}  ({} evaluations, {:.1}/s)",
+        s.generation, s.evaluations, s.evaluations_per_second
+    );
+    println!(
+        "fitness        best {:e}  median {:e}  mean {:e}",
+        s.best_fitness, s.median_fitness, s.mean_fitness
+    );
+    println!("best ever      {:e}", s.best_ever_fitness);
+    println!("sigma          {:e}", s.sigma);
+    println!(
+        "workers        {} connected, {} tasks in flight",
+        s.workers_connected, s.tasks_in_flight
+    );
+    println!(
+        "results        {} rejected, {} duplicates dropped, {} tasks re-issued",
+        s.results_rejected, s.results_duplicate, s.tasks_reissued
+    );
+    println!("restarts       {}", s.restarts);
+    Ok(())
+}

@@ -1,0 +1,157 @@
+//! The `coordinator` binary end to end: serve, a separate worker process, status, SIGTERM
+//! (checkpoint, clean exit) and `--resume`, with the token passed through the environment.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_coordinator");
+const TOKEN: &str = "cli-test-token";
+
+fn coordinator(args: &[&str]) -> Command {
+    let mut c = Command::new(BIN);
+    c.args(args)
+        .env("COORDINATOR_TOKEN", TOKEN)
+        .env("RUST_LOG", "info");
+    c
+}
+
+/// Starts `serve` and reads its JSON logs until it says where it listens.
+fn serve(args: &[&str]) -> (Child, String) {
+    let mut all = vec!["--log-format", "json", "serve", "--listen", "127.0.0.1:0"];
+    all.extend_from_slice(args);
+    let mut child = coordinator(&all)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    let addr = loop {
+        let line = lines
+            .next()
+            .expect("serve exited before listening")
+            .unwrap();
+        if line.contains("coordinator listening") {
+            let v: serde_json::Value = serde_json::from_str(&line).unwrap();
+            break v["fields"]["addr"].as_str().unwrap().to_string();
+        }
+    };
+    // Keep draining stderr so the child never blocks on a full pipe.
+    std::thread::spawn(move || for _ in lines {});
+    (child, format!("http://{addr}"))
+}
+
+fn status(url: &str) -> Option<serde_json::Value> {
+    let out = coordinator(&["status", "--json", "--connect", url])
+        .output()
+        .unwrap();
+    out.status
+        .success()
+        .then(|| serde_json::from_slice(&out.stdout).unwrap())
+}
+
+fn wait_for(what: &str, mut ok: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !ok() {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "timed out waiting for {what}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn stdout_of(child: Child) -> String {
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "exit status {:?}", out.status);
+    String::from_utf8(out.stdout).unwrap()
+}
+
+#[test]
+fn sigterm_checkpoints_and_resume_finishes_the_run() {
+    let dir = std::env::temp_dir().join(format!("coordinator-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let ckpt = dir.join("run.ckpt");
+    let ckpt_s = ckpt.to_str().unwrap();
+    let run = [
+        "--objective",
+        "sphere",
+        "--dimension",
+        "20",
+        "--x0",
+        "1",
+        "--max-generations",
+        "60",
+    ];
+    let mut args = run.to_vec();
+    args.extend_from_slice(&["--checkpoint", ckpt_s]);
+    let (server, url) = serve(&args);
+
+    // A separate worker process, slowed down so the run is still going when we stop it.
+    let worker = coordinator(&["worker", "--connect", &url, "--delay-seconds", "0.003"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_for("a few generations", || {
+        status(&url).is_some_and(|s| s["generation"].as_u64().unwrap() >= 3)
+    });
+    let s = status(&url).unwrap();
+    assert_eq!(s["objective"], "sphere");
+    assert_eq!(s["dimension"], 20);
+    assert_eq!(s["workers_connected"], 1);
+
+    let killed = Command::new("kill")
+        .args(["-TERM", &server.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let out = stdout_of(server);
+    assert!(out.contains("finished: SIGTERM"), "{out}");
+    assert!(Path::new(&ckpt).exists());
+    let mut worker = worker;
+    let _ = worker.kill();
+    let _ = worker.wait();
+
+    let mut args = run.to_vec();
+    args.extend_from_slice(&["--checkpoint", ckpt_s, "--resume", "--local-workers", "2"]);
+    let (resumed, _) = serve(&args);
+    let out = stdout_of(resumed);
+    assert!(
+        out.contains("finished: max_generations after 60 generations"),
+        "{out}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bad_input_gives_a_clear_error() {
+    let out = coordinator(&[
+        "serve",
+        "--objective",
+        "sphere",
+        "--dimension",
+        "3",
+        "--sigma0=-1",
+    ])
+    .output()
+    .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("sigma0 must be positive"), "{err}");
+
+    let out = coordinator(&[
+        "serve",
+        "--objective",
+        "sphere",
+        "--checkpoint",
+        "/nonexistent/x",
+        "--resume",
+    ])
+    .output()
+    .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("reading checkpoint /nonexistent/x"));
+}

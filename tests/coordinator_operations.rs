@@ -1,0 +1,99 @@
+//! End-to-end tests of the coordinator's operations side: TLS, Prometheus metrics, the history
+//! file, the fitness plot and the Status RPC.
+
+use coordinator::client::{self, BuiltinEvaluator, ClientTls, run_worker};
+use coordinator::service::ServerTls;
+use coordinator::{Coordinator, Objective};
+use e2e::*;
+use std::sync::Arc;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_tls_coordinator_serves_tls_workers_only() {
+    let dir = scratch_dir("tls");
+    let cert = rcgen::generate_simple_self_signed(vec!["localhost".into()]).unwrap();
+    std::fs::write(dir.join("cert.pem"), cert.cert.pem()).unwrap();
+    std::fs::write(dir.join("key.pem"), cert.signing_key.serialize_pem()).unwrap();
+    let mut service = service_config();
+    service.tls = Some(ServerTls {
+        cert_pem: dir.join("cert.pem"),
+        key_pem: dir.join("key.pem"),
+    });
+    let c = Coordinator::start(run_config(Objective::Sphere, 4, 6, 1), service)
+        .await
+        .unwrap();
+    assert!(c.url().starts_with("https://"));
+
+    // Plain text cannot talk to it.
+    let mut plain = worker_options(&c, "plain", 1);
+    plain.connect.url = c.url().replace("https://", "http://");
+    plain.max_attempts = Some(2);
+    assert!(
+        run_worker(plain, Arc::new(BuiltinEvaluator::default()))
+            .await
+            .is_err()
+    );
+
+    let mut w = worker_options(&c, "tls", 2);
+    w.connect.tls = Some(ClientTls {
+        ca_pem: dir.join("cert.pem"),
+        domain: Some("localhost".into()),
+    });
+    let report = run_worker(w, Arc::new(BuiltinEvaluator::default()))
+        .await
+        .unwrap();
+    assert_eq!(report.finish_reason, "max_generations");
+    assert_eq!(c.wait().await.unwrap().generations, 6);
+}
+
+async fn http_get(addr: std::net::SocketAddr, path: &str) -> String {
+    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let request = format!("GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
+    s.write_all(request.as_bytes()).await.unwrap();
+    let mut body = String::new();
+    s.read_to_string(&mut body).await.unwrap();
+    body
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_history_plot_and_status_report_the_run() {
+    let dir = scratch_dir("ops");
+    let mut service = service_config();
+    service.metrics_listen = Some("127.0.0.1:0".parse().unwrap());
+    service.history = Some(dir.join("history.jsonl"));
+    service.plot = Some(dir.join("fitness.png"));
+    service.plot_every = 5;
+    let run = run_config(Objective::Ellipsoid, 6, 12, 2);
+    let c = Coordinator::start(run, service).await.unwrap();
+    let metrics = c.metrics_addr().unwrap();
+    let workers = spawn_workers(&c, 2, 2);
+    c.finished().await;
+
+    let status = client::status(&coordinator::client::ConnectOptions::new(c.url()))
+        .await
+        .unwrap();
+    assert!(status.finished);
+    assert_eq!(status.termination, "max_generations");
+    assert_eq!(status.generation, 12);
+    assert_eq!(status.objective, "ellipsoid");
+    assert!(status.best_ever_fitness <= status.best_fitness);
+
+    let text = http_get(metrics, "/metrics").await;
+    assert!(text.starts_with("HTTP/1.1 200"), "{text}");
+    assert!(text.contains("coordinator_generation 12"), "{text}");
+    assert!(text.contains("coordinator_evaluations_total"), "{text}");
+    assert!(text.contains("coordinator_finished 1"), "{text}");
+
+    let summary = c.wait().await.unwrap();
+    for w in workers {
+        w.await.unwrap().unwrap();
+    }
+    let history = coordinator::service::history::read(&dir.join("history.jsonl")).unwrap();
+    assert_eq!(history.len(), 12);
+    let last = history.last().unwrap();
+    assert_eq!(last.evaluations, summary.evaluations);
+    assert!(last.best <= last.median && last.median <= last.worst);
+    assert_eq!(last.best_ever, summary.best.unwrap().1);
+    let png = std::fs::read(dir.join("fitness.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+}
