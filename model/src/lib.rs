@@ -4,6 +4,7 @@
 //! many episodes, and the hashed model bundle that workers and the coordinator agree on.
 
 pub mod bundle;
+pub mod collect;
 pub mod config;
 pub mod controller;
 pub mod dataset;

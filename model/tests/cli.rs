@@ -20,6 +20,66 @@ fn model(args: &[&str]) -> (bool, String, String) {
 }
 
 #[test]
+fn collect_records_expert_driving() {
+    let root = tempdir("collect");
+    let out = root.join("data");
+    let o = out.display().to_string();
+    let (ok, stdout, err) = model(&[
+        "collect",
+        "--out",
+        &o,
+        "--frames",
+        "120",
+        "--image-size",
+        "64",
+        "--shard-rows",
+        "50",
+        "--weathers",
+        "1,HardRainNoon",
+    ]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("collected 120 frames"), "{stdout}");
+    let data = model::dataset::Dataset::open(&out).unwrap();
+    assert_eq!((data.rows(), data.shards()), (120, 3));
+    let s = data.read_shard(0).unwrap();
+    let frames = s.u8("frames").unwrap();
+    assert!(
+        frames
+            .chunks(64 * 64 * 3)
+            .any(|f| f != &frames[..64 * 64 * 3]),
+        "all frames identical"
+    );
+    let weather = s.u8("weather").unwrap();
+    assert!(weather.iter().all(|w| [1, 6].contains(w)), "{weather:?}");
+    let speed: Vec<f32> = s
+        .f32("measurements")
+        .unwrap()
+        .chunks(5)
+        .map(|m| m[0])
+        .collect();
+    assert!(
+        speed.iter().any(|&v| v > 1.0),
+        "the expert never drove: {speed:?}"
+    );
+    let actions = s.f32("actions").unwrap();
+    assert!(
+        actions
+            .iter()
+            .all(|a| a.is_finite() && (-1.0..=1.0).contains(a))
+    );
+    // Unknown names are clear errors.
+    let (ok, _, err) = model(&[
+        "collect",
+        "--out",
+        &root.join("x").display().to_string(),
+        "--town",
+        "Town09",
+    ]);
+    assert!(!ok && err.contains("--town Town09"), "{err}");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
 fn pipeline_from_frames_to_bundle() {
     let root = tempdir("cli");
     let data = root.join("frames");

@@ -22,6 +22,36 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Record expert driving from the simulator into a frame data set (Algorithm 1, step 1).
+    Collect {
+        /// Output directory (must not hold a data set yet).
+        #[arg(long)]
+        out: PathBuf,
+        /// Simulated hours of driving to record (the paper used 5); 10 frames per second.
+        #[arg(long, default_value_t = 5.0)]
+        hours: f64,
+        /// Frames to record instead of --hours.
+        #[arg(long)]
+        frames: Option<usize>,
+        #[arg(long, default_value = "Town01")]
+        town: String,
+        /// CARLA weather ids (or names), used in turn one per episode.
+        #[arg(long, value_delimiter = ',', default_values_t = ["1".to_string(), "3".to_string(), "6".to_string(), "8".to_string()])]
+        weathers: Vec<String>,
+        #[arg(long, default_value_t = 128)]
+        image_size: usize,
+        /// Frames per shard (1000 frames at 128x128 = 49 MB).
+        #[arg(long, default_value_t = 1000)]
+        shard_rows: usize,
+        /// Drive with no other cars or pedestrians.
+        #[arg(long)]
+        no_traffic: bool,
+        /// Turn the expert's noise injection off.
+        #[arg(long)]
+        no_noise: bool,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Train V, the VAE, on a frame data set (paper Algorithm 1, step 2).
     TrainVae {
         /// Frame data set directory (with manifest.json).
@@ -158,6 +188,52 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Collect {
+            out,
+            hours,
+            frames,
+            town,
+            weathers,
+            image_size,
+            shard_rows,
+            no_traffic,
+            no_noise,
+            seed,
+        } => {
+            use model::collect::{CollectOptions, collect, frames_for_hours};
+            ensure!(hours.is_finite() && hours > 0.0, "--hours must be positive");
+            let mut opts = CollectOptions {
+                town: town
+                    .parse()
+                    .map_err(|e| anyhow::anyhow!("--town {town}: {e}"))?,
+                frames: frames.unwrap_or_else(|| frames_for_hours(hours)),
+                image_size,
+                shard_rows,
+                seed,
+                ..CollectOptions::default()
+            };
+            opts.weathers = weathers
+                .iter()
+                .map(|w| {
+                    w.parse()
+                        .map_err(|e| anyhow::anyhow!("--weathers {w}: {e}"))
+                })
+                .collect::<Result<_>>()?;
+            if no_traffic {
+                opts.traffic = Default::default();
+            }
+            if no_noise {
+                opts.noise = sim::NoiseConfig::OFF;
+            }
+            let r = collect(&out, &opts)?;
+            println!(
+                "collected {} frames in {} episodes, {} shards, into {}",
+                r.frames,
+                r.episodes,
+                r.shards,
+                out.display()
+            );
+        }
         Command::TrainVae {
             data,
             out,
