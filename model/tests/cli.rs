@@ -76,7 +76,6 @@ fn collect_records_expert_driving() {
         "Town09",
     ]);
     assert!(!ok && err.contains("--town Town09"), "{err}");
-    let _ = std::fs::remove_dir_all(&root);
 }
 
 #[test]
@@ -224,5 +223,4 @@ fn pipeline_from_frames_to_bundle() {
     assert!(e.contains("expected abc"), "{e}");
     let (ok, _, err) = model(&["init-bundle", "--out", &p("bad"), "--channels", "1,2"]);
     assert!(!ok && err.contains("--channels takes 4 numbers"), "{err}");
-    let _ = std::fs::remove_dir_all(&root);
 }

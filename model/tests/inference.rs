@@ -83,7 +83,7 @@ fn fast_memory_matches_candle() {
     assert!(d < 1e-5, "fast LSTM differs from candle by {d}");
 }
 
-fn tiny_bundle(name: &str, seed: u64) -> (std::path::PathBuf, String) {
+fn tiny_bundle(name: &str, seed: u64) -> (TempDir, String) {
     let dir = tempdir(name);
     let vae = Vae::new(&tiny_vae(), seed).unwrap();
     let mem = Memory::new(&tiny_memory(), seed + 1).unwrap();

@@ -14,7 +14,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 /// A frame data set of `n` synthetic frames, episodes of 10 frames.
-fn frame_dataset(name: &str, n: usize, shard_rows: usize) -> (std::path::PathBuf, Vec<Vec<u8>>) {
+fn frame_dataset(name: &str, n: usize, shard_rows: usize) -> (TempDir, Vec<Vec<u8>>) {
     let dir = tempdir(name);
     let frames = synthetic_frames(n, 64, 7);
     let mut w = DatasetWriter::create(
@@ -118,6 +118,7 @@ fn vae_training_lowers_held_out_loss() {
         assert!(l.total.is_finite());
     }
     let after = t.evaluate(&held, 32).unwrap();
+    eprintln!("V held-out loss {before:?} -> {after:?}");
     assert!(
         after.total < 0.3 * before.total,
         "held-out loss {} -> {} (reconstruction {} -> {})",
@@ -180,7 +181,7 @@ fn train_vae_checkpoints_and_resumes() {
 }
 
 /// Latents with action-driven dynamics: z_{t+1} = 0.9 z_t rotated + B a_t, encoder sigma 0.2.
-fn latent_dataset(name: &str, cfg: &MemoryConfig) -> std::path::PathBuf {
+fn latent_dataset(name: &str, cfg: &MemoryConfig) -> TempDir {
     let dir = tempdir(name);
     let l = cfg.latent;
     let mut w = DatasetWriter::create(
@@ -225,7 +226,8 @@ fn memory_beats_the_naive_predictor() {
         action: 2,
         hidden: 32,
     };
-    let data = Dataset::open(&latent_dataset("latents-m", &cfg)).unwrap();
+    let dir = latent_dataset("latents-m", &cfg);
+    let data = Dataset::open(&dir).unwrap();
     let out = tempdir("memory-out");
     let opts = MemoryTrainOptions {
         epochs: 30,
@@ -237,6 +239,10 @@ fn memory_beats_the_naive_predictor() {
     };
     let h = train_memory(&data, &out, &cfg, &opts, false).unwrap();
     let last = h.last().unwrap();
+    eprintln!(
+        "M held-out KL {} (first epoch {}), naive {}",
+        last.val_kl, h[0].val_kl, last.val_naive_kl
+    );
     assert!(
         last.val_kl < 0.5 * last.val_naive_kl,
         "M's held-out KL {} vs naive {}",
