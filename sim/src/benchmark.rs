@@ -11,8 +11,8 @@ use crate::error::SimError;
 use crate::town::{Town, TownId};
 use crate::traffic::TrafficConfig;
 use crate::weather::Weather;
-use rand::seq::SliceRandom;
 use rand::SeedableRng;
+use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 use std::str::FromStr;
@@ -29,7 +29,12 @@ pub enum Task {
 }
 
 impl Task {
-    pub const ALL: [Task; 4] = [Task::Straight, Task::OneTurn, Task::Navigation, Task::NavigationDynamic];
+    pub const ALL: [Task; 4] = [
+        Task::Straight,
+        Task::OneTurn,
+        Task::Navigation,
+        Task::NavigationDynamic,
+    ];
     pub fn name(self) -> &'static str {
         match self {
             Task::Straight => "straight",
@@ -41,8 +46,14 @@ impl Task {
     /// CoRL2017's traffic: 20 cars and 50 pedestrians in Town01, 15 and 50 in Town02.
     pub fn traffic(self, town: TownId) -> TrafficConfig {
         match (self, town) {
-            (Task::NavigationDynamic, TownId::Town01) => TrafficConfig { vehicles: 20, pedestrians: 50 },
-            (Task::NavigationDynamic, TownId::Town02) => TrafficConfig { vehicles: 15, pedestrians: 50 },
+            (Task::NavigationDynamic, TownId::Town01) => TrafficConfig {
+                vehicles: 20,
+                pedestrians: 50,
+            },
+            (Task::NavigationDynamic, TownId::Town02) => TrafficConfig {
+                vehicles: 15,
+                pedestrians: 50,
+            },
             _ => TrafficConfig::default(),
         }
     }
@@ -50,7 +61,9 @@ impl Task {
         match self {
             Task::Straight => turns == 0 && (45.0..=260.0).contains(&length_m),
             Task::OneTurn => turns == 1 && (50.0..=300.0).contains(&length_m),
-            Task::Navigation | Task::NavigationDynamic => turns >= 2 && (150.0..=700.0).contains(&length_m),
+            Task::Navigation | Task::NavigationDynamic => {
+                turns >= 2 && (150.0..=700.0).contains(&length_m)
+            }
         }
     }
 }
@@ -58,11 +71,14 @@ impl Task {
 impl FromStr for Task {
     type Err = SimError;
     fn from_str(s: &str) -> Result<Task, SimError> {
-        Task::ALL.into_iter().find(|t| t.name().eq_ignore_ascii_case(s)).ok_or_else(|| SimError::UnknownName {
-            kind: "task",
-            value: s.to_string(),
-            expected: "straight, one-turn, navigation, navigation-dynamic",
-        })
+        Task::ALL
+            .into_iter()
+            .find(|t| t.name().eq_ignore_ascii_case(s))
+            .ok_or_else(|| SimError::UnknownName {
+                kind: "task",
+                value: s.to_string(),
+                expected: "straight, one-turn, navigation, navigation-dynamic",
+            })
     }
 }
 
@@ -75,7 +91,12 @@ pub enum Condition {
 }
 
 impl Condition {
-    pub const ALL: [Condition; 4] = [Condition::Training, Condition::NewWeather, Condition::NewTown, Condition::NewTownWeather];
+    pub const ALL: [Condition; 4] = [
+        Condition::Training,
+        Condition::NewWeather,
+        Condition::NewTown,
+        Condition::NewTownWeather,
+    ];
     pub fn name(self) -> &'static str {
         match self {
             Condition::Training => "training",
@@ -101,17 +122,23 @@ impl Condition {
 impl FromStr for Condition {
     type Err = SimError;
     fn from_str(s: &str) -> Result<Condition, SimError> {
-        Condition::ALL.into_iter().find(|c| c.name().eq_ignore_ascii_case(s)).ok_or_else(|| SimError::UnknownName {
-            kind: "condition",
-            value: s.to_string(),
-            expected: "training, new-weather, new-town, new-town-weather",
-        })
+        Condition::ALL
+            .into_iter()
+            .find(|c| c.name().eq_ignore_ascii_case(s))
+            .ok_or_else(|| SimError::UnknownName {
+                kind: "condition",
+                value: s.to_string(),
+                expected: "training, new-weather, new-town, new-town-weather",
+            })
     }
 }
 
 /// The 25 (start, goal) spawn-point pairs of each task in a town.
+/// A town's poses for Straight, One turn and Navigation.
+type TownPoses = [Vec<(usize, usize)>; 3];
+
 pub fn poses(town: TownId, task: Task) -> &'static [(usize, usize)] {
-    static CACHE: [OnceLock<[Vec<(usize, usize)>; 3]>; 2] = [OnceLock::new(), OnceLock::new()];
+    static CACHE: [OnceLock<TownPoses>; 2] = [OnceLock::new(), OnceLock::new()];
     let all = CACHE[town as usize].get_or_init(|| choose_poses(&Town::get(town)));
     match task {
         Task::Straight => &all[0],
@@ -122,12 +149,16 @@ pub fn poses(town: TownId, task: Task) -> &'static [(usize, usize)] {
 
 /// Walks all spawn-point pairs in a fixed shuffled order and keeps the first 25 that fit each
 /// task, each start used once per task so that the poses spread over the town.
-fn choose_poses(town: &Town) -> [Vec<(usize, usize)>; 3] {
+fn choose_poses(town: &Town) -> TownPoses {
     let n = town.spawn_points().len();
-    let mut pairs: Vec<(usize, usize)> = (0..n).flat_map(|a| (0..n).filter(move |&b| b != a).map(move |b| (a, b))).collect();
-    pairs.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(0xc0_2017 + town.id as u64));
+    let mut pairs: Vec<(usize, usize)> = (0..n)
+        .flat_map(|a| (0..n).filter(move |&b| b != a).map(move |b| (a, b)))
+        .collect();
+    pairs.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(
+        0xc0_2017 + town.id as u64,
+    ));
     let tasks = [Task::Straight, Task::OneTurn, Task::Navigation];
-    let mut out: [Vec<(usize, usize)>; 3] = Default::default();
+    let mut out: TownPoses = Default::default();
     let mut used = vec![[false; 3]; n];
     let mut searches: Vec<Option<crate::town::route::Search>> = (0..n).map(|_| None).collect();
     for (a, b) in pairs {
@@ -136,7 +167,7 @@ fn choose_poses(town: &Town) -> [Vec<(usize, usize)>; 3] {
         }
         let search = searches[a].get_or_insert_with(|| town.search(a));
         let len = town.route_length(search, a, b);
-        if !len.is_finite() || len < 45.0 || len > 700.0 {
+        if !(45.0..=700.0).contains(&len) {
             continue;
         }
         let Ok(route) = town.plan(a, b) else { continue };
@@ -148,7 +179,14 @@ fn choose_poses(town: &Town) -> [Vec<(usize, usize)>; 3] {
         }
     }
     for (k, task) in tasks.iter().enumerate() {
-        assert_eq!(out[k].len(), POSES_PER_TASK, "{}: only {} poses for {}", town.id, out[k].len(), task.name());
+        assert_eq!(
+            out[k].len(),
+            POSES_PER_TASK,
+            "{}: only {} poses for {}",
+            town.id,
+            out[k].len(),
+            task.name()
+        );
     }
     out
 }
@@ -176,7 +214,11 @@ pub fn episodes(task: Task, condition: Condition) -> Vec<BenchmarkEpisode> {
                 condition,
                 weather,
                 pose,
-                spec: EpisodeSpec { start, goal, traffic: task.traffic(town) },
+                spec: EpisodeSpec {
+                    start,
+                    goal,
+                    traffic: task.traffic(town),
+                },
                 seed: 1000 * weather.id() as u64 + pose as u64,
             });
         }
@@ -206,7 +248,11 @@ impl Aggregate {
         for e in eps {
             a.episodes += 1;
             a.successes += e.success as usize;
-            a.average_completion += if e.success { 1.0 } else { (1.0 - e.final_distance_km / e.route_km.max(1e-6)).clamp(0.0, 1.0) };
+            a.average_completion += if e.success {
+                1.0
+            } else {
+                (1.0 - e.final_distance_km / e.route_km.max(1e-6)).clamp(0.0, 1.0)
+            };
             a.km_driven += e.km_driven;
             a.offroad_infractions += e.offroad_infractions;
             a.otherlane_infractions += e.otherlane_infractions;
@@ -223,7 +269,11 @@ impl Aggregate {
 
     /// Km driven per infraction of a kind; with none, all the km driven (shown as "> km").
     pub fn km_per(&self, count: usize) -> (f32, bool) {
-        if count == 0 { (self.km_driven, false) } else { (self.km_driven / count as f32, true) }
+        if count == 0 {
+            (self.km_driven, false)
+        } else {
+            (self.km_driven / count as f32, true)
+        }
     }
 }
 
@@ -237,26 +287,53 @@ pub struct ConditionResult {
 }
 
 impl ConditionResult {
-    pub fn from_episodes(task: Task, condition: Condition, eps: &[(BenchmarkEpisode, EpisodeSummary)]) -> ConditionResult {
+    pub fn from_episodes(
+        task: Task,
+        condition: Condition,
+        eps: &[(BenchmarkEpisode, EpisodeSummary)],
+    ) -> ConditionResult {
         let per_weather = condition
             .weathers()
             .iter()
-            .map(|&w| (w, Aggregate::of(eps.iter().filter(|(b, _)| b.weather == w).map(|(_, s)| s))))
+            .map(|&w| {
+                (
+                    w,
+                    Aggregate::of(eps.iter().filter(|(b, _)| b.weather == w).map(|(_, s)| s)),
+                )
+            })
             .collect();
-        ConditionResult { task, condition, per_weather, all: Aggregate::of(eps.iter().map(|(_, s)| s)) }
+        ConditionResult {
+            task,
+            condition,
+            per_weather,
+            all: Aggregate::of(eps.iter().map(|(_, s)| s)),
+        }
     }
 
     /// A Markdown table like CARLA's results printer.
     pub fn table(&self) -> String {
         let mut s = String::new();
-        let _ = writeln!(s, "{} / {} ({})", self.task.name(), self.condition.name(), self.condition.town());
-        let _ = writeln!(s, "| weather | success | avg completion | km driven | km/offroad | km/otherlane | km/coll. other | km/coll. vehicle | km/coll. pedestrian |");
+        let _ = writeln!(
+            s,
+            "{} / {} ({})",
+            self.task.name(),
+            self.condition.name(),
+            self.condition.town()
+        );
+        let _ = writeln!(
+            s,
+            "| weather | success | avg completion | km driven | km/offroad | km/otherlane | km/coll. other | km/coll. vehicle | km/coll. pedestrian |"
+        );
         let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
         let km = |a: &Aggregate, n: usize| match a.km_per(n) {
             (v, true) => format!("{v:.3}"),
             (v, false) => format!("> {v:.3}"),
         };
-        let rows = self.per_weather.iter().map(|(w, a)| (w.to_string(), a)).chain([("all".to_string(), &self.all)]);
+        let rows = self
+            .per_weather
+            .iter()
+            .map(|(w, a)| (w.to_string(), a))
+            .chain([("all".to_string(), &self.all)]);
         for (name, a) in rows {
             let _ = writeln!(
                 s,
@@ -290,19 +367,34 @@ mod tests {
                 assert_eq!(p.len(), POSES_PER_TASK);
                 for &(a, b) in p {
                     let r = t.plan(a, b).unwrap();
-                    assert!(task.accepts(r.turns, r.length_m()), "{town} {} {a}->{b}: {} turns, {} m", task.name(), r.turns, r.length_m());
+                    assert!(
+                        task.accepts(r.turns, r.length_m()),
+                        "{town} {} {a}->{b}: {} turns, {} m",
+                        task.name(),
+                        r.turns,
+                        r.length_m()
+                    );
                 }
             }
-            assert_eq!(poses(town, Task::Navigation), poses(town, Task::NavigationDynamic));
+            assert_eq!(
+                poses(town, Task::Navigation),
+                poses(town, Task::NavigationDynamic)
+            );
         }
     }
 
     #[test]
     fn conditions_enumerate_the_corl2017_episodes() {
         assert_eq!(episodes(Task::Straight, Condition::Training).len(), 100);
-        assert_eq!(episodes(Task::Straight, Condition::NewTownWeather).len(), 50);
+        assert_eq!(
+            episodes(Task::Straight, Condition::NewTownWeather).len(),
+            50
+        );
         let e = episodes(Task::NavigationDynamic, Condition::NewTown);
-        assert!(e.iter().all(|x| x.spec.traffic.vehicles == 15 && x.spec.traffic.pedestrians == 50));
+        assert!(
+            e.iter()
+                .all(|x| x.spec.traffic.vehicles == 15 && x.spec.traffic.pedestrians == 50)
+        );
         assert!(e.iter().all(|x| Weather::TRAIN.contains(&x.weather)));
     }
 
@@ -344,7 +436,16 @@ mod tests {
     #[test]
     fn names_parse_with_clear_errors() {
         assert_eq!("one-turn".parse::<Task>().unwrap(), Task::OneTurn);
-        assert_eq!("new-town-weather".parse::<Condition>().unwrap(), Condition::NewTownWeather);
-        assert!("uphill".parse::<Task>().unwrap_err().to_string().contains("expected one of straight"));
+        assert_eq!(
+            "new-town-weather".parse::<Condition>().unwrap(),
+            Condition::NewTownWeather
+        );
+        assert!(
+            "uphill"
+                .parse::<Task>()
+                .unwrap_err()
+                .to_string()
+                .contains("expected one of straight")
+        );
     }
 }

@@ -29,7 +29,14 @@ impl Default for CameraConfig {
 impl CameraConfig {
     /// CARLA's benchmark camera at the given resolution.
     pub fn sized(width: usize, height: usize) -> Self {
-        CameraConfig { width, height, fov_deg: 100.0, forward_m: 2.0, height_m: 1.4, pitch_deg: -15.0 }
+        CameraConfig {
+            width,
+            height,
+            fov_deg: 100.0,
+            forward_m: 2.0,
+            height_m: 1.4,
+            pitch_deg: -15.0,
+        }
     }
 
     pub fn validate(&self) -> Result<(), SimError> {
@@ -37,7 +44,10 @@ impl CameraConfig {
         if ok(self.width) && ok(self.height) {
             Ok(())
         } else {
-            Err(SimError::BadCameraSize { width: self.width, height: self.height })
+            Err(SimError::BadCameraSize {
+                width: self.width,
+                height: self.height,
+            })
         }
     }
 }
@@ -52,7 +62,11 @@ pub struct Frame {
 
 impl Frame {
     pub fn new(width: usize, height: usize) -> Frame {
-        Frame { width, height, rgb: vec![0; width * height * 3] }
+        Frame {
+            width,
+            height,
+            rgb: vec![0; width * height * 3],
+        }
     }
 }
 
@@ -106,11 +120,23 @@ pub struct SegFrame {
 
 impl SegFrame {
     pub fn new(width: usize, height: usize) -> SegFrame {
-        SegFrame { width, height, classes: vec![0; width * height] }
+        SegFrame {
+            width,
+            height,
+            classes: vec![0; width * height],
+        }
     }
     pub fn to_rgb(&self) -> Frame {
-        let rgb = self.classes.iter().flat_map(|&c| SegClass::ALL[c as usize & 7].palette()).collect();
-        Frame { width: self.width, height: self.height, rgb }
+        let rgb = self
+            .classes
+            .iter()
+            .flat_map(|&c| SegClass::ALL[c as usize & 7].palette())
+            .collect();
+        Frame {
+            width: self.width,
+            height: self.height,
+            rgb,
+        }
     }
 }
 
@@ -124,6 +150,15 @@ pub(crate) struct PixelRay {
     pub rho: f32,
     /// Index of the wall-depth bin holding the ray's horizontal direction.
     pub bin: u16,
+    /// Ray parameter and horizontal distance where the ray meets the ground (infinite if never).
+    pub t_ground: f32,
+    pub ground_dist: f32,
+    /// Sine of the ray's elevation, its square root (for the sky gradient) and the Fresnel
+    /// reflectance of a wet ground seen along it: all fixed per pixel, so computed once.
+    pub elevation: f32,
+    pub sky_mix: f32,
+    pub fresnel: f32,
+    pub inv_len: f32,
 }
 
 /// The camera's rays, computed once per configuration.
@@ -165,16 +200,39 @@ impl Rays {
         let scale = (bins - 1) as f32 / (hi - lo);
         let pixels = raw
             .iter()
-            .map(|&(dx, dy, dz, phi)| PixelRay {
-                dx,
-                dy,
-                dz,
-                rho: (dx * dx + dy * dy).sqrt(),
-                bin: ((phi - lo) * scale).round() as u16,
+            .map(|&(dx, dy, dz, phi)| {
+                let rho = (dx * dx + dy * dy).sqrt();
+                let inv_len = 1.0 / (rho * rho + dz * dz).sqrt();
+                let elevation = dz * inv_len;
+                let t_ground = if dz < -1e-6 {
+                    cfg.height_m / -dz
+                } else {
+                    f32::INFINITY
+                };
+                PixelRay {
+                    dx,
+                    dy,
+                    dz,
+                    rho,
+                    bin: ((phi - lo) * scale).round() as u16,
+                    t_ground,
+                    ground_dist: t_ground * rho,
+                    elevation,
+                    sky_mix: elevation.max(0.0).sqrt(),
+                    fresnel: 0.02 + 0.98 * (1.0 + elevation.min(0.0)).powi(5),
+                    inv_len,
+                }
             })
             .collect();
         let bin_angles = (0..bins).map(|b| lo + b as f32 / scale).collect();
-        Rays { cfg: cfg.clone(), pixels, bin_angles, tan_half_h, tan_half_v, pitch }
+        Rays {
+            cfg: cfg.clone(),
+            pixels,
+            bin_angles,
+            tan_half_h,
+            tan_half_v,
+            pitch,
+        }
     }
 
     /// Pixel coordinates of a point given relative to the camera in the car's frame, if it is in
@@ -188,7 +246,10 @@ impl Rays {
         let right = -p[1];
         let up = -p[0] * sp + p[2] * cp;
         let (w, h) = (self.cfg.width as f32, self.cfg.height as f32);
-        Some((w / 2.0 * (1.0 + right / fwd / self.tan_half_h), h / 2.0 * (1.0 - up / fwd / self.tan_half_v)))
+        Some((
+            w / 2.0 * (1.0 + right / fwd / self.tan_half_h),
+            h / 2.0 * (1.0 - up / fwd / self.tan_half_v),
+        ))
     }
 }
 
@@ -202,7 +263,9 @@ mod tests {
         let c = rays.pixels[64 * 129 + 64];
         assert!((c.dz / c.rho + 15f32.to_radians().tan()).abs() < 1e-4);
         assert!(c.dy.abs() < 1e-6);
-        let (u, v) = rays.project([c.dx * 10.0, c.dy * 10.0, c.dz * 10.0]).unwrap();
+        let (u, v) = rays
+            .project([c.dx * 10.0, c.dy * 10.0, c.dz * 10.0])
+            .unwrap();
         assert!((u - 64.5).abs() < 1e-3 && (v - 64.5).abs() < 1e-3);
         // The top row looks above the horizon, the bottom row at the ground close ahead.
         assert!(rays.pixels[0].dz > 0.0 && rays.pixels[129 * 128].dz < 0.0);

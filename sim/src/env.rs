@@ -194,13 +194,18 @@ impl Env {
     fn measure(&mut self, ep: &mut Episode, prev: Option<&Measurements>) -> Measurements {
         let v = &ep.vehicle;
         let fp = v.footprint();
-        let (offroad, otherlane, building) = footprint_fractions(&self.town.ground, &fp, &mut self.scratch);
+        let (offroad, otherlane, building) =
+            footprint_fractions(&self.town.ground, &fp, &mut self.scratch);
         let path = &ep.route.path;
         let pr = path.project_window(v.pose.position, ep.s_hint - 10.0, ep.s_hint + 30.0);
         ep.s_hint = pr.s;
         let mut m = prev.copied().unwrap_or_default();
         m.collision = None;
-        let kind = if building { Some(CollisionKind::Other) } else { ep.traffic.collision(&fp) };
+        let kind = if building {
+            Some(CollisionKind::Other)
+        } else {
+            ep.traffic.collision(&fp)
+        };
         if let Some(kind) = kind {
             let intensity = v.params.mass_kg * v.speed.max(0.1);
             m.collision = Some(Collision { kind, intensity });
@@ -213,7 +218,8 @@ impl Env {
         if let Some(p) = prev {
             m.step = p.step + 1;
             m.time_s = m.step as f32 * DT;
-            m.distance_travelled_m = p.distance_travelled_m + p.pose.position.distance(v.pose.position);
+            m.distance_travelled_m =
+                p.distance_travelled_m + p.pose.position.distance(v.pose.position);
         }
         m.pose = v.pose;
         m.speed_kmh = v.speed * 3.6;
@@ -227,10 +233,20 @@ impl Env {
     }
 
     fn render(&mut self) {
-        let (Some(r), Some(ep)) = (self.renderer.as_mut(), self.ep.as_ref()) else { return };
+        let (Some(r), Some(ep)) = (self.renderer.as_mut(), self.ep.as_ref()) else {
+            return;
+        };
         ep.traffic.actors(&mut self.actors);
         let noise = ep.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ ep.m.step as u64;
-        r.render(&self.town, &self.look, ep.m.pose, &self.actors, noise, &mut self.frame, self.seg.as_mut());
+        r.render(
+            &self.town,
+            &self.look,
+            ep.m.pose,
+            &self.actors,
+            noise,
+            &mut self.frame,
+            self.seg.as_mut(),
+        );
     }
 
     /// Advances the episode by one 0.1 s step.
@@ -243,7 +259,7 @@ impl Env {
         }
         ep.vehicle.step(action, self.cfg.weather.grip());
         let fp = ep.vehicle.footprint();
-        ep.traffic.step(&self.town, &fp, DT);
+        ep.traffic.step(&self.town, &fp, ep.vehicle.speed, DT);
         let prev = ep.m;
         let m = self.measure(&mut ep, Some(&prev));
         let reward = self.cfg.reward.reward(&prev, &m);

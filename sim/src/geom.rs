@@ -216,7 +216,11 @@ impl Aabb {
 pub fn segment_distance(p: Vec2, a: Vec2, b: Vec2) -> (f32, f32) {
     let ab = b - a;
     let len2 = ab.dot(ab);
-    let t = if len2 > 0.0 { ((p - a).dot(ab) / len2).clamp(0.0, 1.0) } else { 0.0 };
+    let t = if len2 > 0.0 {
+        ((p - a).dot(ab) / len2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     (p.distance(a + ab * t), t)
 }
 
@@ -226,7 +230,10 @@ mod tests {
 
     #[test]
     fn pose_round_trip() {
-        let pose = Pose { position: Vec2::new(3.0, -2.0), yaw: 0.7 };
+        let pose = Pose {
+            position: Vec2::new(3.0, -2.0),
+            yaw: 0.7,
+        };
         let w = pose.to_world(Vec2::new(1.5, -0.5));
         let l = pose.to_local(w);
         assert!((l.x - 1.5).abs() < 1e-5 && (l.y + 0.5).abs() < 1e-5);
@@ -234,7 +241,11 @@ mod tests {
 
     #[test]
     fn boxes_overlap_only_when_touching() {
-        let a = OrientedBox { pose: Pose::default(), length: 4.0, width: 2.0 };
+        let a = OrientedBox {
+            pose: Pose::default(),
+            length: 4.0,
+            width: 2.0,
+        };
         let mut b = a;
         b.pose.position = Vec2::new(3.9, 0.0);
         assert!(a.overlaps(&b));
@@ -247,10 +258,18 @@ mod tests {
 
     #[test]
     fn ray_hits_box_face() {
-        let r = Aabb { min: Vec2::new(10.0, -1.0), max: Vec2::new(12.0, 1.0) };
-        let (t, face) = r.ray_entry(Vec2::new(0.0, 0.0), Vec2::new(1.0, 0.0)).unwrap();
+        let r = Aabb {
+            min: Vec2::new(10.0, -1.0),
+            max: Vec2::new(12.0, 1.0),
+        };
+        let (t, face) = r
+            .ray_entry(Vec2::new(0.0, 0.0), Vec2::new(1.0, 0.0))
+            .unwrap();
         assert!((t - 10.0).abs() < 1e-5 && face == 0);
-        assert!(r.ray_entry(Vec2::new(0.0, 0.0), Vec2::new(0.0, 1.0)).is_none());
+        assert!(
+            r.ray_entry(Vec2::new(0.0, 0.0), Vec2::new(0.0, 1.0))
+                .is_none()
+        );
     }
 
     #[test]

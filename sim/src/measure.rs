@@ -59,7 +59,11 @@ impl Measurements {
 }
 
 /// Off-road and opposite-lane fractions of a footprint, and whether it touches a building.
-pub fn footprint_fractions(ground: &GroundMap, footprint: &OrientedBox, scratch: &mut Vec<Vec2>) -> (f32, f32, bool) {
+pub fn footprint_fractions(
+    ground: &GroundMap,
+    footprint: &OrientedBox,
+    scratch: &mut Vec<Vec2>,
+) -> (f32, f32, bool) {
     footprint.sample_points(FOOTPRINT_SPACING, scratch);
     let heading = quantize_heading(footprint.pose.yaw);
     let (mut off, mut other, mut building) = (0usize, 0usize, false);
@@ -84,7 +88,11 @@ mod tests {
 
     fn fractions(pose: Pose) -> (f32, f32, bool) {
         let t = Town::get(TownId::Town01);
-        let fp = OrientedBox { pose, length: 4.5, width: 2.0 };
+        let fp = OrientedBox {
+            pose,
+            length: 4.5,
+            width: 2.0,
+        };
         footprint_fractions(&t.ground, &fp, &mut Vec::new())
     }
 
@@ -104,12 +112,18 @@ mod tests {
     #[test]
     fn astride_the_centre_line_is_half_in_the_other_lane() {
         let (pose, lw) = lane_pose();
-        let p = Pose { position: pose.to_world(Vec2::new(0.0, lw / 2.0)), ..pose };
+        let p = Pose {
+            position: pose.to_world(Vec2::new(0.0, lw / 2.0)),
+            ..pose
+        };
         let (off, other, _) = fractions(p);
         assert_eq!(off, 0.0);
         assert!((other - 0.5).abs() < 0.06, "{other}");
         // Wrong way in the right lane: all of it is in a lane running the other way.
-        let wrong = Pose { yaw: pose.yaw + std::f32::consts::PI, ..pose };
+        let wrong = Pose {
+            yaw: pose.yaw + std::f32::consts::PI,
+            ..pose
+        };
         assert!(fractions(wrong).1 > 0.95);
     }
 
@@ -117,7 +131,10 @@ mod tests {
     fn half_over_the_curb_is_half_off_road() {
         let (pose, lw) = lane_pose();
         // The road edge is lw/2 to the right of the lane centre; put the car's centre on it.
-        let p = Pose { position: pose.to_world(Vec2::new(0.0, -lw / 2.0)), ..pose };
+        let p = Pose {
+            position: pose.to_world(Vec2::new(0.0, -lw / 2.0)),
+            ..pose
+        };
         let (off, other, building) = fractions(p);
         assert!((off - 0.5).abs() < 0.06, "{off}");
         assert_eq!(other, 0.0);

@@ -38,7 +38,12 @@ impl BirdsEye {
                 Surface::Building => [0, 0, 0],
             })
         });
-        let mut map = BirdsEye { image: RgbImage::new(1, 1), origin: b.min, top: b.max.y, mpp: metres_per_pixel };
+        let mut map = BirdsEye {
+            image: RgbImage::new(1, 1),
+            origin: b.min,
+            top: b.max.y,
+            mpp: metres_per_pixel,
+        };
         for bld in &town.buildings {
             let shade = (0.55 + 0.45 * (bld.height / 30.0).min(1.0)).min(1.0);
             let c = bld.colour.map(|v| (v as f32 * shade) as u8);
@@ -55,7 +60,10 @@ impl BirdsEye {
     }
 
     fn pixel(&self, p: Vec2) -> (i32, i32) {
-        (((p.x - self.origin.x) / self.mpp) as i32, ((self.top - p.y) / self.mpp) as i32)
+        (
+            ((p.x - self.origin.x) / self.mpp) as i32,
+            ((self.top - p.y) / self.mpp) as i32,
+        )
     }
 
     /// Draws a polyline `width` pixels wide.
@@ -73,7 +81,11 @@ impl BirdsEye {
         let r = width / 2;
         for y in cy - r..=cy + r {
             for x in cx - r..=cx + r {
-                if x >= 0 && y >= 0 && (x as u32) < self.image.width() && (y as u32) < self.image.height() {
+                if x >= 0
+                    && y >= 0
+                    && (x as u32) < self.image.width()
+                    && (y as u32) < self.image.height()
+                {
                     self.image.put_pixel(x as u32, y as u32, image::Rgb(colour));
                 }
             }
@@ -81,26 +93,37 @@ impl BirdsEye {
     }
 
     pub fn save(&self, path: &Path) -> anyhow::Result<()> {
-        self.image.save(path).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))
+        self.image
+            .save(path)
+            .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))
     }
 }
 
 pub fn frame_image(frame: &Frame) -> RgbImage {
-    RgbImage::from_raw(frame.width as u32, frame.height as u32, frame.rgb.clone()).expect("frame size matches")
+    RgbImage::from_raw(frame.width as u32, frame.height as u32, frame.rgb.clone())
+        .expect("frame size matches")
 }
 
 pub fn save_png(frame: &Frame, path: &Path) -> anyhow::Result<()> {
-    frame_image(frame).save(path).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))
+    frame_image(frame)
+        .save(path)
+        .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))
 }
 
 /// Writes frames as an animated GIF at `fps` frames per second, upscaled by `scale`.
 pub fn save_gif(frames: &[Frame], fps: u32, scale: u32, path: &Path) -> anyhow::Result<()> {
-    let file = std::fs::File::create(path).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", path.display()))?;
+    let file = std::fs::File::create(path)
+        .map_err(|e| anyhow::anyhow!("cannot create {}: {e}", path.display()))?;
     let mut enc = GifEncoder::new_with_speed(std::io::BufWriter::new(file), 10);
     enc.set_repeat(image::codecs::gif::Repeat::Infinite)?;
     let delay = Delay::from_numer_denom_ms(1000, fps.max(1));
     for f in frames {
-        let img = image::imageops::resize(&frame_image(f), f.width as u32 * scale, f.height as u32 * scale, image::imageops::FilterType::Nearest);
+        let img = image::imageops::resize(
+            &frame_image(f),
+            f.width as u32 * scale,
+            f.height as u32 * scale,
+            image::imageops::FilterType::Nearest,
+        );
         let rgba = RgbaImage::from_fn(img.width(), img.height(), |x, y| {
             let p = img.get_pixel(x, y).0;
             image::Rgba([p[0], p[1], p[2], 255])

@@ -19,7 +19,13 @@ pub struct RewardConfig {
 
 impl Default for RewardConfig {
     fn default() -> Self {
-        RewardConfig { distance: 1000.0, speed: 0.05, offroad: 2.0, otherlane: 2.0, collision: 0.0 }
+        RewardConfig {
+            distance: 1000.0,
+            speed: 0.05,
+            offroad: 2.0,
+            otherlane: 2.0,
+            collision: 0.0,
+        }
     }
 }
 
@@ -41,12 +47,28 @@ mod tests {
     #[test]
     fn eq1_terms() {
         let r = RewardConfig::default();
-        let a = Measurements { distance_to_goal_km: 0.100, speed_kmh: 10.0, ..Default::default() };
-        let b = Measurements { distance_to_goal_km: 0.099, speed_kmh: 12.0, offroad: 0.5, otherlane: 0.25, ..Default::default() };
+        let a = Measurements {
+            distance_to_goal_km: 0.100,
+            speed_kmh: 10.0,
+            ..Default::default()
+        };
+        let b = Measurements {
+            distance_to_goal_km: 0.099,
+            speed_kmh: 12.0,
+            offroad: 0.5,
+            otherlane: 0.25,
+            ..Default::default()
+        };
         let expect = 1000.0 * 0.001 + 0.05 * 2.0 - 2.0 * 0.5 - 2.0 * 0.25;
         assert!((r.reward(&a, &b) - expect).abs() < 1e-4);
-        let with_c = RewardConfig { collision: 2e-5, ..r };
-        let c = Measurements { collision_other: 1000.0, ..b };
+        let with_c = RewardConfig {
+            collision: 2e-5,
+            ..r
+        };
+        let c = Measurements {
+            collision_other: 1000.0,
+            ..b
+        };
         assert!((with_c.reward(&b, &c) + 0.02).abs() < 1e-5);
     }
 }

@@ -17,8 +17,21 @@ pub struct TrafficConfig {
     pub pedestrians: usize,
 }
 
-const CAR_COLOURS: [[u8; 3]; 6] = [[180, 30, 30], [30, 60, 160], [220, 220, 220], [30, 30, 30], [200, 170, 40], [90, 110, 90]];
-const CLOTHES: [[u8; 3]; 5] = [[40, 40, 90], [120, 30, 30], [60, 90, 60], [200, 200, 190], [30, 30, 30]];
+const CAR_COLOURS: [[u8; 3]; 6] = [
+    [180, 30, 30],
+    [30, 60, 160],
+    [220, 220, 220],
+    [30, 30, 30],
+    [200, 170, 40],
+    [90, 110, 90],
+];
+const CLOTHES: [[u8; 3]; 5] = [
+    [40, 40, 90],
+    [120, 30, 30],
+    [60, 90, 60],
+    [200, 200, 190],
+    [30, 30, 30],
+];
 const CAR_SPEED: f32 = 6.5;
 const WALK_CLEARANCE: f32 = 15.0;
 
@@ -28,6 +41,9 @@ struct Car {
     on_connector: bool,
     id: usize,
     s: f32,
+    /// The connector (on a lane) or lane (on a connector) the car takes next, chosen on entry
+    /// so that it can look ahead along it.
+    next: usize,
     speed: f32,
     stuck_s: f32,
     pose: Pose,
@@ -59,8 +75,12 @@ pub struct Traffic {
 const CAR: (f32, f32, f32) = (4.4, 1.9, 1.5);
 const PERSON: (f32, f32, f32) = (0.5, 0.5, 1.8);
 
-fn path<'a>(town: &'a Town, on_connector: bool, id: usize) -> &'a Polyline {
-    if on_connector { &town.network.connectors[id].path } else { &town.network.lanes[id].path }
+fn path(town: &Town, on_connector: bool, id: usize) -> &Polyline {
+    if on_connector {
+        &town.network.connectors[id].path
+    } else {
+        &town.network.lanes[id].path
+    }
 }
 
 impl Traffic {
@@ -69,13 +89,17 @@ impl Traffic {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7aff_1c00);
         let net = &town.network;
         let mut cars = Vec::new();
-        let mut free: Vec<usize> = (0..net.spawn_points.len()).filter(|&i| net.spawn_points[i].pose.position.distance(ego) > WALK_CLEARANCE).collect();
+        let mut free: Vec<usize> = (0..net.spawn_points.len())
+            .filter(|&i| net.spawn_points[i].pose.position.distance(ego) > WALK_CLEARANCE)
+            .collect();
         while cars.len() < cfg.vehicles && !free.is_empty() {
             let sp = net.spawn_points[free.swap_remove(rng.random_range(0..free.len()))];
+            let outs = &net.lane_out[sp.lane];
             cars.push(Car {
                 on_connector: false,
                 id: sp.lane,
                 s: sp.s,
+                next: outs[rng.random_range(0..outs.len())],
                 speed: 0.0,
                 stuck_s: 0.0,
                 pose: sp.pose,
@@ -83,7 +107,11 @@ impl Traffic {
             });
         }
         let off = town.style.road_half_width() + town.style.sidewalk_width * 0.55;
-        let sidewalks: Vec<Polyline> = net.roads.iter().flat_map(|r| [r.centre.offset(off), r.centre.offset(-off)]).collect();
+        let sidewalks: Vec<Polyline> = net
+            .roads
+            .iter()
+            .flat_map(|r| [r.centre.offset(off), r.centre.offset(-off)])
+            .collect();
         let mut walkers = Vec::new();
         while walkers.len() < cfg.pedestrians && !sidewalks.is_empty() {
             let p = rng.random_range(0..sidewalks.len());
@@ -103,7 +131,12 @@ impl Traffic {
                 colour: CLOTHES[rng.random_range(0..CLOTHES.len())],
             });
         }
-        Traffic { cars, walkers, sidewalks, rng: Some(rng) }
+        Traffic {
+            cars,
+            walkers,
+            sidewalks,
+            rng: Some(rng),
+        }
     }
 
     pub fn is_empty(&self) -> bool {
@@ -111,74 +144,114 @@ impl Traffic {
     }
 
     fn car_box(c: &Car) -> OrientedBox {
-        OrientedBox { pose: c.pose, length: CAR.0, width: CAR.1 }
+        OrientedBox {
+            pose: c.pose,
+            length: CAR.0,
+            width: CAR.1,
+        }
     }
 
     fn walker_box(w: &Walker) -> OrientedBox {
-        OrientedBox { pose: Pose { position: w.position, yaw: w.yaw }, length: PERSON.0, width: PERSON.1 }
+        OrientedBox {
+            pose: Pose {
+                position: w.position,
+                yaw: w.yaw,
+            },
+            length: PERSON.0,
+            width: PERSON.1,
+        }
     }
 
-    /// Distance to the nearest road user (or the ego car) within a corridor `half_width` wide and
-    /// `reach` long in front of `pose`, skipping car `skip`.
-    fn clear_ahead(&self, pose: Pose, reach: f32, half_width: f32, ego: Option<&OrientedBox>, skip: usize) -> f32 {
-        let mut best = f32::INFINITY;
-        let mut consider = |p: Vec2| {
-            let l = pose.to_local(p);
-            if l.x > 0.0 && l.x < reach && l.y.abs() < half_width {
-                best = best.min(l.x);
-            }
-        };
+    /// Where every road user is now and will be in a second (so that crossing traffic is seen
+    /// before it arrives), skipping car `skip`.
+    fn obstacle_points(&self, skip: usize, out: &mut Vec<Vec2>) {
+        out.clear();
         for (i, c) in self.cars.iter().enumerate() {
             if i != skip {
-                consider(c.pose.position);
+                out.push(c.pose.position);
+                out.push(c.pose.position + c.pose.forward() * c.speed);
             }
         }
         for w in &self.walkers {
-            consider(w.position);
+            out.push(w.position);
         }
-        if let Some(e) = ego {
-            consider(e.pose.position);
-        }
-        best
     }
 
-    /// Distance to the nearest road user in front of the ego car, for the expert's braking.
-    pub fn obstacle_ahead(&self, pose: Pose, reach: f32, half_width: f32) -> f32 {
-        self.clear_ahead(pose, reach, half_width, None, usize::MAX)
+    /// Distance to the nearest road user in front of the ego car along its route (`path` from
+    /// arc length `s`), for the expert's braking.
+    pub fn obstacle_ahead(&self, path: &Polyline, s: f32, reach: f32) -> f32 {
+        let mut pts = Vec::new();
+        self.obstacle_points(usize::MAX, &mut pts);
+        gap_along(|d| path.point_at(s + d), reach, &pts)
     }
 
-    pub fn step(&mut self, town: &Town, ego: &OrientedBox, dt: f32) {
-        let Some(mut rng) = self.rng.take() else { return };
+    pub fn step(&mut self, town: &Town, ego: &OrientedBox, ego_speed: f32, dt: f32) {
+        let Some(mut rng) = self.rng.take() else {
+            return;
+        };
+        let mut pts = Vec::new();
         for i in 0..self.cars.len() {
+            self.obstacle_points(i, &mut pts);
+            pts.push(ego.pose.position);
+            pts.push(ego.pose.position + ego.pose.forward() * ego_speed);
             let c = &self.cars[i];
-            let gap = self.clear_ahead(c.pose, 9.0, 1.6, Some(ego), i);
+            let (here, next) = (
+                path(town, c.on_connector, c.id),
+                path(town, !c.on_connector, c.next),
+            );
+            let ahead = |d: f32| {
+                if c.s + d <= here.length() {
+                    here.point_at(c.s + d)
+                } else {
+                    next.point_at(c.s + d - here.length())
+                }
+            };
+            let gap = gap_along(ahead, 9.0, &pts);
             let c = &mut self.cars[i];
             let stuck = c.stuck_s > 6.0;
             let target = if gap < 9.0 && !stuck { 0.0 } else { CAR_SPEED };
-            c.speed = if target > c.speed { (c.speed + 2.0 * dt).min(target) } else { (c.speed - 6.0 * dt).max(target) };
-            c.stuck_s = if c.speed < 0.1 { c.stuck_s + dt } else if stuck { c.stuck_s - 3.0 * dt } else { 0.0 };
+            c.speed = if target > c.speed {
+                (c.speed + 2.0 * dt).min(target)
+            } else {
+                (c.speed - 6.0 * dt).max(target)
+            };
+            c.stuck_s = if c.speed < 0.1 {
+                c.stuck_s + dt
+            } else if stuck {
+                c.stuck_s - 3.0 * dt
+            } else {
+                0.0
+            };
             c.s += c.speed * dt;
             while c.s > path(town, c.on_connector, c.id).length() {
                 c.s -= path(town, c.on_connector, c.id).length();
-                if c.on_connector {
-                    c.id = town.network.connectors[c.id].to_lane;
-                    c.on_connector = false;
+                c.id = c.next;
+                c.on_connector = !c.on_connector;
+                c.next = if c.on_connector {
+                    town.network.connectors[c.id].to_lane
                 } else {
                     let outs = &town.network.lane_out[c.id];
-                    c.id = outs[rng.random_range(0..outs.len())];
-                    c.on_connector = true;
-                }
+                    outs[rng.random_range(0..outs.len())]
+                };
             }
             let p = path(town, c.on_connector, c.id);
-            c.pose = Pose { position: p.point_at(c.s), yaw: p.tangent_at(c.s).angle() };
+            c.pose = Pose {
+                position: p.point_at(c.s),
+                yaw: p.tangent_at(c.s).angle(),
+            };
         }
         for i in 0..self.walkers.len() {
             let w = &self.walkers[i];
-            let facing = Pose { position: w.position, yaw: w.yaw };
+            let facing = Pose {
+                position: w.position,
+                yaw: w.yaw,
+            };
             let blocked = self.cars.iter().any(|c| {
                 let l = facing.to_local(c.pose.position);
                 l.x > 0.0 && l.x < 4.0 && l.y.abs() < 2.0
-            }) || (w.crossing.is_some() && ego.pose.to_local(w.position).x.abs() < 6.0 && ego.pose.to_local(w.position).y.abs() < 2.5);
+            }) || (w.crossing.is_some()
+                && ego.pose.to_local(w.position).x.abs() < 6.0
+                && ego.pose.to_local(w.position).y.abs() < 2.5);
             let w = &mut self.walkers[i];
             let step = if blocked { 0.0 } else { w.speed * dt };
             if let Some((from, to, done, next)) = w.crossing {
@@ -207,7 +280,8 @@ impl Traffic {
             let mid_block = w.s > 12.0 && w.s < sw.length() - 12.0;
             if mid_block && step > 0.0 && rng.random_bool((0.01 * dt as f64).min(1.0)) {
                 let other = w.path ^ 1;
-                let to = self.sidewalks[other].point_at(self.sidewalks[other].project(w.position).s);
+                let to =
+                    self.sidewalks[other].point_at(self.sidewalks[other].project(w.position).s);
                 w.crossing = Some((w.position, to, 0.0, other));
             }
         }
@@ -220,14 +294,27 @@ impl Traffic {
         if self.cars.iter().any(|c| Self::car_box(c).overlaps(ego)) {
             return Some(CollisionKind::Vehicle);
         }
-        self.walkers.iter().any(|w| Self::walker_box(w).overlaps(ego)).then_some(CollisionKind::Pedestrian)
+        self.walkers
+            .iter()
+            .any(|w| Self::walker_box(w).overlaps(ego))
+            .then_some(CollisionKind::Pedestrian)
     }
 
     pub fn actors(&self, out: &mut Vec<ActorBox>) {
         out.clear();
-        out.extend(self.cars.iter().map(|c| ActorBox { pose: c.pose, length: CAR.0, width: CAR.1, height: CAR.2, colour: c.colour, class: SegClass::Vehicle }));
+        out.extend(self.cars.iter().map(|c| ActorBox {
+            pose: c.pose,
+            length: CAR.0,
+            width: CAR.1,
+            height: CAR.2,
+            colour: c.colour,
+            class: SegClass::Vehicle,
+        }));
         out.extend(self.walkers.iter().map(|w| ActorBox {
-            pose: Pose { position: w.position, yaw: w.yaw },
+            pose: Pose {
+                position: w.position,
+                yaw: w.yaw,
+            },
             length: PERSON.0,
             width: PERSON.1,
             height: PERSON.2,
@@ -238,6 +325,35 @@ impl Traffic {
 
     /// Positions of every car and walker, for drawing maps.
     pub fn positions(&self) -> impl Iterator<Item = Vec2> + '_ {
-        self.cars.iter().map(|c| c.pose.position).chain(self.walkers.iter().map(|w| w.position))
+        self.cars
+            .iter()
+            .map(|c| c.pose.position)
+            .chain(self.walkers.iter().map(|w| w.position))
     }
+}
+
+/// Clearance around a path point within which a road user blocks it, metres.
+const BLOCK_RADIUS: f32 = 2.2;
+
+/// Arc distance along a path (given as `point(d)` for d metres ahead) to the first point that
+/// lies within `BLOCK_RADIUS` of an obstacle, or infinity within `reach`.
+fn gap_along(point: impl Fn(f32) -> Vec2, reach: f32, obstacles: &[Vec2]) -> f32 {
+    let origin = point(0.0);
+    let near: Vec<Vec2> = obstacles
+        .iter()
+        .copied()
+        .filter(|o| o.distance(origin) < reach + BLOCK_RADIUS)
+        .collect();
+    if near.is_empty() {
+        return f32::INFINITY;
+    }
+    let mut d = 1.0;
+    while d <= reach {
+        let p = point(d);
+        if near.iter().any(|o| o.distance(p) < BLOCK_RADIUS) {
+            return d;
+        }
+        d += 1.0;
+    }
+    f32::INFINITY
 }

@@ -24,17 +24,26 @@ pub struct Action {
 
 impl Action {
     pub fn new(steer: f32, throttle_brake: f32) -> Action {
-        Action { steer, throttle_brake }
+        Action {
+            steer,
+            throttle_brake,
+        }
     }
 
     /// Checks the action and clamps it into range.
     pub fn validated(self) -> Result<Action, SimError> {
-        for (field, value) in [("steer", self.steer), ("throttle_brake", self.throttle_brake)] {
+        for (field, value) in [
+            ("steer", self.steer),
+            ("throttle_brake", self.throttle_brake),
+        ] {
             if !value.is_finite() {
                 return Err(SimError::NonFiniteAction { field, value });
             }
         }
-        Ok(Action { steer: self.steer.clamp(-1.0, 1.0), throttle_brake: self.throttle_brake.clamp(-1.0, 1.0) })
+        Ok(Action {
+            steer: self.steer.clamp(-1.0, 1.0),
+            throttle_brake: self.throttle_brake.clamp(-1.0, 1.0),
+        })
     }
 }
 
@@ -81,11 +90,20 @@ pub struct Vehicle {
 
 impl Vehicle {
     pub fn new(pose: Pose, params: VehicleParams) -> Vehicle {
-        Vehicle { pose, speed: 0.0, steer_angle: 0.0, params }
+        Vehicle {
+            pose,
+            speed: 0.0,
+            steer_angle: 0.0,
+            params,
+        }
     }
 
     pub fn footprint(&self) -> OrientedBox {
-        OrientedBox { pose: self.pose, length: self.params.length, width: self.params.width }
+        OrientedBox {
+            pose: self.pose,
+            length: self.params.length,
+            width: self.params.width,
+        }
     }
 
     /// Advances one step under a validated action; `grip` scales braking (wet roads).
@@ -105,7 +123,8 @@ impl Vehicle {
             self.speed = (self.speed + accel * h).clamp(0.0, p.top_speed);
             let dir = Vec2::from_angle(self.pose.yaw + beta);
             self.pose.position = self.pose.position + dir * (self.speed * h);
-            self.pose.yaw = crate::geom::wrap_angle(self.pose.yaw + self.speed / lr * beta.sin() * h);
+            self.pose.yaw =
+                crate::geom::wrap_angle(self.pose.yaw + self.speed / lr * beta.sin() * h);
         }
     }
 }
@@ -121,7 +140,10 @@ mod tests {
             v.step(Action::new(0.0, 1.0), 1.0);
         }
         let fast = v.speed;
-        assert!(fast > 10.0 && fast < 20.0, "{fast} m/s after 5 s of full throttle");
+        assert!(
+            fast > 10.0 && fast < 20.0,
+            "{fast} m/s after 5 s of full throttle"
+        );
         assert!(v.pose.position.y.abs() < 1e-4 && v.pose.position.x > 30.0);
         for _ in 0..10 {
             v.step(Action::new(0.0, -1.0), 1.0);
@@ -132,7 +154,10 @@ mod tests {
         for _ in 0..10 {
             r.step(Action::new(1.0, 0.0), 1.0);
         }
-        assert!(r.pose.yaw < -0.5 && r.pose.position.y < 0.0, "steer +1 turns right");
+        assert!(
+            r.pose.yaw < -0.5 && r.pose.position.y < 0.0,
+            "steer +1 turns right"
+        );
     }
 
     #[test]
@@ -140,7 +165,10 @@ mod tests {
         assert!(Action::new(f32::NAN, 0.0).validated().is_err());
         let e = Action::new(0.0, f32::INFINITY).validated().unwrap_err();
         assert!(e.to_string().contains("throttle_brake"));
-        assert_eq!(Action::new(3.0, -2.0).validated().unwrap(), Action::new(1.0, -1.0));
+        assert_eq!(
+            Action::new(3.0, -2.0).validated().unwrap(),
+            Action::new(1.0, -1.0)
+        );
     }
 
     #[test]

@@ -23,8 +23,22 @@ struct Preset {
     sun_altitude_deg: f32,
 }
 
-const fn p(name: &'static str, cloudiness: f32, rain: f32, wetness: f32, puddles: f32, sun: f32) -> Preset {
-    Preset { name, cloudiness, rain, wetness, puddles, sun_altitude_deg: sun }
+const fn p(
+    name: &'static str,
+    cloudiness: f32,
+    rain: f32,
+    wetness: f32,
+    puddles: f32,
+    sun: f32,
+) -> Preset {
+    Preset {
+        name,
+        cloudiness,
+        rain,
+        wetness,
+        puddles,
+        sun_altitude_deg: sun,
+    }
 }
 
 const PRESETS: [Preset; 15] = [
@@ -58,7 +72,11 @@ impl Weather {
     pub const TEST: [Weather; 2] = [Weather(4), Weather(14)];
 
     pub fn from_id(id: u8) -> Result<Weather, SimError> {
-        if (id as usize) < PRESETS.len() { Ok(Weather(id)) } else { Err(SimError::UnknownWeather(id.to_string())) }
+        if (id as usize) < PRESETS.len() {
+            Ok(Weather(id))
+        } else {
+            Err(SimError::UnknownWeather(id.to_string()))
+        }
     }
     pub fn all() -> impl Iterator<Item = Weather> {
         (0..PRESETS.len() as u8).map(Weather)
@@ -99,12 +117,18 @@ impl Weather {
         let c = pr.cloudiness;
         let dark = 1.0 - 0.35 * pr.rain;
         let sky_zenith = mix3(clear_zenith, grey, c).map(|v| v * dark);
-        let sky_horizon = mix3(clear_horizon, mix3(grey, [0.8, 0.8, 0.82], 0.3), c).map(|v| v * dark);
+        let sky_horizon =
+            mix3(clear_horizon, mix3(grey, [0.8, 0.8, 0.82], 0.3), c).map(|v| v * dark);
         let direct = (1.0 - 0.85 * c) * (0.35 + 0.65 * alt.sin());
-        let ambient = mix3([0.30, 0.30, 0.36], [0.48, 0.48, 0.50], c).map(|v| v * dark * (0.6 + 0.4 * warm));
+        let ambient =
+            mix3([0.30, 0.30, 0.36], [0.48, 0.48, 0.50], c).map(|v| v * dark * (0.6 + 0.4 * warm));
         let azimuth = 0.9f32; // the sun stands in the north-east, so shading differs per street
         Look {
-            sun_dir: [alt.cos() * azimuth.cos(), alt.cos() * azimuth.sin(), alt.sin()],
+            sun_dir: [
+                alt.cos() * azimuth.cos(),
+                alt.cos() * azimuth.sin(),
+                alt.sin(),
+            ],
             sun_colour: sun_colour.map(|v| v * direct),
             ambient,
             sky_zenith,
@@ -163,10 +187,19 @@ mod tests {
     #[test]
     fn presets_by_id_and_name() {
         assert_eq!(Weather::from_id(14).unwrap().name(), "SoftRainSunset");
-        assert_eq!("wetcloudynoon".parse::<Weather>().unwrap(), Weather::WET_CLOUDY_NOON);
+        assert_eq!(
+            "wetcloudynoon".parse::<Weather>().unwrap(),
+            Weather::WET_CLOUDY_NOON
+        );
         assert_eq!("6".parse::<Weather>().unwrap(), Weather::HARD_RAIN_NOON);
         assert!(Weather::from_id(15).is_err());
-        assert!("Snow".parse::<Weather>().unwrap_err().to_string().contains("'Snow'"));
+        assert!(
+            "Snow"
+                .parse::<Weather>()
+                .unwrap_err()
+                .to_string()
+                .contains("'Snow'")
+        );
         assert_eq!(Weather::all().count(), 15);
     }
 }

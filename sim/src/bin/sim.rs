@@ -3,7 +3,10 @@
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use sim::benchmark::{self, ConditionResult};
-use sim::{CameraConfig, Condition, Env, EnvConfig, Expert, Frame, NoiseConfig, Renderer, SegFrame, Task, Town, TownId, Weather, picture};
+use sim::{
+    CameraConfig, Condition, Env, EnvConfig, Expert, Frame, NoiseConfig, Renderer, SegFrame, Task,
+    Town, TownId, Weather, picture,
+};
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -87,13 +90,29 @@ enum Command {
 
 fn main() -> Result<()> {
     match Cli::parse().command {
-        Command::Render { town, weather, spawn, width, height, segmentation, out } => {
+        Command::Render {
+            town,
+            weather,
+            spawn,
+            width,
+            height,
+            segmentation,
+            out,
+        } => {
             let town = Town::get(town);
             let pose = town.spawn_point(spawn)?.pose;
             let mut renderer = Renderer::new(&CameraConfig::sized(width, height))?;
             let mut frame = Frame::new(width, height);
             let mut seg = SegFrame::new(width, height);
-            renderer.render(&town, &weather.look(), pose, &[], 0, &mut frame, Some(&mut seg));
+            renderer.render(
+                &town,
+                &weather.look(),
+                pose,
+                &[],
+                0,
+                &mut frame,
+                Some(&mut seg),
+            );
             let img = if segmentation { seg.to_rgb() } else { frame };
             picture::save_png(&img, &out)?;
             println!("wrote {}", out.display());
@@ -105,18 +124,43 @@ fn main() -> Result<()> {
                 map.dot(sp.pose.position, [255, 40, 40], 3);
             }
             map.save(&out).context("drawing the map")?;
-            println!("wrote {} ({} spawn points)", out.display(), town.spawn_points().len());
+            println!(
+                "wrote {} ({} spawn points)",
+                out.display(),
+                town.spawn_points().len()
+            );
         }
-        Command::Drive { task, condition, weather, pose, noise, size, gif, birdseye } => {
+        Command::Drive {
+            task,
+            condition,
+            weather,
+            pose,
+            noise,
+            size,
+            gif,
+            birdseye,
+        } => {
             let count = benchmark::POSES_PER_TASK;
             let ep = benchmark::episodes(task, condition)
                 .into_iter()
                 .find(|e| e.pose == pose && weather.is_none_or(|w| w == e.weather))
                 .ok_or(sim::SimError::PoseOutOfRange { index: pose, count })?;
             let weather = weather.unwrap_or(ep.weather);
-            let mut env = Env::new(EnvConfig { town: condition.town(), weather, camera: Some(CameraConfig::sized(size, size)), ..EnvConfig::default() })?;
+            let mut env = Env::new(EnvConfig {
+                town: condition.town(),
+                weather,
+                camera: Some(CameraConfig::sized(size, size)),
+                ..EnvConfig::default()
+            })?;
             env.reset(ep.spec, ep.seed)?;
-            let mut expert = Expert::new(if noise { NoiseConfig::DATA } else { NoiseConfig::OFF }, ep.seed);
+            let mut expert = Expert::new(
+                if noise {
+                    NoiseConfig::DATA
+                } else {
+                    NoiseConfig::OFF
+                },
+                ep.seed,
+            );
             let mut frames = vec![env.frame().clone()];
             while !env.done() {
                 let a = expert.act(&env).applied;
@@ -142,7 +186,12 @@ fn main() -> Result<()> {
             );
             println!("wrote {} and {}", gif.display(), birdseye.display());
         }
-        Command::Benchmark { task, condition, camera, json } => {
+        Command::Benchmark {
+            task,
+            condition,
+            camera,
+            json,
+        } => {
             let conditions = condition.map_or(Condition::ALL.to_vec(), |c| vec![c]);
             let mut results = Vec::new();
             for c in conditions {
@@ -151,7 +200,8 @@ fn main() -> Result<()> {
                 results.push(r);
             }
             if let Some(path) = json {
-                std::fs::write(&path, serde_json::to_string_pretty(&results)?).with_context(|| format!("writing {}", path.display()))?;
+                std::fs::write(&path, serde_json::to_string_pretty(&results)?)
+                    .with_context(|| format!("writing {}", path.display()))?;
                 println!("wrote {}", path.display());
             }
         }
@@ -161,7 +211,11 @@ fn main() -> Result<()> {
 
 fn run_expert(task: Task, condition: Condition, camera: bool) -> Result<ConditionResult> {
     let camera = camera.then(CameraConfig::default);
-    let mut env = Env::new(EnvConfig { town: condition.town(), camera, ..EnvConfig::default() })?;
+    let mut env = Env::new(EnvConfig {
+        town: condition.town(),
+        camera,
+        ..EnvConfig::default()
+    })?;
     let mut done = Vec::new();
     for ep in benchmark::episodes(task, condition) {
         env.set_weather(ep.weather);

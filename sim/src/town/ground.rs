@@ -41,7 +41,10 @@ impl Surface {
     }
     /// Road surface a car may drive on (lanes, markings, junctions).
     pub fn is_road(self) -> bool {
-        matches!(self, Surface::Lane | Surface::Junction | Surface::CentreLine | Surface::EdgeLine)
+        matches!(
+            self,
+            Surface::Lane | Surface::Junction | Surface::CentreLine | Surface::EdgeLine
+        )
     }
 }
 
@@ -68,23 +71,72 @@ pub struct Building {
     pub colour: [u8; 3],
 }
 
+/// Side of the square tiles the finished map is stored in: 8 x 8 cells, one 64-byte cache line,
+/// so that neighbouring pixels of a frame mostly read the same line.
+const TILE: usize = 8;
+
+/// The ground map. While it is painted, `cells` is row-major; once finished, it is stored in
+/// tiles (see [`GroundMap::index`]).
 #[derive(Clone)]
 pub struct GroundMap {
     pub origin: Vec2,
+    /// Size in cells, multiples of the tile side.
     pub width: usize,
     pub height: usize,
-    pub cells: Vec<u8>,
+    cells: Vec<u8>,
 }
 
 impl GroundMap {
+    /// Position of cell (cx, cy) in the tiled storage.
     #[inline]
-    pub fn code_at(&self, p: Vec2) -> u8 {
-        let cx = ((p.x - self.origin.x) * CELLS_PER_M) as isize;
-        let cy = ((p.y - self.origin.y) * CELLS_PER_M) as isize;
+    pub fn index(&self, cx: usize, cy: usize) -> usize {
+        ((cy / TILE) * (self.width / TILE) + cx / TILE) * (TILE * TILE)
+            + (cy % TILE) * TILE
+            + cx % TILE
+    }
+
+    /// The code of cell (cx, cy), or off-road outside the map.
+    #[inline]
+    pub fn code_at_cell(&self, cx: i32, cy: i32) -> u8 {
         if cx < 0 || cy < 0 || cx as usize >= self.width || cy as usize >= self.height {
             return Surface::Offroad as u8;
         }
-        self.cells[cy as usize * self.width + cx as usize]
+        self.cells[self.index(cx as usize, cy as usize)]
+    }
+
+    /// Like [`GroundMap::code_at_cell`], but reads the map's edge for cells beyond it: the edge
+    /// is always off-road (nothing is painted or built there), and a clamp is cheaper per pixel
+    /// than a branch.
+    #[inline]
+    pub fn code_at_cell_clamped(&self, cx: i32, cy: i32) -> u8 {
+        let cx = cx.clamp(0, self.width as i32 - 1) as usize;
+        let cy = cy.clamp(0, self.height as i32 - 1) as usize;
+        self.cells[self.index(cx, cy)]
+    }
+
+    #[inline]
+    pub fn code_at(&self, p: Vec2) -> u8 {
+        self.code_at_cell(
+            ((p.x - self.origin.x) * CELLS_PER_M) as i32,
+            ((p.y - self.origin.y) * CELLS_PER_M) as i32,
+        )
+    }
+
+    fn edge_is_offroad(&self) -> bool {
+        let (w, h) = (self.width, self.height);
+        (0..w).all(|x| self.cells[x] == 0 && self.cells[(h - 1) * w + x] == 0)
+            && (0..h).all(|y| self.cells[y * w] == 0 && self.cells[y * w + w - 1] == 0)
+    }
+
+    fn into_tiles(mut self) -> GroundMap {
+        let mut tiled = vec![0u8; self.cells.len()];
+        for cy in 0..self.height {
+            for cx in 0..self.width {
+                tiled[self.index(cx, cy)] = self.cells[cy * self.width + cx];
+            }
+        }
+        self.cells = tiled;
+        self
     }
 
     pub fn surface_at(&self, p: Vec2) -> Surface {
@@ -94,7 +146,8 @@ impl GroundMap {
     pub fn bounds(&self) -> Aabb {
         Aabb {
             min: self.origin,
-            max: self.origin + Vec2::new(self.width as f32, self.height as f32) * (1.0 / CELLS_PER_M),
+            max: self.origin
+                + Vec2::new(self.width as f32, self.height as f32) * (1.0 / CELLS_PER_M),
         }
     }
 
@@ -104,7 +157,8 @@ impl GroundMap {
 
     /// Index range of cells overlapping a rectangle (clamped to the map).
     fn cell_range(&self, min: Vec2, max: Vec2) -> (usize, usize, usize, usize) {
-        let c = |v: f32, o: f32, n: usize| (((v - o) * CELLS_PER_M).floor().max(0.0) as usize).min(n);
+        let c =
+            |v: f32, o: f32, n: usize| (((v - o) * CELLS_PER_M).floor().max(0.0) as usize).min(n);
         (
             c(min.x, self.origin.x, self.width),
             c(max.x, self.origin.x, self.width),
@@ -128,12 +182,22 @@ impl GroundMap {
         }
         let origin = lo - Vec2::new(margin, margin);
         let size = hi - lo + Vec2::new(2.0 * margin, 2.0 * margin);
-        let (width, height) = ((size.x * CELLS_PER_M).ceil() as usize, (size.y * CELLS_PER_M).ceil() as usize);
-        let mut map = GroundMap { origin, width, height, cells: vec![Surface::Offroad as u8; width * height] };
+        let round = |v: f32| ((v * CELLS_PER_M).ceil() as usize).div_ceil(TILE) * TILE;
+        let (width, height) = (round(size.x), round(size.y));
+        let mut map = GroundMap {
+            origin,
+            width,
+            height,
+            cells: vec![Surface::Offroad as u8; width * height],
+        };
         map.paint_roads(net, style);
         map.paint_junctions(net, style);
         let buildings = map.place_buildings(net, style);
-        (map, buildings)
+        assert!(
+            map.edge_is_offroad(),
+            "the ground map edge must stay off-road (the renderer clamps to it)"
+        );
+        (map.into_tiles(), buildings)
     }
 
     fn paint_roads(&mut self, net: &Network, style: &TownStyle) {
@@ -187,7 +251,7 @@ impl GroundMap {
                     let (ax, ay) = (d.x.abs(), d.y.abs());
                     let arm_x = j.arms[if d.x >= 0.0 { 0 } else { 2 }];
                     let arm_y = j.arms[if d.y >= 0.0 { 1 } else { 3 }];
-                    let surface = if (ax <= rh && ay <= rh) || (ay <= rh && arm_x) || (ax <= rh && arm_y) {
+                    let surface = if (ay <= rh && (ax <= rh || arm_x)) || (ax <= rh && arm_y) {
                         Surface::Junction
                     } else if ax > rh && ay > rh && arm_x && arm_y {
                         // Rounded curb between two arms.
@@ -204,7 +268,11 @@ impl GroundMap {
                         }
                     } else {
                         // The side of a T junction without an arm: a straight curb and sidewalk.
-                        let across = if !arm_x && ax > rh && (arm_y || ay <= rh) { ax } else { ay };
+                        let across = if !arm_x && ax > rh && (arm_y || ay <= rh) {
+                            ax
+                        } else {
+                            ay
+                        };
                         if across <= rh + style.curb_width {
                             Surface::Curb
                         } else if across <= rh + sw {
@@ -244,7 +312,10 @@ impl GroundMap {
                         let depth = rng.random_range(style.lot_size.0..=style.lot_size.1 * 1.2);
                         let p0 = a + t * s + n * front;
                         let p1 = a + t * (s + width).min(len) + n * (front + depth);
-                        let rect = Aabb { min: Vec2::new(p0.x.min(p1.x), p0.y.min(p1.y)), max: Vec2::new(p0.x.max(p1.x), p0.y.max(p1.y)) };
+                        let rect = Aabb {
+                            min: Vec2::new(p0.x.min(p1.x), p0.y.min(p1.y)),
+                            max: Vec2::new(p0.x.max(p1.x), p0.y.max(p1.y)),
+                        };
                         self.try_build(rect, style, &mut rng, &mut buildings);
                         s += width + style.lot_gap;
                     }
@@ -259,7 +330,10 @@ impl GroundMap {
             while x + style.lot_size.0 < b.max.x {
                 let w = rng.random_range(style.lot_size.0..=style.lot_size.1);
                 let h = rng.random_range(style.lot_size.0..=style.lot_size.1);
-                let rect = Aabb { min: Vec2::new(x, y), max: Vec2::new(x + w, y + h) };
+                let rect = Aabb {
+                    min: Vec2::new(x, y),
+                    max: Vec2::new(x + w, y + h),
+                };
                 self.try_build(rect, style, &mut rng, &mut buildings);
                 x += step;
             }
@@ -268,7 +342,13 @@ impl GroundMap {
         buildings
     }
 
-    fn try_build(&mut self, rect: Aabb, style: &TownStyle, rng: &mut impl rand::Rng, out: &mut Vec<Building>) {
+    fn try_build(
+        &mut self,
+        rect: Aabb,
+        style: &TownStyle,
+        rng: &mut impl rand::Rng,
+        out: &mut Vec<Building>,
+    ) {
         let height = rng.random_range(style.building_height.0..=style.building_height.1);
         let colour = style.building_palette[rng.random_range(0..style.building_palette.len())];
         let sb = Vec2::new(style.setback, style.setback);
@@ -281,7 +361,11 @@ impl GroundMap {
                 self.cells[cy * self.width + cx] = Surface::Building as u8;
             }
         }
-        out.push(Building { rect, height, colour });
+        out.push(Building {
+            rect,
+            height,
+            colour,
+        });
     }
 
     fn all_offroad(&self, min: Vec2, max: Vec2) -> bool {
@@ -289,7 +373,11 @@ impl GroundMap {
             return false;
         }
         let (x0, x1, y0, y1) = self.cell_range(min, max);
-        (y0..y1).all(|cy| self.cells[cy * self.width + x0..cy * self.width + x1].iter().all(|&c| c == 0))
+        (y0..y1).all(|cy| {
+            self.cells[cy * self.width + x0..cy * self.width + x1]
+                .iter()
+                .all(|&c| c == 0)
+        })
     }
 }
 

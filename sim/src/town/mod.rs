@@ -9,7 +9,9 @@ mod polyline;
 pub(crate) mod route;
 mod style;
 
-pub use ground::{Building, CELLS_PER_M, GroundMap, Surface, lane_heading, opposite, quantize_heading};
+pub use ground::{
+    Building, CELLS_PER_M, GroundMap, Surface, lane_heading, opposite, quantize_heading,
+};
 pub use network::{Connector, Junction, Lane, Network, Road, SpawnPoint, Turn};
 pub use polyline::{Polyline, Projection};
 pub use route::Route;
@@ -39,7 +41,9 @@ impl Town {
     /// The town, built on first use and shared afterwards.
     pub fn get(id: TownId) -> Arc<Town> {
         static CACHE: [OnceLock<Arc<Town>>; 2] = [OnceLock::new(), OnceLock::new()];
-        CACHE[id as usize].get_or_init(|| Arc::new(Town::build(id))).clone()
+        CACHE[id as usize]
+            .get_or_init(|| Arc::new(Town::build(id)))
+            .clone()
     }
 
     pub fn by_name(name: &str) -> Result<Arc<Town>, SimError> {
@@ -55,14 +59,24 @@ impl Town {
         let buckets_y = ((bounds.max.y - bounds.min.y) / BUCKET).ceil() as usize;
         let mut buckets = vec![Vec::new(); buckets_x * buckets_y];
         for (i, b) in buildings.iter().enumerate() {
-            let (x0, x1, y0, y1) = bucket_range(&bounds, b.rect.min, b.rect.max, buckets_x, buckets_y);
+            let (x0, x1, y0, y1) =
+                bucket_range(&bounds, b.rect.min, b.rect.max, buckets_x, buckets_y);
             for by in y0..=y1 {
                 for bx in x0..=x1 {
                     buckets[by * buckets_x + bx].push(i as u32);
                 }
             }
         }
-        Town { id, style: bp.style, network, ground, buildings, buckets, buckets_x, buckets_y }
+        Town {
+            id,
+            style: bp.style,
+            network,
+            ground,
+            buildings,
+            buckets,
+            buckets_x,
+            buckets_y,
+        }
     }
 
     pub fn spawn_points(&self) -> &[network::SpawnPoint] {
@@ -70,11 +84,14 @@ impl Town {
     }
 
     pub fn spawn_point(&self, index: usize) -> Result<&network::SpawnPoint, SimError> {
-        self.network.spawn_points.get(index).ok_or_else(|| SimError::SpawnOutOfRange {
-            town: self.id.to_string(),
-            index,
-            count: self.network.spawn_points.len(),
-        })
+        self.network
+            .spawn_points
+            .get(index)
+            .ok_or_else(|| SimError::SpawnOutOfRange {
+                town: self.id.to_string(),
+                index,
+                count: self.network.spawn_points.len(),
+            })
     }
 
     /// Indices of the buildings that may lie within `radius` of `p`, each once, in index order.
@@ -93,7 +110,13 @@ impl Town {
     }
 }
 
-fn bucket_range(bounds: &Aabb, min: Vec2, max: Vec2, nx: usize, ny: usize) -> (usize, usize, usize, usize) {
+fn bucket_range(
+    bounds: &Aabb,
+    min: Vec2,
+    max: Vec2,
+    nx: usize,
+    ny: usize,
+) -> (usize, usize, usize, usize) {
     let f = |v: f32, o: f32, n: usize| (((v - o) / BUCKET).floor().max(0.0) as usize).min(n - 1);
     (
         f(min.x, bounds.min.x, nx),
@@ -113,10 +136,29 @@ mod tests {
         let (a, b) = (Town::get(TownId::Town01), Town::get(TownId::Town02));
         assert!(a.ground.width * a.ground.height > 2 * b.ground.width * b.ground.height);
         for t in [&a, &b] {
-            let four = t.network.junctions.iter().filter(|j| j.arms.iter().all(|&x| x)).count();
-            let three = t.network.junctions.iter().filter(|j| j.arms.iter().filter(|&&x| x).count() == 3).count();
-            assert!(four >= 1 && three >= 2, "{}: {four} four-way and {three} T junctions", t.id);
-            assert!(t.buildings.len() > 40, "{} has {} buildings", t.id, t.buildings.len());
+            let four = t
+                .network
+                .junctions
+                .iter()
+                .filter(|j| j.arms.iter().all(|&x| x))
+                .count();
+            let three = t
+                .network
+                .junctions
+                .iter()
+                .filter(|j| j.arms.iter().filter(|&&x| x).count() == 3)
+                .count();
+            assert!(
+                four >= 1 && three >= 2,
+                "{}: {four} four-way and {three} T junctions",
+                t.id
+            );
+            assert!(
+                t.buildings.len() > 40,
+                "{} has {} buildings",
+                t.id,
+                t.buildings.len()
+            );
             assert!(t.spawn_points().len() > 40);
             // Every lane can be left at its end: no dead ends.
             assert!(t.network.lane_out.iter().all(|o| !o.is_empty()));
@@ -130,8 +172,16 @@ mod tests {
             let t = Town::get(id);
             for sp in t.spawn_points() {
                 let code = t.ground.code_at(sp.pose.position);
-                assert_eq!(Surface::from_code(code), Surface::Lane, "{id} spawn at {:?}", sp.pose);
-                assert!(!opposite(lane_heading(code).unwrap(), quantize_heading(sp.pose.yaw)));
+                assert_eq!(
+                    Surface::from_code(code),
+                    Surface::Lane,
+                    "{id} spawn at {:?}",
+                    sp.pose
+                );
+                assert!(!opposite(
+                    lane_heading(code).unwrap(),
+                    quantize_heading(sp.pose.yaw)
+                ));
             }
         }
     }
@@ -140,17 +190,27 @@ mod tests {
     fn footprint_in_lane_touches_no_sidewalk() {
         let t = Town::get(TownId::Town01);
         let sp = t.spawn_points()[3];
-        let fp = OrientedBox { pose: sp.pose, length: 4.5, width: 2.0 };
+        let fp = OrientedBox {
+            pose: sp.pose,
+            length: 4.5,
+            width: 2.0,
+        };
         let mut pts = Vec::new();
         fp.sample_points(0.25, &mut pts);
         assert!(pts.iter().all(|&p| t.ground.surface_at(p).is_road()));
-        let moved = Pose { position: sp.pose.to_world(Vec2::new(0.0, -t.style.lane_width)), ..sp.pose };
+        let moved = Pose {
+            position: sp.pose.to_world(Vec2::new(0.0, -t.style.lane_width)),
+            ..sp.pose
+        };
         assert_ne!(t.ground.surface_at(moved.position), Surface::Lane);
     }
 
     #[test]
     fn unknown_town_is_a_clear_error() {
         let err = Town::by_name("Town07").err().unwrap();
-        assert_eq!(err.to_string(), "unknown town 'Town07': expected Town01 or Town02");
+        assert_eq!(
+            err.to_string(),
+            "unknown town 'Town07': expected Town01 or Town02"
+        );
     }
 }

@@ -103,14 +103,20 @@ impl Network {
         let mut junction_of = vec![usize::MAX; pos.len()];
         let mut junctions = Vec::new();
         for (n, nb) in adj.iter().enumerate() {
-            assert!(nb.is_empty() || nb.len() >= 2, "blueprint node {n} is a dead end");
+            assert!(
+                nb.is_empty() || nb.len() >= 2,
+                "blueprint node {n} is a dead end"
+            );
             if nb.len() >= 3 {
                 let mut arms = [false; 4];
                 for &m in nb {
                     arms[arm_index(dir(n, m))] = true;
                 }
                 junction_of[n] = junctions.len();
-                junctions.push(Junction { center: pos[n], arms });
+                junctions.push(Junction {
+                    center: pos[n],
+                    arms,
+                });
             }
         }
         let style = &bp.style;
@@ -132,9 +138,15 @@ impl Network {
                 let mut path = vec![n, first];
                 while junction_of[*path.last().unwrap()] == usize::MAX {
                     let (prev, cur) = (path[path.len() - 2], path[path.len() - 1]);
-                    let next = *adj[cur].iter().find(|&&m| m != prev).expect("degree-2 node");
+                    let next = *adj[cur]
+                        .iter()
+                        .find(|&&m| m != prev)
+                        .expect("degree-2 node");
                     path.push(next);
-                    assert!(path.len() <= pos.len() + 1, "blueprint ring without a junction at node {n}");
+                    assert!(
+                        path.len() <= pos.len() + 1,
+                        "blueprint ring without a junction at node {n}"
+                    );
                 }
                 let k = path.len();
                 seen.insert((n, first));
@@ -155,15 +167,29 @@ impl Network {
                     }
                 }
                 pts.push(pos[path[k - 1]] - dir(path[k - 2], path[k - 1]) * jh);
-                roads.push(Road { centre: Polyline::new(pts), from: j, to: junction_of[path[k - 1]] });
+                roads.push(Road {
+                    centre: Polyline::new(pts),
+                    from: j,
+                    to: junction_of[path[k - 1]],
+                });
             }
         }
 
         let half_lane = style.lane_width / 2.0;
         let mut lanes = Vec::new();
         for (i, road) in roads.iter().enumerate() {
-            lanes.push(Lane { path: road.centre.offset(-half_lane), road: i, from: road.from, to: road.to });
-            lanes.push(Lane { path: road.centre.reversed().offset(-half_lane), road: i, from: road.to, to: road.from });
+            lanes.push(Lane {
+                path: road.centre.offset(-half_lane),
+                road: i,
+                from: road.from,
+                to: road.to,
+            });
+            lanes.push(Lane {
+                path: road.centre.reversed().offset(-half_lane),
+                road: i,
+                from: road.to,
+                to: road.from,
+            });
         }
 
         let mut connectors = Vec::new();
@@ -174,7 +200,10 @@ impl Network {
                     if lin.road == lout.road {
                         continue; // no U-turns
                     }
-                    let (p, din) = (*lin.path.points.last().unwrap(), lin.path.tangent_at(lin.path.length()));
+                    let (p, din) = (
+                        *lin.path.points.last().unwrap(),
+                        lin.path.tangent_at(lin.path.length()),
+                    );
                     let (q, dout) = (lout.path.points[0], lout.path.tangent_at(0.0));
                     let turn = if din.dot(dout) > 0.7 {
                         Turn::Straight
@@ -188,11 +217,20 @@ impl Network {
                             let l = p.distance(q) / 3.0;
                             (l, l)
                         }
-                        _ => (0.5523 * (q - p).dot(din).abs(), 0.5523 * (q - p).dot(dout).abs()),
+                        _ => (
+                            0.5523 * (q - p).dot(din).abs(),
+                            0.5523 * (q - p).dot(dout).abs(),
+                        ),
                     };
                     let pts = cubic_bezier(p, p + din * k1, q - dout * k2, q, 16);
                     lane_out[li].push(connectors.len());
-                    connectors.push(Connector { path: Polyline::new(pts), junction: j, from_lane: li, to_lane: lo, turn });
+                    connectors.push(Connector {
+                        path: Polyline::new(pts),
+                        junction: j,
+                        from_lane: li,
+                        to_lane: lo,
+                        turn,
+                    });
                 }
             }
         }
@@ -201,11 +239,21 @@ impl Network {
         for (li, lane) in lanes.iter().enumerate() {
             let mut s = SPAWN_CLEAR_START;
             while s <= lane.path.length() - SPAWN_CLEAR_END {
-                let pose = Pose { position: lane.path.point_at(s), yaw: lane.path.tangent_at(s).angle() };
+                let pose = Pose {
+                    position: lane.path.point_at(s),
+                    yaw: lane.path.tangent_at(s).angle(),
+                };
                 spawn_points.push(SpawnPoint { lane: li, s, pose });
                 s += SPAWN_SPACING;
             }
         }
-        Network { junctions, roads, lanes, connectors, lane_out, spawn_points }
+        Network {
+            junctions,
+            roads,
+            lanes,
+            connectors,
+            lane_out,
+            spawn_points,
+        }
     }
 }

@@ -61,7 +61,11 @@ impl Polyline {
         let s = s.clamp(0.0, self.length());
         let i = self.segment_at(s);
         let len = self.cum[i + 1] - self.cum[i];
-        let t = if len > 0.0 { (s - self.cum[i]) / len } else { 0.0 };
+        let t = if len > 0.0 {
+            (s - self.cum[i]) / len
+        } else {
+            0.0
+        };
         self.points[i].lerp(self.points[i + 1], t)
     }
 
@@ -78,9 +82,16 @@ impl Polyline {
     pub fn project_window(&self, p: Vec2, s_lo: f32, s_hi: f32) -> Projection {
         let n = self.points.len();
         if n < 2 {
-            return Projection { s: 0.0, lateral: 0.0, segment: 0 };
+            return Projection {
+                s: 0.0,
+                lateral: 0.0,
+                segment: 0,
+            };
         }
-        let (first, last) = (self.segment_at(s_lo.max(0.0)), self.segment_at(s_hi.min(self.length())));
+        let (first, last) = (
+            self.segment_at(s_lo.max(0.0)),
+            self.segment_at(s_hi.min(self.length())),
+        );
         let mut best = (f32::INFINITY, 0.0, first);
         for i in first..=last {
             let (a, b) = (self.points[i], self.points[i + 1]);
@@ -91,7 +102,11 @@ impl Polyline {
         }
         let (a, b) = (self.points[best.2], self.points[best.2 + 1]);
         let side = (b - a).cross(p - a).signum();
-        Projection { s: best.1, lateral: side * best.0, segment: best.2 }
+        Projection {
+            s: best.1,
+            lateral: side * best.0,
+            segment: best.2,
+        }
     }
 
     pub fn project(&self, p: Vec2) -> Projection {
@@ -160,7 +175,11 @@ mod tests {
 
     #[test]
     fn length_point_and_projection() {
-        let pl = Polyline::new(vec![Vec2::new(0.0, 0.0), Vec2::new(10.0, 0.0), Vec2::new(10.0, 5.0)]);
+        let pl = Polyline::new(vec![
+            Vec2::new(0.0, 0.0),
+            Vec2::new(10.0, 0.0),
+            Vec2::new(10.0, 5.0),
+        ]);
         assert_eq!(pl.length(), 15.0);
         let p = pl.point_at(12.0);
         assert!((p.x - 10.0).abs() < 1e-5 && (p.y - 2.0).abs() < 1e-5);
@@ -177,7 +196,11 @@ mod tests {
         assert!((right.points[0].y + 1.5).abs() < 1e-6);
         let s = pl.slice(2.0, 7.0);
         assert!((s.length() - 5.0).abs() < 1e-5);
-        let l = Polyline::new(vec![Vec2::new(0.0, 0.0), Vec2::new(10.0, 0.0), Vec2::new(10.0, 10.0)]);
+        let l = Polyline::new(vec![
+            Vec2::new(0.0, 0.0),
+            Vec2::new(10.0, 0.0),
+            Vec2::new(10.0, 10.0),
+        ]);
         assert!((l.turning(0.0, 20.0) - std::f32::consts::FRAC_PI_2).abs() < 1e-5);
     }
 }

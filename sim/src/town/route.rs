@@ -34,9 +34,14 @@ pub(crate) struct Search {
 }
 
 /// Total order on costs for the heap (costs are finite, non-negative lengths).
-#[derive(PartialEq, PartialOrd)]
+#[derive(PartialEq)]
 struct Cost(f32);
 impl Eq for Cost {}
+impl PartialOrd for Cost {
+    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(o))
+    }
+}
 impl Ord for Cost {
     fn cmp(&self, o: &Self) -> std::cmp::Ordering {
         self.0.total_cmp(&o.0)
@@ -51,7 +56,11 @@ impl Town {
         let (mut dist, mut via) = (vec![f32::INFINITY; n], vec![usize::MAX; n]);
         let mut heap = BinaryHeap::new();
         let to_end = net.lanes[sp.lane].path.length() - sp.s;
-        let relax = |lane: usize, base: f32, dist: &mut Vec<f32>, via: &mut Vec<usize>, heap: &mut BinaryHeap<_>| {
+        let relax = |lane: usize,
+                     base: f32,
+                     dist: &mut Vec<f32>,
+                     via: &mut Vec<usize>,
+                     heap: &mut BinaryHeap<_>| {
             for &c in &net.lane_out[lane] {
                 let con = &net.connectors[c];
                 let d = base + con.path.length();
@@ -67,14 +76,23 @@ impl Town {
             if d > dist[lane] {
                 continue;
             }
-            relax(lane, d + net.lanes[lane].path.length(), &mut dist, &mut via, &mut heap);
+            relax(
+                lane,
+                d + net.lanes[lane].path.length(),
+                &mut dist,
+                &mut via,
+                &mut heap,
+            );
         }
         Search { dist, via }
     }
 
     /// Length (m) of the shortest route from spawn point `start` to `goal`, from a finished search.
     pub(crate) fn route_length(&self, search: &Search, start: usize, goal: usize) -> f32 {
-        let (a, b) = (&self.network.spawn_points[start], &self.network.spawn_points[goal]);
+        let (a, b) = (
+            &self.network.spawn_points[start],
+            &self.network.spawn_points[goal],
+        );
         if a.lane == b.lane && b.s > a.s {
             return b.s - a.s;
         }
@@ -92,7 +110,11 @@ impl Town {
         }
         let search = self.search(start);
         if !search.dist[b.lane].is_finite() {
-            return Err(SimError::NoRoute { town: self.id.to_string(), start, goal });
+            return Err(SimError::NoRoute {
+                town: self.id.to_string(),
+                start,
+                goal,
+            });
         }
         let (mut lanes, mut cons) = (vec![b.lane], Vec::new());
         let mut lane = b.lane;
@@ -118,7 +140,11 @@ impl Town {
         for (i, &l) in lanes.iter().enumerate() {
             let lane = &net.lanes[l].path;
             let from = if i == 0 { s0 } else { 0.0 };
-            let to = if i + 1 == lanes.len() { s1 } else { lane.length() };
+            let to = if i + 1 == lanes.len() {
+                s1
+            } else {
+                lane.length()
+            };
             turns += (lane.turning(from, to) / std::f32::consts::FRAC_PI_4).floor() as usize / 2;
             path.extend(&lane.slice(from, to));
             if let Some(&c) = cons.get(i) {
@@ -126,7 +152,12 @@ impl Town {
                 turns += (net.connectors[c].turn != Turn::Straight) as usize;
             }
         }
-        Route { path, lanes: lanes.to_vec(), connectors: cons.to_vec(), turns }
+        Route {
+            path,
+            lanes: lanes.to_vec(),
+            connectors: cons.to_vec(),
+            turns,
+        }
     }
 }
 
@@ -138,7 +169,9 @@ mod tests {
     fn route_within_one_lane_is_the_gap_between_spawn_points() {
         let t = Town::get(TownId::Town01);
         let sps = t.spawn_points();
-        let i = (0..sps.len() - 1).find(|&i| sps[i].lane == sps[i + 1].lane).unwrap();
+        let i = (0..sps.len() - 1)
+            .find(|&i| sps[i].lane == sps[i + 1].lane)
+            .unwrap();
         let r = t.plan(i, i + 1).unwrap();
         assert!((r.length_m() - 25.0).abs() < 0.01, "{}", r.length_m());
         assert_eq!(r.turns, 0);
@@ -151,7 +184,10 @@ mod tests {
             let n = t.spawn_points().len();
             for (a, b) in [(0, n - 1), (n / 3, n / 2), (n - 2, 1), (5, 4)] {
                 let r = t.plan(a, b).unwrap();
-                let (pa, pb) = (t.spawn_points()[a].pose.position, t.spawn_points()[b].pose.position);
+                let (pa, pb) = (
+                    t.spawn_points()[a].pose.position,
+                    t.spawn_points()[b].pose.position,
+                );
                 assert!(r.length_m() + 0.01 >= pa.distance(pb));
                 let search = t.search(a);
                 assert!((t.route_length(&search, a, b) - r.length_m()).abs() < 0.5);
@@ -165,7 +201,9 @@ mod tests {
     fn going_backwards_needs_a_loop_around_the_block() {
         let t = Town::get(TownId::Town02);
         let sps = t.spawn_points();
-        let i = (0..sps.len() - 1).find(|&i| sps[i].lane == sps[i + 1].lane).unwrap();
+        let i = (0..sps.len() - 1)
+            .find(|&i| sps[i].lane == sps[i + 1].lane)
+            .unwrap();
         let r = t.plan(i + 1, i).unwrap();
         assert!(r.length_m() > 100.0, "{}", r.length_m());
         assert!(r.turns >= 2);

@@ -90,17 +90,24 @@ pub struct Blueprint {
     pub style: TownStyle,
 }
 
-fn grid(xs: &[f32], ys: &[f32], edges: &[((usize, usize), (usize, usize))]) -> (Vec<(f32, f32)>, Vec<(usize, usize)>) {
-    let nodes = ys.iter().flat_map(|&y| xs.iter().map(move |&x| (x, y))).collect();
-    let id = |(c, r): (usize, usize)| r * xs.len() + c;
+fn grid(xs: &[f32], ys: &[f32], edges: &[Edge]) -> (Vec<(f32, f32)>, Vec<Cell>) {
+    let nodes = ys
+        .iter()
+        .flat_map(|&y| xs.iter().map(move |&x| (x, y)))
+        .collect();
+    let id = |(c, r): Cell| r * xs.len() + c;
     (nodes, edges.iter().map(|&(a, b)| (id(a), id(b))).collect())
 }
 
+/// A grid node by (column, row), and an edge between two of them.
+type Cell = (usize, usize);
+type Edge = (Cell, Cell);
+
 /// Horizontal edges along row `r` from column `c0` to `c1` and vertical ones along column `c`.
-fn row(r: usize, c0: usize, c1: usize) -> Vec<((usize, usize), (usize, usize))> {
+fn row(r: usize, c0: usize, c1: usize) -> Vec<Edge> {
     (c0..c1).map(|c| ((c, r), (c + 1, r))).collect()
 }
-fn col(c: usize, r0: usize, r1: usize) -> Vec<((usize, usize), (usize, usize))> {
+fn col(c: usize, r0: usize, r1: usize) -> Vec<Edge> {
     (r0..r1).map(|r| ((c, r), (c, r + 1))).collect()
 }
 
@@ -142,7 +149,13 @@ pub fn blueprint(town: TownId) -> Blueprint {
                     sidewalk: [158, 154, 148],
                     curb: [190, 188, 182],
                     ground: [78, 112, 56],
-                    building_palette: &[[150, 72, 56], [170, 98, 70], [196, 170, 130], [120, 60, 50], [160, 140, 120]],
+                    building_palette: &[
+                        [150, 72, 56],
+                        [170, 98, 70],
+                        [196, 170, 130],
+                        [120, 60, 50],
+                        [160, 140, 120],
+                    ],
                     building_height: (9.0, 26.0),
                     lot_size: (14.0, 24.0),
                     lot_gap: 3.0,
@@ -187,7 +200,13 @@ pub fn blueprint(town: TownId) -> Blueprint {
                     sidewalk: [150, 104, 92],
                     curb: [200, 196, 188],
                     ground: [120, 104, 76],
-                    building_palette: &[[232, 226, 210], [214, 196, 170], [180, 200, 210], [230, 210, 180], [200, 214, 190]],
+                    building_palette: &[
+                        [232, 226, 210],
+                        [214, 196, 170],
+                        [180, 200, 210],
+                        [230, 210, 180],
+                        [200, 214, 190],
+                    ],
                     building_height: (5.0, 12.0),
                     lot_size: (10.0, 15.0),
                     lot_gap: 2.5,

@@ -1,0 +1,340 @@
+//! End-to-end behaviour of the simulator: determinism, the CoRL2017 rules, the expert, weathers.
+
+use sim::benchmark::{self, episodes, poses};
+use sim::{
+    Action, CameraConfig, Condition, Env, EnvConfig, EpisodeSpec, Expert, NoiseConfig, Outcome,
+    SegClass, SimError, Task, TownId, Weather,
+};
+
+fn spec(task: Task, town: TownId, pose: usize) -> EpisodeSpec {
+    let (start, goal) = poses(town, task)[pose];
+    EpisodeSpec {
+        start,
+        goal,
+        traffic: task.traffic(town),
+    }
+}
+
+fn camera(size: usize) -> EnvConfig {
+    EnvConfig {
+        camera: Some(CameraConfig::sized(size, size)),
+        ..EnvConfig::default()
+    }
+}
+
+/// Every frame and every pose (x, y, yaw) of a drive.
+type Drive = (Vec<Vec<u8>>, Vec<(f32, f32, f32)>);
+
+/// Drives the noisy expert for `steps` steps and returns every frame and pose.
+fn drive(seed: u64, steps: usize) -> Drive {
+    let mut env = Env::new(EnvConfig {
+        weather: Weather::HARD_RAIN_NOON,
+        ..camera(48)
+    })
+    .unwrap();
+    env.reset(spec(Task::NavigationDynamic, TownId::Town01, 3), seed)
+        .unwrap();
+    let mut expert = Expert::new(NoiseConfig::DATA, seed);
+    let (mut frames, mut poses) = (vec![env.frame().rgb.clone()], Vec::new());
+    for _ in 0..steps {
+        if env.done() {
+            break;
+        }
+        let a = expert.act(&env).applied;
+        let m = env.step(a).unwrap().measurements;
+        frames.push(env.frame().rgb.clone());
+        poses.push((m.pose.position.x, m.pose.position.y, m.pose.yaw));
+    }
+    (frames, poses)
+}
+
+#[test]
+fn same_seed_same_frames_and_trajectory() {
+    let a = drive(11, 150);
+    let b = drive(11, 150);
+    assert_eq!(a.1, b.1);
+    assert!(
+        a.0 == b.0,
+        "frames differ between two runs with the same seed"
+    );
+    let c = drive(12, 150);
+    assert_ne!(
+        a.0, c.0,
+        "another seed should move the traffic and the rain"
+    );
+}
+
+#[test]
+fn the_expert_succeeds_on_straight_in_all_four_conditions() {
+    for condition in Condition::ALL {
+        let mut env = Env::new(EnvConfig {
+            town: condition.town(),
+            camera: None,
+            ..EnvConfig::default()
+        })
+        .unwrap();
+        let mut failures = Vec::new();
+        for ep in episodes(Task::Straight, condition) {
+            env.set_weather(ep.weather);
+            env.reset(ep.spec, ep.seed).unwrap();
+            let mut expert = Expert::new(NoiseConfig::OFF, ep.seed);
+            while !env.done() {
+                let a = expert.act(&env).applied;
+                env.step(a).unwrap();
+            }
+            let s = env.summary().unwrap();
+            if !s.success || s.offroad_infractions + s.otherlane_infractions > 0 {
+                failures.push((ep.weather, ep.pose, s.outcome));
+            }
+        }
+        assert!(failures.is_empty(), "{}: {failures:?}", condition.name());
+    }
+}
+
+#[test]
+fn the_noisy_expert_drifts_and_recovers() {
+    let mut env = Env::new(EnvConfig {
+        camera: None,
+        ..EnvConfig::default()
+    })
+    .unwrap();
+    let (mut successes, mut max_offset) = (0, 0.0f32);
+    for pose in 0..10 {
+        env.reset(spec(Task::Navigation, TownId::Town01, pose), pose as u64)
+            .unwrap();
+        let mut expert = Expert::new(NoiseConfig::DATA, pose as u64);
+        while !env.done() {
+            let a = expert.act(&env);
+            let m = env.step(a.applied).unwrap().measurements;
+            max_offset = max_offset.max(m.lane_offset_m.abs());
+        }
+        successes += env.summary().unwrap().success as usize;
+    }
+    assert!(successes >= 9, "{successes}/10");
+    assert!(
+        max_offset > 0.3,
+        "noise should push the car off the lane centre ({max_offset} m)"
+    );
+}
+
+#[test]
+fn standing_still_times_out_at_the_corl2017_limit() {
+    let mut env = Env::new(EnvConfig {
+        camera: None,
+        ..EnvConfig::default()
+    })
+    .unwrap();
+    env.reset(spec(Task::Straight, TownId::Town01, 0), 0)
+        .unwrap();
+    let route_km = env.route().unwrap().length_m() / 1000.0;
+    let limit_s = route_km / 10.0 * 3600.0 + 10.0;
+    let mut steps = 0;
+    let last = loop {
+        let r = env.step(Action::new(0.0, -1.0)).unwrap();
+        steps += 1;
+        if r.terminated || r.truncated {
+            break r;
+        }
+    };
+    assert!(last.truncated && !last.terminated);
+    assert_eq!(last.outcome, Some(Outcome::TimeOut));
+    assert_eq!(steps, (limit_s / sim::DT).ceil() as usize);
+    assert!(matches!(
+        env.step(Action::default()),
+        Err(SimError::EpisodeNotRunning)
+    ));
+}
+
+#[test]
+fn the_return_telescopes_to_eq1_over_the_episode() {
+    let mut env = Env::new(EnvConfig {
+        camera: None,
+        ..EnvConfig::default()
+    })
+    .unwrap();
+    env.reset(spec(Task::OneTurn, TownId::Town01, 2), 0)
+        .unwrap();
+    let first = *env.measurements().unwrap();
+    let mut expert = Expert::new(NoiseConfig::DATA, 5);
+    let mut total = 0.0f64;
+    while !env.done() {
+        let a = expert.act(&env).applied;
+        total += env.step(a).unwrap().reward as f64;
+    }
+    let last = *env.measurements().unwrap();
+    let expect = 1000.0 * (first.distance_to_goal_km - last.distance_to_goal_km)
+        + 0.05 * (last.speed_kmh - first.speed_kmh)
+        - 2.0 * (last.offroad - first.offroad)
+        - 2.0 * (last.otherlane - first.otherlane);
+    assert!((total - expect as f64).abs() < 0.05, "{total} vs {expect}");
+    let s = env.summary().unwrap();
+    assert!(s.success && s.final_distance_km < 0.003, "{s:?}");
+    assert!((s.return_ as f64 - total).abs() < 0.05);
+}
+
+#[test]
+fn driving_into_a_building_is_a_collision_that_ends_the_episode_by_default() {
+    for end_on_collision in [true, false] {
+        let mut env = Env::new(EnvConfig {
+            camera: None,
+            end_on_collision,
+            ..EnvConfig::default()
+        })
+        .unwrap();
+        env.reset(spec(Task::Straight, TownId::Town01, 0), 0)
+            .unwrap();
+        let mut hit = None;
+        // Turn right off the road, then drive straight on into the buildings.
+        for i in 0..300 {
+            let r = env
+                .step(if i < 12 {
+                    Action::new(1.0, 0.6)
+                } else {
+                    Action::new(0.0, 0.5)
+                })
+                .unwrap();
+            if let Some(c) = r.measurements.collision {
+                hit = Some((c, r.outcome));
+                break;
+            }
+        }
+        let (c, outcome) = hit.expect("turning right off the road drives into the buildings");
+        assert_eq!(c.kind, sim::measure::CollisionKind::Other);
+        assert!(c.intensity > 0.0);
+        assert_eq!(outcome.is_some(), end_on_collision);
+        assert_eq!(env.summary().unwrap().collisions_other, 1);
+    }
+}
+
+#[test]
+fn bad_input_gives_clear_errors() {
+    let mut env = Env::new(EnvConfig {
+        camera: None,
+        ..EnvConfig::default()
+    })
+    .unwrap();
+    assert!(matches!(
+        env.step(Action::default()),
+        Err(SimError::EpisodeNotRunning)
+    ));
+    let err = env
+        .reset(
+            EpisodeSpec {
+                start: 100_000,
+                goal: 0,
+                traffic: Default::default(),
+            },
+            0,
+        )
+        .unwrap_err();
+    assert!(
+        err.to_string()
+            .contains("spawn point 100000 is out of range"),
+        "{err}"
+    );
+    env.reset(spec(Task::Straight, TownId::Town01, 0), 0)
+        .unwrap();
+    let err = env.step(Action::new(f32::NAN, 0.5)).unwrap_err();
+    assert!(err.to_string().contains("steer is NaN"), "{err}");
+    assert!(
+        Env::new(EnvConfig {
+            camera: Some(CameraConfig::sized(2, 2)),
+            ..EnvConfig::default()
+        })
+        .is_err()
+    );
+}
+
+/// Mean absolute difference per channel (0..255) between two frames.
+fn distance(a: &[u8], b: &[u8]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(&x, &y)| (x as f64 - y as f64).abs())
+        .sum::<f64>()
+        / a.len() as f64
+}
+
+#[test]
+fn test_weathers_differ_from_every_training_weather() {
+    let frames = |w: Weather| -> Vec<u8> {
+        let mut env = Env::new(EnvConfig {
+            weather: w,
+            ..camera(64)
+        })
+        .unwrap();
+        let mut all = Vec::new();
+        for pose in [0, 5, 10] {
+            env.reset(spec(Task::Straight, TownId::Town01, pose), 1)
+                .unwrap();
+            all.extend_from_slice(&env.frame().rgb);
+        }
+        all
+    };
+    let train: Vec<_> = Weather::TRAIN.iter().map(|&w| (w, frames(w))).collect();
+    for &test in &Weather::TEST {
+        let t = frames(test);
+        for (w, f) in &train {
+            let d = distance(&t, f);
+            assert!(d > 6.0, "{test} is too close to {w}: {d:.1}");
+        }
+    }
+}
+
+#[test]
+fn segmentation_sees_road_sky_and_buildings_where_the_camera_does() {
+    let mut env = Env::new(EnvConfig {
+        segmentation: true,
+        ..camera(64)
+    })
+    .unwrap();
+    env.reset(spec(Task::Straight, TownId::Town02, 4), 0)
+        .unwrap();
+    let seg = env.segmentation().unwrap();
+    let count = |c: SegClass| seg.classes.iter().filter(|&&x| x == c as u8).count();
+    assert!(count(SegClass::Road) > 64 * 64 / 5);
+    assert!(count(SegClass::Sky) > 64 && count(SegClass::Building) > 64);
+    // The bottom row is the road just ahead; the top row is sky or building.
+    assert!(seg.classes[63 * 64 + 32] == SegClass::Road as u8);
+    assert!([SegClass::Sky as u8, SegClass::Building as u8].contains(&seg.classes[32]));
+}
+
+#[test]
+fn dynamic_episodes_put_other_road_users_in_view() {
+    let mut env = Env::new(EnvConfig {
+        segmentation: true,
+        ..camera(64)
+    })
+    .unwrap();
+    let mut seen = [0usize; 2];
+    for pose in 0..5 {
+        env.reset(
+            spec(Task::NavigationDynamic, TownId::Town01, pose),
+            pose as u64,
+        )
+        .unwrap();
+        let mut expert = Expert::new(NoiseConfig::OFF, 0);
+        for _ in 0..200 {
+            if env.done() {
+                break;
+            }
+            let a = expert.act(&env).applied;
+            env.step(a).unwrap();
+            let seg = env.segmentation().unwrap();
+            seen[0] += seg
+                .classes
+                .iter()
+                .filter(|&&c| c == SegClass::Vehicle as u8)
+                .count();
+            seen[1] += seg
+                .classes
+                .iter()
+                .filter(|&&c| c == SegClass::Pedestrian as u8)
+                .count();
+        }
+    }
+    assert!(
+        seen[0] > 100 && seen[1] > 10,
+        "vehicle and pedestrian pixels seen: {seen:?}"
+    );
+    assert_eq!(benchmark::POSES_PER_TASK, 25);
+}
