@@ -42,10 +42,34 @@ impl Policy {
         advance(&self.bundle, &self.controller, &mut self.state, &z, 0)
     }
 
+    /// [`Policy::step`] on a simulator frame, checking its size first.
+    pub fn step_frame(&mut self, frame: &sim::Frame) -> Result<Action> {
+        check_frame(&self.bundle, frame)?;
+        self.step(&frame.rgb)
+    }
+
     /// The LSTM state carried between steps.
     pub fn state(&self) -> &LstmState {
         &self.state
     }
+}
+
+impl From<Action> for sim::Action {
+    fn from(a: Action) -> Self {
+        sim::Action::new(a.steer, a.throttle_brake)
+    }
+}
+
+/// A clear error when the camera does not render at the bundle's size.
+fn check_frame(bundle: &Bundle, frame: &sim::Frame) -> Result<()> {
+    let s = bundle.image_size();
+    ensure!(
+        frame.width == s && frame.height == s,
+        "the camera frame is {}x{}, the model bundle takes {s}x{s} (set the camera to CameraConfig::sized({s}, {s}))",
+        frame.width,
+        frame.height
+    );
+    Ok(())
 }
 
 /// K episodes stepped together: one batched V call per step, then M and C per episode. Gives
@@ -110,6 +134,15 @@ impl BatchedPolicy {
             out[i] = Some(a);
         }
         Ok(out)
+    }
+
+    /// [`BatchedPolicy::step`] on simulator frames, checking their sizes first.
+    pub fn step_frames(&mut self, frames: &[Option<&sim::Frame>]) -> Result<Vec<Option<Action>>> {
+        for f in frames.iter().flatten() {
+            check_frame(&self.bundle, f)?;
+        }
+        let rgb: Vec<Option<&[u8]>> = frames.iter().map(|f| f.map(|f| f.rgb.as_slice())).collect();
+        self.step(&rgb)
     }
 
     pub fn state(&self, i: usize) -> &LstmState {

@@ -136,6 +136,27 @@ fn batched_policy_equals_single_policies() {
     assert!(e.contains("1 frames given for 4 episodes"), "{e}");
     let e = singles[0].step(&[0u8; 10]).unwrap_err().to_string();
     assert!(e.contains("64x64x3"), "{e}");
+    // Simulator frames: the same actions, and a clear error for a camera of another size.
+    let frame = sim::Frame {
+        width: 64,
+        height: 64,
+        rgb: random_frames(1, 64, 5).remove(0),
+    };
+    let mut a = Policy::new(bundle.clone(), &params[0]).unwrap();
+    let mut b = Policy::new(bundle.clone(), &params[0]).unwrap();
+    assert_eq!(a.step_frame(&frame).unwrap(), b.step(&frame.rgb).unwrap());
+    let act: sim::Action = a.step_frame(&frame).unwrap().into();
+    assert!(act.steer.is_finite());
+    let e = a
+        .step_frame(&sim::Frame::new(128, 96))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("128x96") && e.contains("64x64"), "{e}");
+    let e = batched
+        .step_frames(&[None, None, Some(&sim::Frame::new(32, 32)), None])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("32x32"), "{e}");
 }
 
 #[test]
