@@ -268,25 +268,34 @@ impl FastEncoder {
     }
 
     fn encode_one(&self, frame: &[u8], out: &mut [f32], parallel_tiles: bool) {
-        let mut act: Vec<f32> = frame.iter().map(|&v| pixel(v)).collect();
-        let mut col = Vec::new();
+        // Buffers are kept per thread: fresh multi-megabyte allocations would page-fault on
+        // every frame. They are taken out while in use, so a re-entrant call (rayon may run
+        // another frame on this thread while it waits for tiles) just allocates its own.
+        thread_local! {
+            static SCRATCH: std::cell::RefCell<[Vec<f32>; 3]> =
+                const { std::cell::RefCell::new([Vec::new(), Vec::new(), Vec::new()]) };
+        }
+        let mut bufs = SCRATCH.with_borrow_mut(std::mem::take);
+        let [act, col, next] = &mut bufs;
+        act.clear();
+        act.extend(frame.iter().map(|&v| pixel(v)));
         for layer in &self.layers {
             col.resize(layer.rows() * layer.kdim(), 0.0);
-            layer.im2col(&act, &mut col);
-            let mut next = vec![0f32; layer.rows() * layer.cout];
-            layer.prefill_bias(&mut next);
+            layer.im2col(act, col);
+            next.resize(layer.rows() * layer.cout, 0.0);
+            layer.prefill_bias(next);
             let dst = SendPtr(next.as_mut_ptr());
             if parallel_tiles {
                 layer
                     .tiles
                     .par_iter()
-                    .for_each(|&t| layer.tile(t, &col, dst));
+                    .for_each(|&t| layer.tile(t, col, dst));
             } else {
                 for &t in &layer.tiles {
-                    layer.tile(t, &col, dst);
+                    layer.tile(t, col, dst);
                 }
             }
-            act = next;
+            std::mem::swap(act, next);
         }
         out.copy_from_slice(&self.head_b);
         let n = 2 * self.latent;
@@ -304,6 +313,7 @@ impl FastEncoder {
                 n,
             )
         };
+        SCRATCH.with_borrow_mut(|s| *s = bufs);
     }
 }
 
