@@ -85,9 +85,7 @@ async fn metrics_history_plot_and_status_report_the_run() {
     assert!(text.contains("coordinator_finished 1"), "{text}");
 
     let summary = c.wait().await.unwrap();
-    for w in workers {
-        w.await.unwrap().unwrap();
-    }
+    join_all(workers).await;
     let history = coordinator::service::history::read(&dir.join("history.jsonl")).unwrap();
     assert_eq!(history.len(), 12);
     let last = history.last().unwrap();

@@ -32,6 +32,7 @@ impl RawWorker {
             worker_version: "test".into(),
             concurrency,
             bundle_sha256: String::new(),
+            prefetch: 0,
         };
         tx.send(WorkerMessage {
             kind: Some(ToCoordinator::Hello(hello)),
@@ -94,13 +95,6 @@ fn sphere_result(task: &Task) -> TaskResult {
             })
             .collect(),
         wall_seconds: 0.0,
-    }
-}
-
-async fn join_all(workers: Vec<tokio::task::JoinHandle<anyhow::Result<client::WorkerReport>>>) {
-    for w in workers {
-        let report = w.await.unwrap().unwrap();
-        assert!(!report.finish_reason.is_empty());
     }
 }
 

@@ -92,3 +92,19 @@ pub fn scratch_dir(name: &str) -> PathBuf {
     std::fs::create_dir_all(&dir).unwrap();
     dir
 }
+
+/// Waits for the workers. A worker that only got to connect after the run had ended (the run
+/// can be over in milliseconds) gives up connecting; every other one must end cleanly.
+pub async fn join_all(workers: Vec<JoinHandle<anyhow::Result<WorkerReport>>>) {
+    let mut finished = 0;
+    for w in workers {
+        match w.await.unwrap() {
+            Ok(report) => {
+                assert!(!report.finish_reason.is_empty());
+                finished += 1;
+            }
+            Err(e) => assert!(format!("{e:#}").contains("gave up"), "{e:#}"),
+        }
+    }
+    assert!(finished > 0, "no worker saw the run finish");
+}

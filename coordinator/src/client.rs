@@ -14,6 +14,7 @@ use proto::{
     WorkerMessage,
 };
 use sha2::{Digest, Sha256};
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -205,6 +206,8 @@ pub struct WorkerOptions {
     pub worker_id: String,
     /// Tasks evaluated at once.
     pub concurrency: u32,
+    /// Tasks queued beyond `concurrency`, so the worker never waits on the network.
+    pub prefetch: u32,
     /// The hash of the bundle this worker holds ([`fetch_bundle`]'s result, or
     /// `service::bundle::hash_path` of local files); empty when the run has none.
     pub bundle_sha256: String,
@@ -221,6 +224,7 @@ impl WorkerOptions {
             connect,
             worker_id: worker_id.into(),
             concurrency: 1,
+            prefetch: 1,
             bundle_sha256: String::new(),
             backoff_initial: Duration::from_millis(200),
             backoff_max: Duration::from_secs(10),
@@ -312,6 +316,7 @@ async fn session(
         worker_version: env!("CARGO_PKG_VERSION").to_string(),
         concurrency: concurrency as u32,
         bundle_sha256: options.bundle_sha256.clone(),
+        prefetch: options.prefetch,
     };
     out_tx
         .send(WorkerMessage {
@@ -358,14 +363,19 @@ async fn session(
     })?;
     let welcome = Arc::new(welcome);
     let mut running: JoinSet<Result<TaskResult>> = JoinSet::new();
+    // Prefetched tasks wait here until an evaluation slot frees.
+    let mut queued: VecDeque<Task> = VecDeque::new();
     loop {
+        while running.len() < concurrency
+            && let Some(task) = queued.pop_front()
+        {
+            let (ev, run) = (evaluator.clone(), welcome.clone());
+            running.spawn_blocking(move || evaluate(&*ev, &run, task));
+        }
         tokio::select! {
             incoming = inbound.message() => match incoming {
                 Ok(Some(proto::CoordinatorMessage { kind: Some(kind) })) => match kind {
-                    In::Task(task) => {
-                        let (ev, run) = (evaluator.clone(), welcome.clone());
-                        running.spawn_blocking(move || evaluate(&*ev, &run, task));
-                    }
+                    In::Task(task) => queued.push_back(task),
                     In::Rejection(r) => {
                         report.rejections += 1;
                         tracing::warn!(task = r.task_id, reason = %r.reason, "coordinator rejected a result");

@@ -89,3 +89,106 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     }
     Ok(())
 }
+
+/// Writes checkpoints on a thread of its own, so a large one (20 MiB at n = 1155) does not hold
+/// up the next generation. Only the newest pending checkpoint is written: if generations finish
+/// faster than the disk, intermediate ones are skipped, never reordered. `flush` waits until the
+/// newest one is on disk.
+pub struct CheckpointWriter {
+    shared: std::sync::Arc<(std::sync::Mutex<WriterState>, std::sync::Condvar)>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+#[derive(Default)]
+struct WriterState {
+    pending: Option<(std::path::PathBuf, Checkpoint)>,
+    busy: bool,
+    error: Option<String>,
+    closed: bool,
+}
+
+impl CheckpointWriter {
+    pub fn new() -> CheckpointWriter {
+        let shared = std::sync::Arc::new((
+            std::sync::Mutex::new(WriterState::default()),
+            std::sync::Condvar::new(),
+        ));
+        let inner = shared.clone();
+        let thread = std::thread::Builder::new()
+            .name("checkpoint-writer".into())
+            .spawn(move || writer_loop(&inner))
+            .expect("spawning the checkpoint writer thread");
+        CheckpointWriter {
+            shared,
+            thread: Some(thread),
+        }
+    }
+
+    fn state(&self) -> std::sync::MutexGuard<'_, WriterState> {
+        self.shared.0.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Queues `checkpoint` for `path`; reports an earlier write's failure.
+    pub fn submit(&self, path: &Path, checkpoint: Checkpoint) -> Result<()> {
+        let mut state = self.state();
+        if let Some(e) = state.error.take() {
+            bail!(e);
+        }
+        state.pending = Some((path.to_path_buf(), checkpoint));
+        self.shared.1.notify_all();
+        Ok(())
+    }
+
+    /// Waits until every submitted checkpoint is written (or failed).
+    pub fn flush(&self) -> Result<()> {
+        let mut state = self.state();
+        while state.pending.is_some() || state.busy {
+            state = self.shared.1.wait(state).unwrap_or_else(|e| e.into_inner());
+        }
+        match state.error.take() {
+            Some(e) => bail!(e),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Default for CheckpointWriter {
+    fn default() -> Self {
+        CheckpointWriter::new()
+    }
+}
+
+fn writer_loop(shared: &(std::sync::Mutex<WriterState>, std::sync::Condvar)) {
+    let (lock, cond) = shared;
+    let mut state = lock.lock().unwrap_or_else(|e| e.into_inner());
+    loop {
+        if let Some((path, cp)) = state.pending.take() {
+            state.busy = true;
+            drop(state);
+            let written = cp
+                .to_bytes()
+                .and_then(|bytes| write_atomic(&path, &bytes))
+                .with_context(|| format!("writing checkpoint {}", path.display()));
+            state = lock.lock().unwrap_or_else(|e| e.into_inner());
+            state.busy = false;
+            if let Err(e) = written {
+                state.error = Some(format!("{e:#}"));
+            }
+            cond.notify_all();
+        } else if state.closed {
+            return;
+        } else {
+            state = cond.wait(state).unwrap_or_else(|e| e.into_inner());
+        }
+    }
+}
+
+impl Drop for CheckpointWriter {
+    fn drop(&mut self) {
+        self.state().closed = true;
+        self.shared.1.notify_all();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}

@@ -2,7 +2,7 @@
 //! and, once every candidate of a generation has a result, tells CMA-ES their fitness in candidate
 //! order, records the generation and checkpoints. The gRPC layer only moves messages in and out.
 
-use super::checkpoint::{Checkpoint, write_atomic};
+use super::checkpoint::{Checkpoint, CheckpointWriter};
 use super::config::{RunConfig, ServiceConfig};
 use super::generation::{CandidateResult, Generation, Lease, WorkerKey, episode_seeds};
 use super::history::{self, GenerationRecord};
@@ -55,6 +55,7 @@ pub struct Run {
     last: Option<GenerationRecord>,
     started: Instant,
     evaluations_at_start: u64,
+    writer: Option<CheckpointWriter>,
 }
 
 impl Run {
@@ -87,6 +88,7 @@ impl Run {
     fn from_parts(config: RunConfig, service: ServiceConfig, es: CmaEs, best: Vec<f64>) -> Run {
         let evaluations_at_start = es.evaluations();
         let mut run = Run {
+            writer: service.checkpoint.as_ref().map(|_| CheckpointWriter::new()),
             config,
             service,
             finished: es.stopped().cloned(),
@@ -389,10 +391,10 @@ impl Run {
         Ok(())
     }
 
-    /// Writes the state after the last completed generation (a partial generation is redone
-    /// identically after a resume, so it need not be saved).
-    pub fn write_checkpoint(&self) -> Result<()> {
-        let Some(path) = &self.service.checkpoint else {
+    /// Hands the current state to the checkpoint writer (written in the background).
+    /// A partial generation need not be saved: after a resume it is redone identically.
+    fn queue_checkpoint(&self) -> Result<()> {
+        let (Some(path), Some(writer)) = (&self.service.checkpoint, &self.writer) else {
             return Ok(());
         };
         let cp = Checkpoint::new(
@@ -400,8 +402,16 @@ impl Run {
             self.es.clone(),
             self.best_per_generation.clone(),
         );
-        write_atomic(path, &cp.to_bytes()?)
-            .with_context(|| format!("writing checkpoint {}", path.display()))
+        writer.submit(path, cp)
+    }
+
+    /// Writes the current state and waits until it is on disk (end of run, shutdown).
+    pub fn write_checkpoint(&self) -> Result<()> {
+        self.queue_checkpoint()?;
+        match &self.writer {
+            Some(w) => w.flush(),
+            None => Ok(()),
+        }
     }
 
     /// Ends the run from outside (shutdown); the next generation is not started.

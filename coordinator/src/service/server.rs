@@ -72,6 +72,7 @@ fn message(kind: Out) -> Result<CoordinatorMessage, Status> {
 }
 
 impl EvolutionService {
+    /// Checks a Hello; returns how many tasks the worker may hold at once.
     fn check_hello(&self, hello: &Hello) -> Result<usize, Status> {
         if hello.protocol_version != proto::PROTOCOL_VERSION {
             return Err(Status::failed_precondition(format!(
@@ -93,13 +94,13 @@ impl EvolutionService {
                 hello.worker_id, hello.bundle_sha256, ours
             )));
         }
-        if hello.concurrency == 0 || hello.concurrency > 4096 {
+        if hello.concurrency == 0 || hello.concurrency > 4096 || hello.prefetch > 4096 {
             return Err(Status::invalid_argument(format!(
-                "concurrency must be 1..=4096, got {}",
-                hello.concurrency
+                "concurrency must be 1..=4096 and prefetch 0..=4096, got {} and {}",
+                hello.concurrency, hello.prefetch
             )));
         }
-        Ok(hello.concurrency as usize)
+        Ok((hello.concurrency + hello.prefetch) as usize)
     }
 }
 
