@@ -312,6 +312,12 @@ fn service_config(a: &ServeArgs) -> Result<ServiceConfig> {
 }
 
 async fn serve(a: ServeArgs) -> Result<()> {
+    if a.local_workers > 0 {
+        // Local workers only know the built-in objectives: fail now rather than idle forever.
+        a.objective
+            .parse::<coordinator::Objective>()
+            .map_err(|e| anyhow::anyhow!("--local-workers: {e}"))?;
+    }
     let service = service_config(&a)?;
     let coordinator = if a.resume {
         let path = a

@@ -126,3 +126,28 @@ pub fn safe_name(name: &str) -> Result<&str> {
     }
     Ok(name)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_from_the_network_stay_in_the_folder() {
+        for bad in ["", ".", "..", "../x", "a/b", "a\\b", ".hidden"] {
+            assert!(safe_name(bad).is_err(), "{bad:?}");
+        }
+        assert_eq!(safe_name("vae.safetensors").unwrap(), "vae.safetensors");
+    }
+
+    #[test]
+    fn the_hash_depends_on_names_sizes_and_contents_not_order() {
+        let a = ("a".to_string(), 1, "x".to_string());
+        let b = ("b".to_string(), 2, "y".to_string());
+        assert_eq!(
+            manifest_sha256(&[a.clone(), b.clone()]),
+            manifest_sha256(&[b.clone(), a.clone()])
+        );
+        let b2 = ("b".to_string(), 2, "z".to_string());
+        assert_ne!(manifest_sha256(&[a.clone(), b]), manifest_sha256(&[a, b2]));
+    }
+}

@@ -110,3 +110,54 @@ impl Generation {
             .collect()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    fn lease(task_id: u64, worker: WorkerKey, seconds: u64) -> Lease {
+        Lease {
+            task_id,
+            worker,
+            deadline: Instant::now() + Duration::from_secs(seconds),
+        }
+    }
+
+    #[test]
+    fn fresh_candidates_first_then_the_tail_to_other_workers() {
+        let mut g = Generation::new(0, vec![vec![0.0]; 3], vec![1]);
+        assert_eq!(g.pick(1, 2), Some(0));
+        g.leases[0].push(lease(1, 1, 60));
+        g.leases[1].push(lease(2, 1, 60));
+        g.leases[2].push(lease(3, 2, 60));
+        // Worker 1 gets no second copy of its own tasks, but may duplicate worker 2's.
+        assert_eq!(g.pick(1, 2), Some(2));
+        g.leases[2].push(lease(4, 1, 60));
+        assert_eq!(g.pick(1, 2), None);
+        // At most two copies.
+        assert_eq!(g.pick(3, 2), Some(0));
+        g.leases[0].push(lease(5, 3, 60));
+        g.leases[1].push(lease(6, 3, 60));
+        assert_eq!(g.pick(4, 2), None);
+    }
+
+    #[test]
+    fn expired_and_released_leases_free_their_candidates() {
+        let mut g = Generation::new(0, vec![vec![0.0]; 2], vec![1]);
+        g.leases[0].push(lease(1, 1, 0));
+        g.leases[1].push(lease(2, 2, 60));
+        assert_eq!(g.expire(Instant::now() + Duration::from_millis(1)), 1);
+        assert_eq!(g.pick(2, 2), Some(0));
+        assert_eq!(g.release_worker(2), 1);
+        assert_eq!(g.in_flight(), 0);
+    }
+
+    #[test]
+    fn episode_seeds_are_shared_per_generation_and_differ_across_generations() {
+        assert_eq!(episode_seeds(7, 3, 4), episode_seeds(7, 3, 4));
+        assert_ne!(episode_seeds(7, 3, 4), episode_seeds(7, 4, 4));
+        assert_ne!(episode_seeds(7, 3, 4), episode_seeds(8, 3, 4));
+        assert_eq!(episode_seeds(7, 3, 2), episode_seeds(7, 3, 4)[..2]);
+    }
+}
