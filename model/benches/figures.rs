@@ -61,7 +61,7 @@ fn main() {
                 let x = frames_to_tensor(&refs, side).unwrap();
                 println!(
                     "{name} {:.1}",
-                    rate(b, 2.0, || drop(vae.encode(&x).unwrap()))
+                    rate(b, 2.0, || drop(vae.encode_native(&x).unwrap()))
                 );
             }
         }

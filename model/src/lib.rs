@@ -7,6 +7,7 @@ pub mod bundle;
 pub mod collect;
 pub mod config;
 pub mod controller;
+pub mod conv;
 pub mod dataset;
 pub mod encode;
 pub mod fast;

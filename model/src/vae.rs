@@ -120,7 +120,17 @@ impl Vae {
     }
 
     /// Mean and log-variance of q(z | frames); `x` is `[batch, 3, side, side]` in [0, 1].
+    /// Uses the batched im2col convolutions of [`crate::conv`] (fast to train).
     pub fn encode(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        let mut h = x.clone();
+        for (w, b) in &self.enc {
+            h = crate::conv::conv2d(&h, w, b, STRIDE)?.relu()?;
+        }
+        self.heads(&h)
+    }
+
+    /// [`Vae::encode`] with candle's own conv2d: the reference the other paths are checked against.
+    pub fn encode_native(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let mut h = x.clone();
         for (w, b) in &self.enc {
             h = h
@@ -128,6 +138,10 @@ impl Vae {
                 .broadcast_add(&b.reshape((1, (), 1, 1))?)?
                 .relu()?;
         }
+        self.heads(&h)
+    }
+
+    fn heads(&self, h: &Tensor) -> Result<(Tensor, Tensor)> {
         let h = h.flatten_from(1)?;
         let mu = h.matmul(&self.mu.0.t()?)?.broadcast_add(&self.mu.1)?;
         let logvar = h
@@ -144,9 +158,7 @@ impl Vae {
             .broadcast_add(&self.dec_fc.1)?;
         let mut h = h.reshape(((), self.config.channels[3], side, side))?;
         for (i, (w, b)) in self.dec.iter().enumerate() {
-            h = h
-                .conv_transpose2d(w, 0, 0, STRIDE, 1)?
-                .broadcast_add(&b.reshape((1, (), 1, 1))?)?;
+            h = crate::conv::conv_transpose2d(&h, w, b, STRIDE)?;
             h = if i < 3 {
                 h.relu()?
             } else {

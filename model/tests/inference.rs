@@ -23,10 +23,14 @@ fn fast_encoder_matches_candle() {
         let vae = Vae::new(&cfg, 3).unwrap();
         let frames = random_frames(3, cfg.image_size, 9);
         let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
-        let (mu, lv) = vae
-            .encode(&frames_to_tensor(&refs, cfg.image_size).unwrap())
-            .unwrap();
+        let x = frames_to_tensor(&refs, cfg.image_size).unwrap();
+        let (mu, lv) = vae.encode_native(&x).unwrap();
+        // The training path (im2col convolutions) agrees with candle's conv2d too.
+        let (mu2, _) = vae.encode(&x).unwrap();
+        let mu2 = mu2.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let mu = mu.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let d2 = max_diff(&mu, &mu2);
+        assert!(d2 < 1e-5, "training encoder differs from candle by {d2}");
         let lv = lv.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let fast = FastEncoder::from_vae(&vae).unwrap().encode(&refs).unwrap();
         let l = cfg.latent;
