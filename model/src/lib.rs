@@ -13,6 +13,7 @@ pub mod encode;
 pub mod fast;
 pub mod memory;
 pub mod npy;
+pub mod optim;
 pub mod params;
 pub mod picture;
 pub mod policy;

@@ -4,9 +4,9 @@
 
 use std::path::Path;
 
+use crate::optim::AdamW;
 use anyhow::{Result, ensure};
 use candle_core::{Device, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::MemoryConfig;
 use crate::dataset::{Dataset, KIND_LATENTS, split_shards};
 use crate::memory::{Memory, Window, naive_loss};
-use crate::train_vae::{TRAIN_STATE, TrainState};
+use crate::train_vae::{OPTIMIZER_STATE, TRAIN_STATE, TrainState};
 
 /// The latents of one episode (row-major `[len, latent]`) and its actions (`[len, 2]`).
 pub struct EpisodeLatents {
@@ -157,19 +157,12 @@ impl Default for MemoryTrainOptions {
 
 pub struct MemoryTrainer {
     pub memory: Memory,
-    opt: AdamW,
+    pub opt: AdamW,
 }
 
 impl MemoryTrainer {
     pub fn new(memory: Memory, lr: f64, weight_decay: f64) -> Result<Self> {
-        let opt = AdamW::new(
-            memory.params.vars(),
-            ParamsAdamW {
-                lr,
-                weight_decay,
-                ..Default::default()
-            },
-        )?;
+        let opt = AdamW::new(&memory.params, lr, weight_decay);
         Ok(Self { memory, opt })
     }
 
@@ -213,7 +206,8 @@ pub struct MemoryEpoch {
 }
 
 /// Trains M and writes `memory.json`, `memory.safetensors` and `train_state.json` into `out`
-/// after every epoch; `resume` continues from there (AdamW's moments start afresh).
+/// after every epoch, with AdamW's state in `optimizer.safetensors`; `resume` continues from
+/// there (weights, optimiser moments, epoch count).
 pub fn train_memory(
     data: &Dataset,
     out: &Path,
@@ -253,6 +247,9 @@ pub fn train_memory(
         )
     };
     let mut trainer = MemoryTrainer::new(memory, opts.lr, opts.weight_decay)?;
+    if state.epochs_done > 0 {
+        trainer.opt.load(&out.join(OPTIMIZER_STATE))?;
+    }
     for epoch in state.epochs_done..opts.epochs {
         let mut rng = ChaCha8Rng::seed_from_u64(opts.seed.wrapping_add(1 + epoch as u64));
         let mut starts = window_starts(&train_eps, opts.seq, Some(&mut rng));
@@ -298,6 +295,7 @@ pub fn train_memory(
         state.history.push(record);
         state.epochs_done = epoch + 1;
         trainer.memory.save(out)?;
+        trainer.opt.save(&out.join(OPTIMIZER_STATE))?;
         crate::write_json(&state_path, &state)?;
     }
     Ok(state.history)

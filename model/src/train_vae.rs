@@ -3,8 +3,8 @@
 
 use std::path::Path;
 
+use crate::optim::AdamW;
 use anyhow::{Context, Result, ensure};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -46,18 +46,13 @@ impl Default for VaeTrainOptions {
 /// A VAE with its optimiser: one call per mini-batch.
 pub struct VaeTrainer {
     pub vae: Vae,
-    opt: AdamW,
+    pub opt: AdamW,
     kl_tolerance: f32,
 }
 
 impl VaeTrainer {
     pub fn new(vae: Vae, lr: f64, weight_decay: f64, kl_tolerance: f32) -> Result<Self> {
-        let params = ParamsAdamW {
-            lr,
-            weight_decay,
-            ..Default::default()
-        };
-        let opt = AdamW::new(vae.params.vars(), params)?;
+        let opt = AdamW::new(&vae.params, lr, weight_decay);
         Ok(Self {
             vae,
             opt,
@@ -114,6 +109,7 @@ pub struct TrainState<E> {
 }
 
 pub const TRAIN_STATE: &str = "train_state.json";
+pub const OPTIMIZER_STATE: &str = "optimizer.safetensors";
 
 /// The frame buffers of some shards, to draw frames from.
 fn load_frames(data: &Dataset, shards: &[usize]) -> Result<Vec<Vec<u8>>> {
@@ -152,8 +148,8 @@ pub fn check_frames(data: &Dataset, config: &VaeConfig) -> Result<()> {
 }
 
 /// Trains V and writes `vae.json`, `vae.safetensors` and `train_state.json` into `out` after
-/// every epoch. With `resume`, continues from the checkpoint in `out` (weights and epoch count;
-/// AdamW's moments start afresh).
+/// every epoch, with AdamW's state in `optimizer.safetensors`. With `resume`, continues from the
+/// checkpoint in `out`: weights, optimiser moments and epoch count.
 pub fn train_vae(
     data: &Dataset,
     out: &Path,
@@ -183,6 +179,9 @@ pub fn train_vae(
         )
     };
     let mut trainer = VaeTrainer::new(vae, opts.lr, opts.weight_decay, opts.kl_tolerance)?;
+    if state.epochs_done > 0 {
+        trainer.opt.load(&out.join(OPTIMIZER_STATE))?;
+    }
     let fb = config.frame_bytes();
     let train_rows: usize = train.iter().map(|&i| data.manifest.shards[i].rows).sum();
     let val_buffers = load_frames(data, &val)?;
@@ -233,6 +232,7 @@ pub fn train_vae(
         state.history.push(record);
         state.epochs_done = epoch + 1;
         trainer.vae.save(out)?;
+        trainer.opt.save(&out.join(OPTIMIZER_STATE))?;
         crate::write_json(&state_path, &state)?;
     }
     Ok(state.history)

@@ -146,7 +146,25 @@ fn train_vae_checkpoints_and_resumes() {
     let opts2 = VaeTrainOptions { epochs: 2, ..opts };
     let h = train_vae(&data, &out, &tiny_vae(), &opts2, true).unwrap();
     assert_eq!(h.iter().map(|e| e.epoch).collect::<Vec<_>>(), vec![1, 2]);
-    Vae::load(&out).unwrap();
+    // Stopping after epoch 1 and resuming gives the same weights as 2 epochs in one go:
+    // the checkpoint carries the optimiser's moments and the shuffles are seeded per epoch.
+    let straight = tempdir("vae-out-straight");
+    train_vae(&data, &straight, &tiny_vae(), &opts2, false).unwrap();
+    let (a, b) = (Vae::load(&out).unwrap(), Vae::load(&straight).unwrap());
+    for (name, t) in a.params.tensors() {
+        let x = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let y = b
+            .weight(&name)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert_eq!(
+            x, y,
+            "{name} differs between resumed and uninterrupted training"
+        );
+    }
 
     // Encoding keeps rows, shards, actions and episodes, and matches the fast encoder.
     let vae = Vae::load(&out).unwrap();
