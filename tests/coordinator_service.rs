@@ -168,7 +168,7 @@ async fn a_stopped_and_resumed_coordinator_ends_identical() {
     service.checkpoint = Some(dir.join("run.ckpt"));
     service.history = Some(dir.join("history.jsonl"));
     let c = Coordinator::start(run, service.clone()).await.unwrap();
-    let workers = spawn_workers(&c, 2, 2);
+    let workers = spawn_slow_workers(&c, 2, 2, Duration::from_millis(1));
     while c.status().generation < 12 {
         tokio::time::sleep(Duration::from_millis(2)).await;
     }

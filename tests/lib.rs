@@ -72,10 +72,20 @@ pub fn spawn_workers(
     count: usize,
     concurrency: u32,
 ) -> Vec<JoinHandle<anyhow::Result<WorkerReport>>> {
+    spawn_slow_workers(c, count, concurrency, Duration::ZERO)
+}
+
+/// Built-in workers that take `delay` per evaluation (so a run lasts long enough to act on).
+pub fn spawn_slow_workers(
+    c: &Coordinator,
+    count: usize,
+    concurrency: u32,
+    delay: Duration,
+) -> Vec<JoinHandle<anyhow::Result<WorkerReport>>> {
     (0..count)
         .map(|i| {
             let options = worker_options(c, &format!("worker-{i}"), concurrency);
-            tokio::spawn(run_worker(options, Arc::new(BuiltinEvaluator::default())))
+            tokio::spawn(run_worker(options, Arc::new(BuiltinEvaluator { delay })))
         })
         .collect()
 }

@@ -182,8 +182,30 @@ async fn through_service(
     seconds
 }
 
+/// CPU seconds (user + system) this process has used so far, from /proc (Linux only).
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the command name (which may hold spaces) start after the last ')'.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0) // USER_HZ is 100 on Linux
+}
+
 fn service(rt: &tokio::runtime::Runtime) {
     let generations = 40;
+    // CPU per task of the service (both ends of the transport, scheduling, validation), without
+    // ask/tell: process CPU over an 8-worker run minus the same generations of plain ask/tell.
+    if let Some(cpu0) = process_cpu_seconds() {
+        rt.block_on(through_service(generations, 8, 1, Duration::ZERO));
+        let service_cpu = process_cpu_seconds().unwrap_or(cpu0) - cpu0;
+        let t = process_cpu_seconds().unwrap_or(0.0);
+        let mut es = CmaEs::new(vec![0.0; 1155], 0.1, run_config(generations).cma).unwrap();
+        es.optimize(|x| Objective::Sphere.evaluate(x)).unwrap();
+        let plain_cpu = process_cpu_seconds().unwrap_or(t) - t;
+        let per_task = (service_cpu - plain_cpu) / (generations as f64 * 64.0) * 1e6;
+        println!("coordinator_cpu_us_per_task_w8 {per_task:.0}");
+    }
     for workers in [1usize, 2, 8, 64] {
         let seconds = rt.block_on(through_service(generations, workers, 1, Duration::ZERO));
         let tasks = generations as f64 * 64.0;

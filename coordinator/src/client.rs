@@ -2,7 +2,33 @@
 //! [`run_worker`]. The loop connects, says Hello, evaluates the tasks it receives (up to its
 //! concurrency at once, on blocking threads) and sends back results, reconnecting with backoff
 //! when the connection breaks, until the coordinator reports the run finished.
-
+//!
+//! ```no_run
+//! use coordinator::client::{ConnectOptions, Evaluator, WorkerOptions, fetch_bundle, run_worker};
+//! use proto::{EpisodeStats, Task, Welcome};
+//! use std::sync::Arc;
+//!
+//! struct Constant;
+//! impl Evaluator for Constant {
+//!     fn evaluate(&self, _run: &Welcome, task: &Task) -> anyhow::Result<Vec<EpisodeStats>> {
+//!         Ok(task.episode_seeds.iter().map(|&seed| EpisodeStats {
+//!             seed,
+//!             episode_return: 1.0,
+//!             steps: 1,
+//!             metrics: Default::default(),
+//!         }).collect())
+//!     }
+//! }
+//!
+//! # async fn demo() -> anyhow::Result<()> {
+//! let connect = ConnectOptions::new("http://127.0.0.1:50051");
+//! let mut options = WorkerOptions::new(connect.clone(), "worker-1");
+//! options.concurrency = 2;
+//! options.bundle_sha256 = fetch_bundle(&connect, std::path::Path::new("bundle")).await?;
+//! let report = run_worker(options, Arc::new(Constant)).await?;
+//! println!("{} tasks, run ended by {}", report.tasks_done, report.finish_reason);
+//! # Ok(()) }
+//! ```
 use crate::objectives::Objective;
 use crate::service::bundle::{manifest_sha256, safe_name};
 use anyhow::{Context, Result, anyhow, bail};
