@@ -85,6 +85,15 @@ fn main() {
     let memory = Memory::new(&MemoryConfig::default(), 1).unwrap();
     Bundle::write(&dir, &vae, &memory).unwrap();
     let bundle = Arc::new(Bundle::load(&dir).unwrap());
+    let name = "memory_steps_per_s";
+    if want(name) {
+        let mut state = model::fast::LstmState::zeros(256);
+        let z = vec![0.1f32; 128];
+        println!(
+            "{name} {:.1}",
+            rate(1, 1.0, || bundle.memory.step(&z, [0.1, 0.2], &mut state))
+        );
+    }
     let n = Controller::param_count(128, 256);
     for k in [1, 8, 32] {
         let name = format!("policy_steps_per_s_b{k}");
