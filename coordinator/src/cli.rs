@@ -58,8 +58,8 @@ pub enum SelectionArg {
 #[derive(Args, Debug)]
 pub struct ServeArgs {
     /// What workers compute; built-in workers know sphere, ellipsoid, rosenbrock, rastrigin.
-    #[arg(long)]
-    pub objective: String,
+    #[arg(long, required_unless_present = "resume")]
+    pub objective: Option<String>,
     /// Length of the parameter vector (ignored with --x0-file).
     #[arg(long, required_unless_present_any = ["x0_file", "resume"])]
     pub dimension: Option<usize>,
@@ -275,7 +275,7 @@ fn run_config(a: &ServeArgs) -> Result<RunConfig> {
     }
     Ok(RunConfig {
         run_id: a.run_id.clone(),
-        objective: a.objective.clone(),
+        objective: a.objective.clone().context("--objective is required")?,
         episodes_per_candidate: a.episodes,
         episode_seed: a.episode_seed,
         x0,
@@ -312,12 +312,6 @@ fn service_config(a: &ServeArgs) -> Result<ServiceConfig> {
 }
 
 async fn serve(a: ServeArgs) -> Result<()> {
-    if a.local_workers > 0 {
-        // Local workers only know the built-in objectives: fail now rather than idle forever.
-        a.objective
-            .parse::<coordinator::Objective>()
-            .map_err(|e| anyhow::anyhow!("--local-workers: {e}"))?;
-    }
     let service = service_config(&a)?;
     let coordinator = if a.resume {
         let path = a
@@ -328,6 +322,16 @@ async fn serve(a: ServeArgs) -> Result<()> {
     } else {
         Coordinator::start(run_config(&a)?, service.clone()).await?
     };
+    if a.local_workers > 0 {
+        // Local workers only know the built-in objectives: fail now rather than idle forever.
+        let objective = coordinator.status().objective;
+        if let Err(e) = objective.parse::<coordinator::Objective>() {
+            coordinator
+                .shutdown("bad --local-workers objective")
+                .await?;
+            bail!("--local-workers: {e}");
+        }
+    }
     let mut locals = Vec::new();
     for i in 0..a.local_workers {
         let mut connect = ConnectOptions::new(coordinator.url());

@@ -115,8 +115,8 @@ fn sigterm_checkpoints_and_resume_finishes_the_run() {
     let _ = worker.kill();
     let _ = worker.wait();
 
-    let mut args = run.to_vec();
-    args.extend_from_slice(&["--checkpoint", ckpt_s, "--resume", "--local-workers", "2"]);
+    // The run's settings come from the checkpoint.
+    let args = ["--checkpoint", ckpt_s, "--resume", "--local-workers", "2"];
     let (resumed, _) = serve(&args);
     let out = stdout_of(resumed);
     assert!(
