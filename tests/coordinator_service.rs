@@ -335,3 +335,22 @@ async fn a_result_from_an_older_generation_is_rejected_as_stale() {
     }
     c.shutdown("test over").await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalled_worker_does_not_stall_the_generation() {
+    // Leases far longer than the test: only duplicating the generation's tail to idle workers
+    // can finish it while one worker sits on its tasks.
+    let run = run_config(Objective::Sphere, 6, 10, 1);
+    let expected = state_bytes(&reference_state(&run));
+    let mut service = service_config();
+    service.lease = Duration::from_secs(3600);
+    let c = Coordinator::start(run, service).await.unwrap();
+    let mut stalled = RawWorker::connect(&c, 2).await;
+    stalled.task().await;
+    stalled.task().await;
+    let workers = spawn_workers(&c, 2, 1);
+    let summary = c.wait().await.unwrap();
+    join_all(workers).await;
+    drop(stalled);
+    assert!(state_bytes(&summary.state) == expected);
+}
