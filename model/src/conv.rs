@@ -6,7 +6,7 @@
 //! backward, because candle differentiates the matmul and our two ops are each other's adjoint.
 //! Tested against candle's own conv2d / conv_transpose2d, values and gradients.
 
-use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor, bail};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, bail};
 use rayon::prelude::*;
 
 /// An image batch's geometry (NCHW), with the kernel and stride that slide over it.
@@ -53,11 +53,13 @@ fn contiguous_f32<'a>(
     Ok(&data[start..end])
 }
 
-/// `[b, c, h, w]` -> `[b * oh * ow, c * k * k]`, columns in (channel, ky, kx) order like a
-/// PyTorch weight `[out, c, k, k]` flattened.
-struct Im2Col(Geom);
-/// The adjoint of [`Im2Col`]: patches summed back into `[b, c, h, w]`.
-struct Col2Im(Geom);
+/// `[b, c, h, w]` -> `[b * oh * ow, c * k * k (+ 1)]`, columns in (channel, ky, kx) order like
+/// a PyTorch weight `[out, c, k, k]` flattened. With `ones`, a last column of 1s lets the matmul
+/// add the bias too (and compute its gradient), which saves a broadcast and its reduction.
+struct Im2Col(Geom, bool);
+/// The adjoint of [`Im2Col`]: patches summed back into `[b, c, h, w]` (a ones column, if any,
+/// is ignored).
+struct Col2Im(Geom, bool);
 
 impl CustomOp1 for Im2Col {
     fn name(&self) -> &'static str {
@@ -67,7 +69,8 @@ impl CustomOp1 for Im2Col {
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let g = self.0;
         let x = contiguous_f32(storage, layout, g.b * g.c * g.h * g.w, "im2col")?;
-        let (oh, ow, cols) = (g.oh(), g.ow(), g.cols());
+        let (oh, ow) = (g.oh(), g.ow());
+        let cols = g.cols() + self.1 as usize;
         let mut out = vec![0f32; g.rows() * cols];
         out.par_chunks_mut(cols).enumerate().for_each(|(r, row)| {
             let (b, oy, ox) = (r / (oh * ow), (r / ow) % oh, r % ow);
@@ -78,12 +81,15 @@ impl CustomOp1 for Im2Col {
                     row[dst..dst + g.k].copy_from_slice(&x[src..src + g.k]);
                 }
             }
+            if self.1 {
+                row[cols - 1] = 1.0;
+            }
         });
         Ok((CpuStorage::F32(out), Shape::from((g.rows(), cols))))
     }
 
     fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(grad.contiguous()?.apply_op1(Col2Im(self.0))?))
+        Ok(Some(grad.contiguous()?.apply_op1(Col2Im(self.0, self.1))?))
     }
 }
 
@@ -94,8 +100,9 @@ impl CustomOp1 for Col2Im {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let g = self.0;
-        let cols_data = contiguous_f32(storage, layout, g.rows() * g.cols(), "col2im")?;
-        let (oh, ow, cols) = (g.oh(), g.ow(), g.cols());
+        let cols = g.cols() + self.1 as usize;
+        let cols_data = contiguous_f32(storage, layout, g.rows() * cols, "col2im")?;
+        let (oh, ow) = (g.oh(), g.ow());
         let mut out = vec![0f32; g.b * g.c * g.h * g.w];
         // One (sample, channel) plane per task: overlapping patches only meet inside a plane.
         out.par_chunks_mut(g.h * g.w)
@@ -119,7 +126,7 @@ impl CustomOp1 for Col2Im {
     }
 
     fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(grad.contiguous()?.apply_op1(Im2Col(self.0))?))
+        Ok(Some(grad.contiguous()?.apply_op1(Im2Col(self.0, self.1))?))
     }
 }
 
@@ -138,10 +145,12 @@ pub fn conv2d(x: &Tensor, w: &Tensor, bias: &Tensor, stride: usize) -> Result<Te
         k,
         s: stride,
     };
-    let cols = x.contiguous()?.apply_op1(Im2Col(g))?;
-    let y = cols
-        .matmul(&w.reshape((cout, cin * k * k))?.t()?)?
-        .broadcast_add(bias)?;
+    let cols = x.contiguous()?.apply_op1(Im2Col(g, true))?;
+    let wb = Tensor::cat(
+        &[&w.reshape((cout, cin * k * k))?, &bias.reshape((cout, 1))?],
+        1,
+    )?;
+    let y = cols.matmul(&wb.t()?)?;
     y.reshape((b, g.oh(), g.ow(), cout))?
         .permute((0, 3, 1, 2))?
         .contiguous()
@@ -168,8 +177,128 @@ pub fn conv_transpose2d(x: &Tensor, w: &Tensor, bias: &Tensor, stride: usize) ->
         k,
         s: stride,
     };
-    let y = cols.apply_op1(Col2Im(g))?;
-    y.broadcast_add(&bias.reshape((1, cout, 1, 1))?)
+    cols.apply_op2(&bias.contiguous()?, Col2ImBias(g))
+}
+
+/// [`Col2Im`] plus a per-channel bias, so that the bias costs one pass forward and one backward.
+struct Col2ImBias(Geom);
+
+impl CustomOp2 for Col2ImBias {
+    fn name(&self) -> &'static str {
+        "col2im_bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = self.0;
+        let bias = contiguous_f32(s2, l2, g.c, "col2im_bias")?.to_vec();
+        let (storage, shape) = Col2Im(g, false).cpu_fwd(s1, l1)?;
+        let CpuStorage::F32(mut out) = storage else {
+            bail!("col2im_bias: only f32 is supported")
+        };
+        out.par_chunks_mut(g.h * g.w)
+            .enumerate()
+            .for_each(|(p, plane)| {
+                let b = bias[p % g.c];
+                plane.iter_mut().for_each(|v| *v += b);
+            });
+        Ok((CpuStorage::F32(out), shape))
+    }
+
+    fn bwd(
+        &self,
+        _a: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let g_cols = grad.apply_op1(Im2Col(self.0, false))?;
+        let g_bias = grad.apply_op1(ChannelSum(self.0))?;
+        Ok((Some(g_cols), Some(g_bias)))
+    }
+}
+
+/// Per-channel sums of a `[b, c, h, w]` tensor: the bias gradient (forward only).
+struct ChannelSum(Geom);
+
+impl CustomOp1 for ChannelSum {
+    fn name(&self) -> &'static str {
+        "channel_sum"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = self.0;
+        let x = contiguous_f32(storage, layout, g.b * g.c * g.h * g.w, "channel_sum")?;
+        let sums: Vec<f64> = x
+            .par_chunks(g.h * g.w)
+            .map(|p| p.iter().map(|&v| v as f64).sum())
+            .collect();
+        let mut out = vec![0f32; g.c];
+        for (p, s) in sums.iter().enumerate() {
+            out[p % g.c] += *s as f32;
+        }
+        Ok((CpuStorage::F32(out), Shape::from(g.c)))
+    }
+}
+
+/// ReLU as one pass forward and one backward (candle's takes three tensor ops backward).
+pub fn relu(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(Relu)
+}
+
+struct Relu;
+
+impl CustomOp1 for Relu {
+    fn name(&self) -> &'static str {
+        "relu_fused"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(storage, layout, layout.shape().elem_count(), "relu")?;
+        let out: Vec<f32> = x.par_iter().map(|&v| v.max(0.0)).collect();
+        Ok((CpuStorage::F32(out), layout.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(
+            grad.contiguous()?.apply_op2(&res.contiguous()?, ReluGrad)?,
+        ))
+    }
+}
+
+/// `grad * (relu output > 0)` (forward only).
+struct ReluGrad;
+
+impl CustomOp2 for ReluGrad {
+    fn name(&self) -> &'static str {
+        "relu_grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let n = l1.shape().elem_count();
+        let (g, y) = (
+            contiguous_f32(s1, l1, n, "relu_grad")?,
+            contiguous_f32(s2, l2, n, "relu_grad")?,
+        );
+        let out: Vec<f32> = g
+            .par_iter()
+            .zip(y.par_iter())
+            .map(|(&g, &y)| if y > 0.0 { g } else { 0.0 })
+            .collect();
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
 }
 
 #[cfg(test)]
@@ -242,6 +371,22 @@ mod tests {
     fn conv2d_matches_candle_values_and_gradients() {
         check(false, &[2, 3, 14, 14], &[5, 3, 4, 4], 2);
         check(false, &[3, 4, 9, 9], &[2, 4, 3, 3], 1);
+    }
+
+    #[test]
+    fn relu_matches_candle_values_and_gradients() {
+        let x = Var::from_tensor(&rand_t(&[3, 4, 5], 7)).unwrap();
+        let r = rand_t(&[3, 4, 5], 8);
+        let (ours, theirs) = (relu(&x).unwrap(), x.relu().unwrap());
+        assert_eq!(max_diff(&ours, &theirs), 0.0);
+        let g1 = (&ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (&theirs * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert_eq!(max_diff(g1.get(&x).unwrap(), g2.get(&x).unwrap()), 0.0);
     }
 
     #[test]

@@ -124,7 +124,7 @@ impl Vae {
     pub fn encode(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let mut h = x.clone();
         for (w, b) in &self.enc {
-            h = crate::conv::conv2d(&h, w, b, STRIDE)?.relu()?;
+            h = crate::conv::relu(&crate::conv::conv2d(&h, w, b, STRIDE)?)?;
         }
         self.heads(&h)
     }
@@ -160,7 +160,7 @@ impl Vae {
         for (i, (w, b)) in self.dec.iter().enumerate() {
             h = crate::conv::conv_transpose2d(&h, w, b, STRIDE)?;
             h = if i < 3 {
-                h.relu()?
+                crate::conv::relu(&h)?
             } else {
                 candle_nn::ops::sigmoid(&h)?
             };
