@@ -3,6 +3,11 @@
 //! One LSTM layer on `[z_t, a_t]` (PyTorch's weight names and gate order i, f, g, o) and a dense
 //! head giving the mean and log-variance of the Gaussian of z_{t+1}. The loss is paper eq. 6:
 //! KL(predicted Gaussian || the encoder's Gaussian of the next frame).
+//!
+//! The head predicts the mean as a change: `mean(z_{t+1}) = z_t + head(h_t)`. Why: at 10 Hz
+//! consecutive frames are close, so the naive predictor "z_{t+1} = z_t" is already a strong
+//! baseline. Starting from it, M only has to learn what changes; trained from scratch to predict
+//! the whole of z, it took many epochs to get as good as the baseline on simulator data.
 
 use std::path::Path;
 
@@ -121,7 +126,8 @@ impl Memory {
             .broadcast_matmul(&self.head_w.t()?)?
             .broadcast_add(&self.head_b)?;
         let l = self.config.latent;
-        Ok((out.narrow(D::Minus1, 0, l)?, out.narrow(D::Minus1, l, l)?))
+        let mean = (z + out.narrow(D::Minus1, 0, l)?)?;
+        Ok((mean, out.narrow(D::Minus1, l, l)?))
     }
 
     /// Paper eq. 6 averaged over batch and time (summed over latent dimensions).
