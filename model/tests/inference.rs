@@ -297,3 +297,12 @@ fn corrupt_and_mismatched_bundles_are_clear_errors() {
     let e = Policy::new(bundle, &[0.0; 5]).err().unwrap().to_string();
     assert!(e.contains("has 5 numbers, expected 75"), "{e}");
 }
+
+#[test]
+fn bundle_and_policies_cross_threads() {
+    fn send_sync<T: Send + Sync>() {}
+    fn send<T: Send>() {}
+    send_sync::<Bundle>();
+    send::<Policy>();
+    send::<BatchedPolicy>();
+}
