@@ -155,3 +155,34 @@ fn misuse_gives_clear_errors() {
     fit[2] = 0.5;
     es.tell(&fit).unwrap();
 }
+
+#[test]
+fn background_eigendecomposition_is_deterministic_and_checkpointable() {
+    // n = 300 decomposes on a thread (every ~59 generations here); a copy saved while that
+    // decomposition is pending recomputes it and continues bit for bit.
+    let n = 300;
+    let mut a = CmaEs::new(vec![1.0; n], 0.5, options(3)).unwrap();
+    let gap = a.params().eigen_gap;
+    assert!(gap > 1 && gap < 80, "gap {gap}");
+    for _ in 0..gap {
+        step(&mut a, Objective::Ellipsoid);
+    }
+    let saved = postcard::to_stdvec(&a).unwrap();
+    let mut b: CmaEs = postcard::from_bytes(&saved).unwrap();
+    let mut fresh = CmaEs::new(vec![1.0; n], 0.5, options(3)).unwrap();
+    for _ in 0..gap {
+        step(&mut fresh, Objective::Ellipsoid);
+    }
+    for _ in 0..3 {
+        step(&mut a, Objective::Ellipsoid);
+        step(&mut b, Objective::Ellipsoid);
+        step(&mut fresh, Objective::Ellipsoid);
+    }
+    let bytes = postcard::to_stdvec(&a).unwrap();
+    assert_eq!(bytes, postcard::to_stdvec(&b).unwrap());
+    assert_eq!(bytes, postcard::to_stdvec(&fresh).unwrap());
+    assert!(
+        saved.len() > 3 * n * n * 8,
+        "the pending snapshot is part of the state"
+    );
+}

@@ -16,6 +16,7 @@
 //! assert_eq!(es.stopped(), Some(&Termination::TargetFitness));
 //! ```
 
+mod eigen;
 mod linalg;
 pub mod options;
 mod params;
@@ -58,6 +59,9 @@ enum Covariance {
         b: DMatrix<f64>,
         d: DVector<f64>,
         eigen_generation: u64,
+        /// A background decomposition (large n), swapped in at the next tell().
+        #[serde(default)]
+        eigen_pending: Option<eigen::PendingEigen>,
     },
     /// C = diag(c); D = sqrt(c).
     Diagonal { c: DVector<f64> },
@@ -181,6 +185,7 @@ impl CmaEs {
                 b: DMatrix::identity(n, n),
                 d: DVector::from_element(n, 1.0),
                 eigen_generation: 0,
+                eigen_pending: None,
             }
         };
     }
@@ -401,6 +406,7 @@ impl CmaEs {
                 b,
                 d,
                 eigen_generation,
+                eigen_pending,
             } => {
                 *c *= decay;
                 c.ger(p.c1, &self.pc, &self.pc, 1.0);
@@ -411,9 +417,19 @@ impl CmaEs {
                     yw.set_column(j, &(pending.y.column(k) * w));
                 }
                 linalg::add_mul_transposed(c, p.cmu, &yw, &ys);
+                let max_condition = self.options.stop.max_condition;
+                if let Some(job) = eigen_pending.take() {
+                    (*b, *d) = job.finish()?;
+                }
                 if self.generation + 1 - *eigen_generation >= p.eigen_gap {
                     *eigen_generation = self.generation + 1;
-                    refresh_eigen(c, b, d, self.options.stop.max_condition)?;
+                    // Enforce symmetry: the rank-mu product is symmetric only up to rounding.
+                    c.fill_upper_triangle_with_lower_triangle();
+                    if n >= eigen::BACKGROUND_MIN_N {
+                        *eigen_pending = Some(eigen::PendingEigen::start(c.clone(), max_condition));
+                    } else {
+                        (*b, *d) = eigen::decompose(c, max_condition)?;
+                    }
                 }
             }
             Covariance::Diagonal { c } => {
@@ -494,27 +510,4 @@ impl CmaEs {
             self.tell(&fitness)?;
         }
     }
-}
-
-/// C = B diag(D^2) B^T, from C's lower triangle; eigenvalues floored so D stays usable.
-fn refresh_eigen(
-    c: &mut DMatrix<f64>,
-    b: &mut DMatrix<f64>,
-    d: &mut DVector<f64>,
-    max_condition: f64,
-) -> Result<(), CmaError> {
-    // Enforce symmetry: the rank-mu product is symmetric only up to rounding.
-    c.fill_upper_triangle_with_lower_triangle();
-    let (vectors, values) = linalg::symmetric_eigen(c).map_err(CmaError::Numerical)?;
-    let top = values.max();
-    if !(top.is_finite() && top > 0.0) {
-        return Err(CmaError::Numerical(format!(
-            "covariance matrix lost positive definiteness (largest eigenvalue {top})"
-        )));
-    }
-    // Floor below the condition bound: the ConditionNumber criterion fires before sqrt fails.
-    let floor = top / (max_condition.max(1.0) * 1e2);
-    *d = values.map(|v| v.max(floor).sqrt());
-    *b = vectors;
-    Ok(())
 }
