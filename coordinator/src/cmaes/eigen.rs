@@ -47,8 +47,12 @@ impl PartialEq for PendingEigen {
     }
 }
 
+/// The running thread, shared by clones of the state (whichever asks first takes its result;
+/// the others recompute it from the snapshot, to the same bits).
+type Handle = Arc<Mutex<Option<JoinHandle<Result<Factors, CmaError>>>>>;
+
 #[derive(Clone, Default)]
-struct Job(Option<Arc<Mutex<Option<JoinHandle<Result<Factors, CmaError>>>>>>);
+struct Job(Option<Handle>);
 
 impl std::fmt::Debug for Job {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
