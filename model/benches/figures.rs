@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use model::fast::FastEncoder;
 use model::train_vae::VaeTrainer;
-use model::vae::frames_to_tensor;
+use model::vae::frames_to_nchw;
 use model::{BatchedPolicy, Bundle, Controller, Memory, MemoryConfig, Vae, VaeConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -58,7 +58,7 @@ fn main() {
             }
             let name = format!("vae_encode_candle_fps_{side}_b{b}");
             if want(&name) {
-                let x = frames_to_tensor(&refs, side).unwrap();
+                let x = frames_to_nchw(&refs, side).unwrap();
                 println!(
                     "{name} {:.1}",
                     rate(b, 2.0, || drop(vae.encode_native(&x).unwrap()))

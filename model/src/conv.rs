@@ -1,21 +1,23 @@
-//! Convolutions for training V, as candle custom ops: im2col / col2im around one batched matmul.
+//! Convolutions for training V, as candle custom ops on NHWC tensors: im2col / col2im around one
+//! batched matmul, with the bias and the ReLU fused.
 //!
 //! Why: candle 0.11's CPU conv2d runs one thin GEMM per sample, and its conv_transpose2d (also
-//! used by conv2d's backward) is a direct loop of dot products. Writing both as
-//! `im2col -> matmul` and `matmul -> col2im` folds the batch into one large GEMM, forward and
-//! backward, because candle differentiates the matmul and our two ops are each other's adjoint.
-//! Tested against candle's own conv2d / conv_transpose2d, values and gradients.
+//! used by conv2d's backward) is a direct loop of dot products. Written as `im2col -> matmul` and
+//! `matmul -> col2im`, the batch folds into one large GEMM, forward and backward: candle
+//! differentiates the matmul, and our two ops are each other's adjoint. NHWC keeps every patch
+//! row a few long contiguous copies and needs no transposes between layers. Weights keep
+//! PyTorch's layouts. Tested against candle's own conv2d / conv_transpose2d, values and gradients.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, bail};
 use rayon::prelude::*;
 
-/// An image batch's geometry (NCHW), with the kernel and stride that slide over it.
+/// An NHWC image batch's geometry, with the kernel and stride that slide over it.
 #[derive(Clone, Copy, Debug)]
 struct Geom {
     b: usize,
-    c: usize,
     h: usize,
     w: usize,
+    c: usize,
     k: usize,
     s: usize,
 }
@@ -30,8 +32,11 @@ impl Geom {
     fn rows(&self) -> usize {
         self.b * self.oh() * self.ow()
     }
-    fn cols(&self) -> usize {
-        self.c * self.k * self.k
+    fn patch(&self) -> usize {
+        self.k * self.k * self.c
+    }
+    fn len(&self) -> usize {
+        self.b * self.h * self.w * self.c
     }
 }
 
@@ -53,33 +58,28 @@ fn contiguous_f32<'a>(
     Ok(&data[start..end])
 }
 
-/// `[b, c, h, w]` -> `[b * oh * ow, c * k * k (+ 1)]`, columns in (channel, ky, kx) order like
-/// a PyTorch weight `[out, c, k, k]` flattened. With `ones`, a last column of 1s lets the matmul
-/// add the bias too (and compute its gradient), which saves a broadcast and its reduction.
+/// `[b, h, w, c]` -> `[b * oh * ow, k * k * c (+ 1)]`, columns in (ky, kx, channel) order. With
+/// `ones`, a last column of 1s lets the matmul add the bias (and give its gradient).
 struct Im2Col(Geom, bool);
-/// The adjoint of [`Im2Col`]: patches summed back into `[b, c, h, w]` (a ones column, if any,
-/// is ignored).
+/// The adjoint of [`Im2Col`]: patches summed back into `[b, h, w, c]` (a ones column is ignored).
 struct Col2Im(Geom, bool);
 
 impl CustomOp1 for Im2Col {
     fn name(&self) -> &'static str {
-        "im2col"
+        "im2col_nhwc"
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let g = self.0;
-        let x = contiguous_f32(storage, layout, g.b * g.c * g.h * g.w, "im2col")?;
-        let (oh, ow) = (g.oh(), g.ow());
-        let cols = g.cols() + self.1 as usize;
+        let x = contiguous_f32(storage, layout, g.len(), "im2col")?;
+        let (oh, ow, run) = (g.oh(), g.ow(), g.k * g.c);
+        let cols = g.patch() + self.1 as usize;
         let mut out = vec![0f32; g.rows() * cols];
         out.par_chunks_mut(cols).enumerate().for_each(|(r, row)| {
             let (b, oy, ox) = (r / (oh * ow), (r / ow) % oh, r % ow);
-            for c in 0..g.c {
-                for ky in 0..g.k {
-                    let src = ((b * g.c + c) * g.h + oy * g.s + ky) * g.w + ox * g.s;
-                    let dst = (c * g.k + ky) * g.k;
-                    row[dst..dst + g.k].copy_from_slice(&x[src..src + g.k]);
-                }
+            for ky in 0..g.k {
+                let src = ((b * g.h + oy * g.s + ky) * g.w + ox * g.s) * g.c;
+                row[ky * run..(ky + 1) * run].copy_from_slice(&x[src..src + run]);
             }
             if self.1 {
                 row[cols - 1] = 1.0;
@@ -93,36 +93,42 @@ impl CustomOp1 for Im2Col {
     }
 }
 
+/// Sums patches into `out` (`[b, h, w, c]`), one sample per task: patches overlap only within a
+/// sample.
+fn col2im_into(g: Geom, cols: usize, data: &[f32], out: &mut [f32]) {
+    let (oh, ow, run) = (g.oh(), g.ow(), g.k * g.c);
+    out.par_chunks_mut(g.h * g.w * g.c)
+        .enumerate()
+        .for_each(|(b, img)| {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let row = &data[((b * oh + oy) * ow + ox) * cols..][..cols];
+                    for ky in 0..g.k {
+                        let dst = ((oy * g.s + ky) * g.w + ox * g.s) * g.c;
+                        for (o, v) in img[dst..dst + run]
+                            .iter_mut()
+                            .zip(&row[ky * run..(ky + 1) * run])
+                        {
+                            *o += v;
+                        }
+                    }
+                }
+            }
+        });
+}
+
 impl CustomOp1 for Col2Im {
     fn name(&self) -> &'static str {
-        "col2im"
+        "col2im_nhwc"
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let g = self.0;
-        let cols = g.cols() + self.1 as usize;
-        let cols_data = contiguous_f32(storage, layout, g.rows() * cols, "col2im")?;
-        let (oh, ow) = (g.oh(), g.ow());
-        let mut out = vec![0f32; g.b * g.c * g.h * g.w];
-        // One (sample, channel) plane per task: overlapping patches only meet inside a plane.
-        out.par_chunks_mut(g.h * g.w)
-            .enumerate()
-            .for_each(|(p, plane)| {
-                let (b, c) = (p / g.c, p % g.c);
-                for oy in 0..oh {
-                    for ox in 0..ow {
-                        let row = &cols_data[((b * oh + oy) * ow + ox) * cols..][..cols];
-                        for ky in 0..g.k {
-                            let dst = (oy * g.s + ky) * g.w + ox * g.s;
-                            let src = (c * g.k + ky) * g.k;
-                            for kx in 0..g.k {
-                                plane[dst + kx] += row[src + kx];
-                            }
-                        }
-                    }
-                }
-            });
-        Ok((CpuStorage::F32(out), Shape::from((g.b, g.c, g.h, g.w))))
+        let cols = g.patch() + self.1 as usize;
+        let data = contiguous_f32(storage, layout, g.rows() * cols, "col2im")?;
+        let mut out = vec![0f32; g.len()];
+        col2im_into(g, cols, data, &mut out);
+        Ok((CpuStorage::F32(out), Shape::from((g.b, g.h, g.w, g.c))))
     }
 
     fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -130,62 +136,12 @@ impl CustomOp1 for Col2Im {
     }
 }
 
-/// `conv2d(x, w, stride) + b` with no padding; x `[b, c_in, h, w]`, w `[c_out, c_in, k, k]`.
-pub fn conv2d(x: &Tensor, w: &Tensor, bias: &Tensor, stride: usize) -> Result<Tensor> {
-    let (b, c, h, wd) = x.dims4()?;
-    let (cout, cin, k, _) = w.dims4()?;
-    if cin != c {
-        bail!("conv2d: input has {c} channels, the kernel takes {cin}");
-    }
-    let g = Geom {
-        b,
-        c,
-        h,
-        w: wd,
-        k,
-        s: stride,
-    };
-    let cols = x.contiguous()?.apply_op1(Im2Col(g, true))?;
-    let wb = Tensor::cat(
-        &[&w.reshape((cout, cin * k * k))?, &bias.reshape((cout, 1))?],
-        1,
-    )?;
-    let y = cols.matmul(&wb.t()?)?;
-    y.reshape((b, g.oh(), g.ow(), cout))?
-        .permute((0, 3, 1, 2))?
-        .contiguous()
-}
-
-/// `conv_transpose2d(x, w, stride) + b` with no padding; x `[b, c_in, h, w]`,
-/// w `[c_in, c_out, k, k]`; the output side is `(h - 1) * stride + k`.
-pub fn conv_transpose2d(x: &Tensor, w: &Tensor, bias: &Tensor, stride: usize) -> Result<Tensor> {
-    let (b, c, h, wd) = x.dims4()?;
-    let (cin, cout, k, _) = w.dims4()?;
-    if cin != c {
-        bail!("conv_transpose2d: input has {c} channels, the kernel takes {cin}");
-    }
-    let xm = x
-        .permute((0, 2, 3, 1))?
-        .contiguous()?
-        .reshape((b * h * wd, c))?;
-    let cols = xm.matmul(&w.reshape((cin, cout * k * k))?)?;
-    let g = Geom {
-        b,
-        c: cout,
-        h: (h - 1) * stride + k,
-        w: (wd - 1) * stride + k,
-        k,
-        s: stride,
-    };
-    cols.apply_op2(&bias.contiguous()?, Col2ImBias(g))
-}
-
-/// [`Col2Im`] plus a per-channel bias, so that the bias costs one pass forward and one backward.
+/// [`Col2Im`] plus a per-channel bias: one pass forward, one backward.
 struct Col2ImBias(Geom);
 
 impl CustomOp2 for Col2ImBias {
     fn name(&self) -> &'static str {
-        "col2im_bias"
+        "col2im_bias_nhwc"
     }
 
     fn cpu_fwd(
@@ -196,18 +152,11 @@ impl CustomOp2 for Col2ImBias {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let g = self.0;
-        let bias = contiguous_f32(s2, l2, g.c, "col2im_bias")?.to_vec();
-        let (storage, shape) = Col2Im(g, false).cpu_fwd(s1, l1)?;
-        let CpuStorage::F32(mut out) = storage else {
-            bail!("col2im_bias: only f32 is supported")
-        };
-        out.par_chunks_mut(g.h * g.w)
-            .enumerate()
-            .for_each(|(p, plane)| {
-                let b = bias[p % g.c];
-                plane.iter_mut().for_each(|v| *v += b);
-            });
-        Ok((CpuStorage::F32(out), shape))
+        let data = contiguous_f32(s1, l1, g.rows() * g.patch(), "col2im_bias")?;
+        let bias = contiguous_f32(s2, l2, g.c, "col2im_bias")?;
+        let mut out: Vec<f32> = bias.iter().copied().cycle().take(g.len()).collect();
+        col2im_into(g, g.patch(), data, &mut out);
+        Ok((CpuStorage::F32(out), Shape::from((g.b, g.h, g.w, g.c))))
     }
 
     fn bwd(
@@ -219,13 +168,14 @@ impl CustomOp2 for Col2ImBias {
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let grad = grad.contiguous()?;
         let g_cols = grad.apply_op1(Im2Col(self.0, false))?;
-        let g_bias = grad.apply_op1(ChannelSum(self.0))?;
+        let g_bias = grad.apply_op1(ChannelSum(self.0.c))?;
         Ok((Some(g_cols), Some(g_bias)))
     }
 }
 
-/// Per-channel sums of a `[b, c, h, w]` tensor: the bias gradient (forward only).
-struct ChannelSum(Geom);
+/// Sums of a `[..., c]` tensor over everything but the last dimension: the bias gradient
+/// (forward only).
+struct ChannelSum(usize);
 
 impl CustomOp1 for ChannelSum {
     fn name(&self) -> &'static str {
@@ -233,18 +183,71 @@ impl CustomOp1 for ChannelSum {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = self.0;
-        let x = contiguous_f32(storage, layout, g.b * g.c * g.h * g.w, "channel_sum")?;
-        let sums: Vec<f64> = x
-            .par_chunks(g.h * g.w)
-            .map(|p| p.iter().map(|&v| v as f64).sum())
+        let c = self.0;
+        let x = contiguous_f32(storage, layout, layout.shape().elem_count(), "channel_sum")?;
+        let partial: Vec<Vec<f64>> = x
+            .par_chunks(c * 1024)
+            .map(|chunk| {
+                let mut s = vec![0f64; c];
+                for px in chunk.chunks_exact(c) {
+                    s.iter_mut().zip(px).for_each(|(a, &v)| *a += v as f64);
+                }
+                s
+            })
             .collect();
-        let mut out = vec![0f32; g.c];
-        for (p, s) in sums.iter().enumerate() {
-            out[p % g.c] += *s as f32;
+        let mut out = vec![0f64; c];
+        for p in partial {
+            out.iter_mut().zip(p).for_each(|(a, v)| *a += v);
         }
-        Ok((CpuStorage::F32(out), Shape::from(g.c)))
+        Ok((
+            CpuStorage::F32(out.into_iter().map(|v| v as f32).collect()),
+            Shape::from(c),
+        ))
     }
+}
+
+/// `conv2d(x, w, stride) + b`, no padding; x `[b, h, w, c_in]` (NHWC), w `[c_out, c_in, k, k]`;
+/// gives `[b, oh, ow, c_out]`.
+pub fn conv2d(x: &Tensor, w: &Tensor, bias: &Tensor, stride: usize) -> Result<Tensor> {
+    let (b, h, wd, c) = x.dims4()?;
+    let (cout, cin, k, _) = w.dims4()?;
+    if cin != c {
+        bail!("conv2d: input has {c} channels, the kernel takes {cin}");
+    }
+    let g = Geom {
+        b,
+        h,
+        w: wd,
+        c,
+        k,
+        s: stride,
+    };
+    let cols = x.contiguous()?.apply_op1(Im2Col(g, true))?;
+    let wm = w.permute((0, 2, 3, 1))?.reshape((cout, k * k * cin))?;
+    let wb = Tensor::cat(&[&wm, &bias.reshape((cout, 1))?], 1)?;
+    cols.matmul(&wb.t()?)?.reshape((b, g.oh(), g.ow(), cout))
+}
+
+/// `conv_transpose2d(x, w, stride) + b`, no padding; x `[b, h, w, c_in]` (NHWC),
+/// w `[c_in, c_out, k, k]`; gives `[b, (h - 1) * stride + k, (w - 1) * stride + k, c_out]`.
+pub fn conv_transpose2d(x: &Tensor, w: &Tensor, bias: &Tensor, stride: usize) -> Result<Tensor> {
+    let (b, h, wd, c) = x.dims4()?;
+    let (cin, cout, k, _) = w.dims4()?;
+    if cin != c {
+        bail!("conv_transpose2d: input has {c} channels, the kernel takes {cin}");
+    }
+    let xm = x.contiguous()?.reshape((b * h * wd, c))?;
+    let wm = w.permute((0, 2, 3, 1))?.reshape((cin, k * k * cout))?;
+    let cols = xm.matmul(&wm)?;
+    let g = Geom {
+        b,
+        h: (h - 1) * stride + k,
+        w: (wd - 1) * stride + k,
+        c: cout,
+        k,
+        s: stride,
+    };
+    cols.apply_op2(&bias.contiguous()?, Col2ImBias(g))
 }
 
 /// ReLU as one pass forward and one backward (candle's takes three tensor ops backward).
@@ -327,17 +330,19 @@ mod tests {
             .unwrap()
     }
 
-    /// Values and gradients (input, weight, bias) against candle's own op.
+    /// Values and gradients (input, weight, bias) against candle's own NCHW op.
     fn check(transposed: bool, x: &[usize], w: &[usize], stride: usize) {
         let xv = Var::from_tensor(&rand_t(x, 1)).unwrap();
         let wv = Var::from_tensor(&rand_t(w, 2)).unwrap();
         let cout = if transposed { w[1] } else { w[0] };
         let bv = Var::from_tensor(&rand_t(&[cout], 3)).unwrap();
+        let nhwc = xv.permute((0, 2, 3, 1)).unwrap();
         let ours = if transposed {
-            conv_transpose2d(&xv, &wv, &bv, stride).unwrap()
+            conv_transpose2d(&nhwc, &wv, &bv, stride).unwrap()
         } else {
-            conv2d(&xv, &wv, &bv, stride).unwrap()
+            conv2d(&nhwc, &wv, &bv, stride).unwrap()
         };
+        let ours = ours.permute((0, 3, 1, 2)).unwrap();
         let b4 = bv.as_tensor().reshape((1, cout, 1, 1)).unwrap();
         let theirs = if transposed {
             xv.conv_transpose2d(&wv, 0, 0, stride, 1).unwrap()
@@ -374,6 +379,12 @@ mod tests {
     }
 
     #[test]
+    fn conv_transpose2d_matches_candle_values_and_gradients() {
+        check(true, &[2, 5, 6, 6], &[5, 3, 4, 4], 2);
+        check(true, &[2, 4, 5, 5], &[4, 3, 6, 6], 2);
+    }
+
+    #[test]
     fn relu_matches_candle_values_and_gradients() {
         let x = Var::from_tensor(&rand_t(&[3, 4, 5], 7)).unwrap();
         let r = rand_t(&[3, 4, 5], 8);
@@ -387,11 +398,5 @@ mod tests {
             .backward()
             .unwrap();
         assert_eq!(max_diff(g1.get(&x).unwrap(), g2.get(&x).unwrap()), 0.0);
-    }
-
-    #[test]
-    fn conv_transpose2d_matches_candle_values_and_gradients() {
-        check(true, &[2, 5, 6, 6], &[5, 3, 4, 4], 2);
-        check(true, &[2, 4, 5, 5], &[4, 3, 6, 6], 2);
     }
 }

@@ -36,7 +36,7 @@ pub fn reconstruction_grid(vae: &Vae, groups: &[Vec<Vec<u8>>], path: &Path) -> R
                     let orig = [frame[p * 3], frame[p * 3 + 1], frame[p * 3 + 2]];
                     img.put_pixel((x0 + x) as u32, (y0 + y) as u32, image::Rgb(orig));
                     let r = |ch: usize| {
-                        (recon[(c * 3 + ch) * plane + p].clamp(0.0, 1.0) * 255.0).round() as u8
+                        (recon[(c * plane + p) * 3 + ch].clamp(0.0, 1.0) * 255.0).round() as u8
                     };
                     img.put_pixel(
                         (x0 + x) as u32,

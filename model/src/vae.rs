@@ -119,17 +119,34 @@ impl Vae {
             .with_context(|| format!("VAE has no tensor `{name}`"))
     }
 
-    /// Mean and log-variance of q(z | frames); `x` is `[batch, 3, side, side]` in [0, 1].
-    /// Uses the batched im2col convolutions of [`crate::conv`] (fast to train).
+    /// Mean and log-variance of q(z | frames); `x` is `[batch, side, side, 3]` (NHWC, as
+    /// [`frames_to_tensor`] makes it) in [0, 1]. Uses the batched NHWC convolutions of
+    /// [`crate::conv`] (fast to train).
     pub fn encode(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let mut h = x.clone();
         for (w, b) in &self.enc {
             h = crate::conv::relu(&crate::conv::conv2d(&h, w, b, STRIDE)?)?;
         }
-        self.heads(&h)
+        // The heads' weights expect PyTorch's (channel, y, x) flatten; ours is (y, x, channel).
+        let (s, c) = (self.config.encoder_sides()[4], self.config.channels[3]);
+        let nhwc = |w: &Tensor| -> Result<Tensor> {
+            let l = w.dim(0)?;
+            Ok(w.reshape((l, c, s, s))?
+                .permute((0, 2, 3, 1))?
+                .reshape((l, s * s * c))?)
+        };
+        let h = h.flatten_from(1)?;
+        let mu = h
+            .matmul(&nhwc(&self.mu.0)?.t()?)?
+            .broadcast_add(&self.mu.1)?;
+        let logvar = h
+            .matmul(&nhwc(&self.logvar.0)?.t()?)?
+            .broadcast_add(&self.logvar.1)?;
+        Ok((mu, logvar))
     }
 
-    /// [`Vae::encode`] with candle's own conv2d: the reference the other paths are checked against.
+    /// [`Vae::encode`] with candle's own conv2d on NCHW input (`[batch, 3, side, side]`, see
+    /// [`frames_to_nchw`]): the reference the other paths are checked against.
     pub fn encode_native(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let mut h = x.clone();
         for (w, b) in &self.enc {
@@ -138,10 +155,6 @@ impl Vae {
                 .broadcast_add(&b.reshape((1, (), 1, 1))?)?
                 .relu()?;
         }
-        self.heads(&h)
-    }
-
-    fn heads(&self, h: &Tensor) -> Result<(Tensor, Tensor)> {
         let h = h.flatten_from(1)?;
         let mu = h.matmul(&self.mu.0.t()?)?.broadcast_add(&self.mu.1)?;
         let logvar = h
@@ -150,13 +163,15 @@ impl Vae {
         Ok((mu, logvar))
     }
 
-    /// Reconstructed frames `[batch, 3, side, side]` in (0, 1) from latents `[batch, latent]`.
+    /// Reconstructed frames `[batch, side, side, 3]` (NHWC) in (0, 1) from latents
+    /// `[batch, latent]`.
     pub fn decode(&self, z: &Tensor) -> Result<Tensor> {
         let side = self.config.encoder_sides()[4];
         let h = z
             .matmul(&self.dec_fc.0.t()?)?
             .broadcast_add(&self.dec_fc.1)?;
-        let mut h = h.reshape(((), self.config.channels[3], side, side))?;
+        let h = h.reshape(((), self.config.channels[3], side, side))?;
+        let mut h = h.permute((0, 2, 3, 1))?.contiguous()?;
         for (i, (w, b)) in self.dec.iter().enumerate() {
             h = crate::conv::conv_transpose2d(&h, w, b, STRIDE)?;
             h = if i < 3 {
@@ -217,29 +232,30 @@ pub fn kl_to_standard_normal(mu: &Tensor, logvar: &Tensor) -> Result<Tensor> {
 }
 
 /// Frames (`H x W x 3` bytes each, row-major, as the simulator gives them) as the
-/// `[batch, 3, H, W]` tensor in [0, 1] that the candle model takes.
+/// `[batch, H, W, 3]` (NHWC) tensor in [0, 1] that the training model takes.
 pub fn frames_to_tensor(frames: &[&[u8]], side: usize) -> Result<Tensor> {
-    let plane = side * side;
-    let mut data = vec![0f32; frames.len() * 3 * plane];
+    let n = side * side * 3;
+    let mut data = Vec::with_capacity(frames.len() * n);
     for (b, f) in frames.iter().enumerate() {
         anyhow::ensure!(
-            f.len() == 3 * plane,
-            "frame {b} has {} bytes, expected {side}x{side}x3 = {}",
-            f.len(),
-            3 * plane
+            f.len() == n,
+            "frame {b} has {} bytes, expected {side}x{side}x3 = {n}",
+            f.len()
         );
-        let out = &mut data[b * 3 * plane..(b + 1) * 3 * plane];
-        for p in 0..plane {
-            for c in 0..3 {
-                out[c * plane + p] = pixel(f[p * 3 + c]);
-            }
-        }
+        data.extend(f.iter().map(|&v| pixel(v)));
     }
     Ok(Tensor::from_vec(
         data,
-        (frames.len(), 3, side, side),
+        (frames.len(), side, side, 3),
         &Device::Cpu,
     )?)
+}
+
+/// The same frames as a `[batch, 3, H, W]` (NCHW) tensor, for [`Vae::encode_native`].
+pub fn frames_to_nchw(frames: &[&[u8]], side: usize) -> Result<Tensor> {
+    Ok(frames_to_tensor(frames, side)?
+        .permute((0, 3, 1, 2))?
+        .contiguous()?)
 }
 
 /// One byte of a frame as the network sees it. Both inference paths use this one function so

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use candle_core::{Device, Tensor};
 use common::*;
 use model::fast::{FastEncoder, FastMemory, LstmState};
-use model::vae::frames_to_tensor;
+use model::vae::{frames_to_nchw, frames_to_tensor};
 use model::{BatchedPolicy, Bundle, Controller, Memory, Policy, Vae, VaeConfig};
 
 fn max_diff(a: &[f32], b: &[f32]) -> f32 {
@@ -23,10 +23,12 @@ fn fast_encoder_matches_candle() {
         let vae = Vae::new(&cfg, 3).unwrap();
         let frames = random_frames(3, cfg.image_size, 9);
         let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
-        let x = frames_to_tensor(&refs, cfg.image_size).unwrap();
+        let x = frames_to_nchw(&refs, cfg.image_size).unwrap();
         let (mu, lv) = vae.encode_native(&x).unwrap();
-        // The training path (im2col convolutions) agrees with candle's conv2d too.
-        let (mu2, _) = vae.encode(&x).unwrap();
+        // The training path (NHWC im2col convolutions) agrees with candle's conv2d too.
+        let (mu2, _) = vae
+            .encode(&frames_to_tensor(&refs, cfg.image_size).unwrap())
+            .unwrap();
         let mu2 = mu2.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let mu = mu.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let d2 = max_diff(&mu, &mu2);
