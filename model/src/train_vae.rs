@@ -91,6 +91,33 @@ pub fn evaluate(vae: &Vae, frames: &[&[u8]], batch: usize, kl_tolerance: f32) ->
     Ok(sum)
 }
 
+/// The held-out loss over some shards, read one at a time (the held-out part of a large data set
+/// need not fit in memory either).
+pub fn evaluate_shards(
+    vae: &Vae,
+    data: &Dataset,
+    shards: &[usize],
+    batch: usize,
+    kl_tolerance: f32,
+) -> Result<VaeLoss> {
+    let total: usize = shards.iter().map(|&i| data.manifest.shards[i].rows).sum();
+    let mut sum = VaeLoss {
+        reconstruction: 0.0,
+        kl: 0.0,
+        total: 0.0,
+    };
+    for &i in shards {
+        let buffers = load_frames(data, &[i])?;
+        let frames = frames_of(&buffers, vae.config.frame_bytes());
+        let l = evaluate(vae, &frames, batch, kl_tolerance)?;
+        let w = frames.len() as f32 / total.max(1) as f32;
+        sum.reconstruction += l.reconstruction * w;
+        sum.kl += l.kl * w;
+        sum.total += l.total * w;
+    }
+    Ok(sum)
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct VaeEpoch {
     pub epoch: usize,
@@ -184,8 +211,6 @@ pub fn train_vae(
     }
     let fb = config.frame_bytes();
     let train_rows: usize = train.iter().map(|&i| data.manifest.shards[i].rows).sum();
-    let val_buffers = load_frames(data, &val)?;
-    let val_frames = frames_of(&val_buffers, fb);
     for epoch in state.epochs_done..opts.epochs {
         let mut rng = ChaCha8Rng::seed_from_u64(opts.seed.wrapping_add(1 + epoch as u64));
         let mut order = train.clone();
@@ -211,7 +236,7 @@ pub fn train_vae(
         }
         pb.finish_and_clear();
         let secs = start.elapsed().as_secs_f32();
-        let v = trainer.evaluate(&val_frames, opts.batch)?;
+        let v = evaluate_shards(&trainer.vae, data, &val, opts.batch, opts.kl_tolerance)?;
         let record = VaeEpoch {
             epoch: epoch + 1,
             train_loss: (loss_sum / batches.max(1) as f64) as f32,
