@@ -67,6 +67,20 @@ fn collect_records_expert_driving() {
             .iter()
             .all(|a| a.is_finite() && (-1.0..=1.0).contains(a))
     );
+    let (ok, stdout, err) = model(&["check-data", &o]);
+    assert!(
+        ok && stdout.contains("120 rows in 3 shards, all checksums match"),
+        "{stdout}{err}"
+    );
+    let shard = out.join("shard-00001.frames.npy");
+    let mut bytes = std::fs::read(&shard).unwrap();
+    bytes[200] ^= 1;
+    std::fs::write(&shard, bytes).unwrap();
+    let (ok, _, err) = model(&["check-data", &o]);
+    assert!(
+        !ok && err.contains("shard-00001.frames.npy") && err.contains("corrupt"),
+        "{err}"
+    );
     // Unknown names are clear errors.
     let (ok, _, err) = model(&[
         "collect",

@@ -156,6 +156,8 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Read every shard of a data set, checking sizes, SHA-256 and headers; print a summary.
+    CheckData { data: PathBuf },
     /// Verify a bundle (hashes, shapes) and print its hash and dimensions.
     Inspect { bundle: PathBuf },
     /// Write a PNG of frames and their reconstructions: one pair of rows per --data set.
@@ -356,6 +358,29 @@ fn run(cli: Cli) -> Result<()> {
                 hidden,
             };
             println!("{}", Bundle::write_untrained(&out, &vae, &memory, seed)?);
+        }
+        Command::CheckData { data } => {
+            let d = Dataset::open(&data)?;
+            let pb = model::progress::bar(d.shards() as u64, "check", "shards");
+            for i in 0..d.shards() {
+                d.read_shard(i)?;
+                pb.inc(1);
+            }
+            pb.finish_and_clear();
+            let arrays: Vec<String> = d
+                .manifest
+                .arrays
+                .iter()
+                .map(|a| format!("{} {:?} {:?}", a.name, a.dtype, a.row_shape))
+                .collect();
+            println!(
+                "{}: {} data, {} rows in {} shards, all checksums match",
+                data.display(),
+                d.manifest.kind,
+                d.rows(),
+                d.shards()
+            );
+            println!("arrays: {}", arrays.join("; "));
         }
         Command::Inspect { bundle } => {
             let b = Bundle::load(&bundle)?;
