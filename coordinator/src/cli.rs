@@ -194,6 +194,9 @@ pub struct WorkerArgs {
     pub connect: ConnectArgs,
     #[arg(long, default_value_t = 1)]
     pub concurrency: u32,
+    /// Tasks queued beyond --concurrency, so the worker never waits on the network.
+    #[arg(long, default_value_t = 1)]
+    pub prefetch: u32,
     /// Defaults to host name and process id.
     #[arg(long)]
     pub worker_id: Option<String>,
@@ -285,8 +288,21 @@ fn run_config(a: &ServeArgs) -> Result<RunConfig> {
 }
 
 fn service_config(a: &ServeArgs) -> Result<ServiceConfig> {
-    if !(a.lease_seconds.is_finite() && a.lease_seconds > 0.0) {
-        bail!("--lease-seconds must be positive, got {}", a.lease_seconds);
+    // Bounded so deadlines never overflow the clock.
+    if !(a.lease_seconds > 0.0 && a.lease_seconds <= 7.0 * 86400.0) {
+        bail!(
+            "--lease-seconds must be in (0, 604800], got {}",
+            a.lease_seconds
+        );
+    }
+    if !(1..=4096).contains(&a.max_message_mb) {
+        bail!(
+            "--max-message-mb must be in 1..=4096, got {}",
+            a.max_message_mb
+        );
+    }
+    if a.max_workers == 0 {
+        bail!("--max-workers must be at least 1");
     }
     Ok(ServiceConfig {
         listen: a.listen,
@@ -401,13 +417,18 @@ async fn worker(a: WorkerArgs) -> Result<()> {
     });
     let mut options = WorkerOptions::new(connect.clone(), id);
     options.concurrency = a.concurrency;
+    options.prefetch = a.prefetch;
+    // An operator's worker waits out coordinator restarts.
     options.max_attempts = None;
     if let Some(dir) = &a.fetch_bundle {
         options.bundle_sha256 = client::fetch_bundle(&connect, dir).await?;
         tracing::info!(sha256 = %options.bundle_sha256, dir = %dir.display(), "bundle fetched");
     }
-    if !(a.delay_seconds.is_finite() && a.delay_seconds >= 0.0) {
-        bail!("--delay-seconds must be >= 0, got {}", a.delay_seconds);
+    if !(a.delay_seconds >= 0.0 && a.delay_seconds <= 3600.0) {
+        bail!(
+            "--delay-seconds must be in [0, 3600], got {}",
+            a.delay_seconds
+        );
     }
     let evaluator = BuiltinEvaluator {
         delay: Duration::from_secs_f64(a.delay_seconds),

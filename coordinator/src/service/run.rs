@@ -61,6 +61,10 @@ pub struct Run {
 impl Run {
     /// A fresh run, or one resumed from `checkpoint` (the RunConfig then comes from it).
     pub fn new(config: RunConfig, service: ServiceConfig) -> Result<Run> {
+        anyhow::ensure!(
+            config.episodes_per_candidate >= 1,
+            "a run needs at least one episode per candidate"
+        );
         let es = CmaEs::new(config.x0.clone(), config.sigma0, config.cma.clone())
             .context("creating CMA-ES")?;
         if let Some(path) = &service.history {
