@@ -3,6 +3,7 @@
 //! eigendecomposition (nalgebra's own eigensolver is far too slow at this size).
 
 use faer::linalg::matmul::matmul;
+use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::{Accum, MatMut, MatRef, Par, Side};
 use nalgebra::{DMatrix, DVector};
 
@@ -27,13 +28,23 @@ pub fn mul_into(dst: &mut DMatrix<f64>, a: &DMatrix<f64>, b: &DMatrix<f64>) {
     );
 }
 
-/// dst += alpha * a * b^T.
-pub fn add_mul_transposed(dst: &mut DMatrix<f64>, alpha: f64, a: &DMatrix<f64>, b: &DMatrix<f64>) {
-    matmul(
+/// The lower triangle (diagonal included) of dst += alpha * a * b^T; the upper one is left as
+/// is. For the symmetric rank-mu update this halves the work: C is only read through its lower
+/// triangle (the eigensolver, the diagonal) and is symmetrised before each decomposition.
+pub fn add_mul_transposed_lower(
+    dst: &mut DMatrix<f64>,
+    alpha: f64,
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+) {
+    triangular::matmul(
         view_mut(dst),
+        BlockStructure::TriangularLower,
         Accum::Add,
         view(a),
+        BlockStructure::Rectangular,
         view(b).transpose(),
+        BlockStructure::Rectangular,
         alpha,
         Par::Seq,
     );

@@ -54,6 +54,8 @@ pub enum CmaError {
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 enum Covariance {
     /// C = B diag(D^2) B^T; B and D are refreshed lazily, every `eigen_gap` generations.
+    /// Only C's lower triangle is kept up to date between decompositions (the rank-mu update
+    /// computes just that half); it is symmetrised before each decomposition.
     Full {
         c: DMatrix<f64>,
         b: DMatrix<f64>,
@@ -416,7 +418,7 @@ impl CmaEs {
                     ys.set_column(j, &pending.y.column(k));
                     yw.set_column(j, &(pending.y.column(k) * w));
                 }
-                linalg::add_mul_transposed(c, p.cmu, &yw, &ys);
+                linalg::add_mul_transposed_lower(c, p.cmu, &yw, &ys);
                 let max_condition = self.options.stop.max_condition;
                 if let Some(job) = eigen_pending.take() {
                     (*b, *d) = job.finish()?;
