@@ -17,6 +17,7 @@ use crate::town::{Route, Town, TownId};
 use crate::traffic::{Traffic, TrafficConfig};
 use crate::vehicle::{Action, DT, Vehicle, VehicleParams};
 use crate::weather::{Look, Weather};
+use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
@@ -35,6 +36,12 @@ pub struct EnvConfig {
     /// End the episode on the first collision (the paper does; CARLA's benchmark does not).
     pub end_on_collision: bool,
     pub vehicle: VehicleParams,
+    /// Steering disturbance: each episode the car pulls to one side by a constant drawn from its
+    /// seed in [-pull, pull] (a wheel-alignment error) and the steering has a little play (a
+    /// mean-reverting random walk of this size). A real car never drives straight on its own,
+    /// and a controller must look at the road to stay in its lane; 0 turns either off.
+    pub steering_pull: f32,
+    pub steering_play: f32,
 }
 
 impl Default for EnvConfig {
@@ -47,6 +54,8 @@ impl Default for EnvConfig {
             reward: RewardConfig::default(),
             end_on_collision: true,
             vehicle: VehicleParams::default(),
+            steering_pull: 0.03,
+            steering_play: 0.02,
         }
     }
 }
@@ -114,6 +123,9 @@ struct Episode {
     return_: f32,
     outcome: Option<Outcome>,
     trajectory: Vec<Vec2>,
+    pull: f32,
+    play: f32,
+    rng: rand_chacha::ChaCha8Rng,
 }
 
 pub struct Env {
@@ -166,6 +178,8 @@ impl Env {
         let route_km = route.length_m() / 1000.0;
         let vehicle = Vehicle::new(start, self.cfg.vehicle);
         let traffic = Traffic::spawn(&self.town, spec.traffic, start.position, seed);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x57ee_c0de);
+        let pull = self.cfg.steering_pull * rng.random_range(-1.0f32..=1.0);
         let mut ep = Episode {
             spec,
             time_limit_s: route_km / 10.0 * 3600.0 + 10.0,
@@ -182,6 +196,9 @@ impl Env {
             outcome: None,
             trajectory: vec![start.position],
             route,
+            pull,
+            play: 0.0,
+            rng,
         };
         ep.m = self.measure(&mut ep, None);
         ep.offroad.push(ep.m.offroad);
@@ -257,7 +274,14 @@ impl Env {
             self.ep = Some(ep);
             return Err(SimError::EpisodeNotRunning);
         }
-        ep.vehicle.step(action, self.cfg.weather.grip());
+        // Ornstein-Uhlenbeck play: reverts to zero within about a second.
+        let kick: f32 = ep.rng.random_range(-1.0..=1.0);
+        ep.play += -0.5 * ep.play + self.cfg.steering_play * 0.8 * kick;
+        let applied = Action {
+            steer: (action.steer + ep.pull + ep.play).clamp(-1.0, 1.0),
+            ..action
+        };
+        ep.vehicle.step(applied, self.cfg.weather.grip());
         let fp = ep.vehicle.footprint();
         ep.traffic.step(&self.town, &fp, ep.vehicle.speed, DT);
         let prev = ep.m;

@@ -338,3 +338,28 @@ fn dynamic_episodes_put_other_road_users_in_view() {
     );
     assert_eq!(benchmark::POSES_PER_TASK, 25);
 }
+
+#[test]
+fn driving_blind_straight_ahead_fails_most_straight_episodes() {
+    // The steering pull and play mean that no fixed action reaches the goal: the camera matters.
+    let mut env = Env::new(EnvConfig {
+        camera: None,
+        ..EnvConfig::default()
+    })
+    .unwrap();
+    let mut successes = 0;
+    for ep in episodes(Task::Straight, Condition::Training)
+        .into_iter()
+        .take(25)
+    {
+        env.reset(ep.spec, ep.seed).unwrap();
+        while !env.done() {
+            env.step(Action::new(0.0, 0.4)).unwrap();
+        }
+        successes += env.summary().unwrap().success as usize;
+    }
+    assert!(
+        successes <= 8,
+        "{successes}/25 reached the goal without steering"
+    );
+}

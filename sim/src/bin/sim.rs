@@ -67,6 +67,12 @@ enum Command {
         noise: bool,
         #[arg(long, default_value_t = 128)]
         size: usize,
+        /// Keep every n-th frame in the GIF (it plays at 10 / n frames per second of driving).
+        #[arg(long, default_value_t = 2)]
+        frame_stride: usize,
+        /// Upscale the GIF's frames by this factor.
+        #[arg(long, default_value_t = 2)]
+        gif_scale: u32,
         #[arg(long, default_value = "episode.gif")]
         gif: PathBuf,
         #[arg(long, default_value = "episode_map.png")]
@@ -137,6 +143,8 @@ fn main() -> Result<()> {
             pose,
             noise,
             size,
+            frame_stride,
+            gif_scale,
             gif,
             birdseye,
         } => {
@@ -161,17 +169,26 @@ fn main() -> Result<()> {
                 },
                 ep.seed,
             );
+            let stride = frame_stride.max(1);
             let mut frames = vec![env.frame().clone()];
             while !env.done() {
                 let a = expert.act(&env).applied;
-                env.step(a)?;
-                frames.push(env.frame().clone());
+                let step = env.step(a)?;
+                if step.measurements.step as usize % stride == 0 {
+                    frames.push(env.frame().clone());
+                }
             }
             let summary = env.summary().expect("episode ran");
-            picture::save_gif(&frames, 10, 2, &gif)?;
+            picture::save_gif(&frames, (10 / stride as u32).max(1), gif_scale, &gif)?;
             let mut map = picture::BirdsEye::new(env.town(), 0.5);
             map.polyline(&env.route().expect("route").path.points, [60, 120, 255], 3);
             map.polyline(env.trajectory(), [255, 60, 40], 1);
+            let (start, goal) = (
+                env.trajectory()[0],
+                env.town().spawn_point(ep.spec.goal)?.pose.position,
+            );
+            map.dot(start, [40, 220, 40], 7);
+            map.dot(goal, [255, 220, 0], 7);
             map.save(&birdseye)?;
             println!(
                 "{} {} {} pose {pose}: {:?} after {} steps, return {:.1}, route {:.3} km, driven {:.3} km",
