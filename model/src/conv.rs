@@ -1,14 +1,16 @@
-//! Convolutions for training V, as candle custom ops on NHWC tensors: im2col / col2im around one
-//! batched matmul, with the bias and the ReLU fused.
+//! Convolutions for training V, as candle custom ops on NHWC tensors, and a fused ReLU.
 //!
 //! Why: candle 0.11's CPU conv2d runs one thin GEMM per sample, and its conv_transpose2d (also
-//! used by conv2d's backward) is a direct loop of dot products. Written as `im2col -> matmul` and
-//! `matmul -> col2im`, the batch folds into one large GEMM, forward and backward: candle
-//! differentiates the matmul, and our two ops are each other's adjoint. NHWC keeps every patch
-//! row a few long contiguous copies and needs no transposes between layers. Weights keep
-//! PyTorch's layouts. Tested against candle's own conv2d / conv_transpose2d, values and gradients.
+//! used by conv2d's backward) is a direct loop of dot products. Here each (transposed)
+//! convolution is one op: im2col / col2im around one GEMM (`gemm` crate) over the whole batch,
+//! with the bias folded in, forward and backward. Candle's graph never holds the large patch
+//! matrix, which would cost it extra passes for gradient bookkeeping. NHWC keeps every patch row
+//! a few long contiguous copies and needs no transposes between layers. Weights keep PyTorch's
+//! layouts. Tested against candle's own conv2d / conv_transpose2d, values and gradients.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, bail};
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, bail,
+};
 use rayon::prelude::*;
 
 /// An NHWC image batch's geometry, with the kernel and stride that slide over it.
@@ -58,42 +60,24 @@ fn contiguous_f32<'a>(
     Ok(&data[start..end])
 }
 
-/// `[b, h, w, c]` -> `[b * oh * ow, k * k * c (+ 1)]`, columns in (ky, kx, channel) order. With
-/// `ones`, a last column of 1s lets the matmul add the bias (and give its gradient).
-struct Im2Col(Geom, bool);
-/// The adjoint of [`Im2Col`]: patches summed back into `[b, h, w, c]` (a ones column is ignored).
-struct Col2Im(Geom, bool);
-
-impl CustomOp1 for Im2Col {
-    fn name(&self) -> &'static str {
-        "im2col_nhwc"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = self.0;
-        let x = contiguous_f32(storage, layout, g.len(), "im2col")?;
-        let (oh, ow, run) = (g.oh(), g.ow(), g.k * g.c);
-        let cols = g.patch() + self.1 as usize;
-        let mut out = vec![0f32; g.rows() * cols];
-        out.par_chunks_mut(cols).enumerate().for_each(|(r, row)| {
+/// `[b, h, w, c]` -> `[b * oh * ow, k * k * c]` patches, columns in (ky, kx, channel) order;
+/// each kernel row is one contiguous run of `k * c` values.
+fn im2col_vec(g: Geom, x: &[f32]) -> Vec<f32> {
+    let mut out = vec![0f32; g.rows() * g.patch()];
+    let (oh, ow, run) = (g.oh(), g.ow(), g.k * g.c);
+    out.par_chunks_mut(g.patch())
+        .enumerate()
+        .for_each(|(r, row)| {
             let (b, oy, ox) = (r / (oh * ow), (r / ow) % oh, r % ow);
             for ky in 0..g.k {
                 let src = ((b * g.h + oy * g.s + ky) * g.w + ox * g.s) * g.c;
                 row[ky * run..(ky + 1) * run].copy_from_slice(&x[src..src + run]);
             }
-            if self.1 {
-                row[cols - 1] = 1.0;
-            }
         });
-        Ok((CpuStorage::F32(out), Shape::from((g.rows(), cols))))
-    }
-
-    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(grad.contiguous()?.apply_op1(Col2Im(self.0, self.1))?))
-    }
+    out
 }
 
-/// Sums patches into `out` (`[b, h, w, c]`), one sample per task: patches overlap only within a
+/// The adjoint of [`im2col_vec`]: sums patches into `out` (`[b, h, w, c]`), one sample per task: patches overlap only within a
 /// sample.
 fn col2im_into(g: Geom, cols: usize, data: &[f32], out: &mut [f32]) {
     let (oh, ow, run) = (g.oh(), g.ow(), g.k * g.c);
@@ -117,31 +101,89 @@ fn col2im_into(g: Geom, cols: usize, data: &[f32], out: &mut [f32]) {
         });
 }
 
-impl CustomOp1 for Col2Im {
-    fn name(&self) -> &'static str {
-        "col2im_nhwc"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = self.0;
-        let cols = g.patch() + self.1 as usize;
-        let data = contiguous_f32(storage, layout, g.rows() * cols, "col2im")?;
-        let mut out = vec![0f32; g.len()];
-        col2im_into(g, cols, data, &mut out);
-        Ok((CpuStorage::F32(out), Shape::from((g.b, g.h, g.w, g.c))))
-    }
-
-    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(grad.contiguous()?.apply_op1(Im2Col(self.0, self.1))?))
+/// `dst[m x n] (+)= lhs[m x k] * rhs[k x n]` with the given row and column strides, on rayon's
+/// pool.
+#[allow(clippy::too_many_arguments)]
+fn matmul(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [f32],
+    accumulate: bool,
+    lhs: &[f32],
+    (lhs_rs, lhs_cs): (usize, usize),
+    rhs: &[f32],
+    (rhs_rs, rhs_cs): (usize, usize),
+) {
+    let last = |rows: usize, cols: usize, rs: usize, cs: usize| (rows - 1) * rs + (cols - 1) * cs;
+    assert!(
+        dst.len() >= m * n
+            && lhs.len() > last(m, k, lhs_rs, lhs_cs)
+            && rhs.len() > last(k, n, rhs_rs, rhs_cs)
+    );
+    let threads = rayon::current_num_threads();
+    let par = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: the assertion above keeps every access inside the three slices.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        )
     }
 }
 
-/// [`Col2Im`] plus a per-channel bias: one pass forward, one backward.
-struct Col2ImBias(Geom);
+fn values(t: &Tensor) -> Result<Vec<f32>> {
+    t.flatten_all()?.to_vec1::<f32>()
+}
 
-impl CustomOp2 for Col2ImBias {
+fn tensor(v: Vec<f32>, shape: &[usize]) -> Result<Tensor> {
+    Tensor::from_vec(v, shape, &candle_core::Device::Cpu)
+}
+
+fn channel_sums(x: &[f32], c: usize) -> Vec<f32> {
+    let partial: Vec<Vec<f64>> = x
+        .par_chunks(c * 1024)
+        .map(|chunk| {
+            let mut s = vec![0f64; c];
+            for px in chunk.chunks_exact(c) {
+                s.iter_mut().zip(px).for_each(|(a, &v)| *a += v as f64);
+            }
+            s
+        })
+        .collect();
+    let mut out = vec![0f64; c];
+    for p in partial {
+        out.iter_mut().zip(p).for_each(|(a, v)| *a += v);
+    }
+    out.into_iter().map(|v| v as f32).collect()
+}
+
+/// One whole convolution as a single op, so that candle's graph never holds the (large) patch
+/// matrix: x `[b, h, w, c_in]`, weights `[c_out, k * k * c_in]` in (ky, kx, c_in) order, bias.
+struct ConvOp(Geom, usize);
+
+impl CustomOp3 for ConvOp {
     fn name(&self) -> &'static str {
-        "col2im_bias_nhwc"
+        "conv2d_nhwc"
     }
 
     fn cpu_fwd(
@@ -150,58 +192,144 @@ impl CustomOp2 for Col2ImBias {
         l1: &Layout,
         s2: &CpuStorage,
         l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let g = self.0;
-        let data = contiguous_f32(s1, l1, g.rows() * g.patch(), "col2im_bias")?;
-        let bias = contiguous_f32(s2, l2, g.c, "col2im_bias")?;
-        let mut out: Vec<f32> = bias.iter().copied().cycle().take(g.len()).collect();
-        col2im_into(g, g.patch(), data, &mut out);
-        Ok((CpuStorage::F32(out), Shape::from((g.b, g.h, g.w, g.c))))
+        let (g, cout) = (self.0, self.1);
+        let x = contiguous_f32(s1, l1, g.len(), "conv2d")?;
+        let w = contiguous_f32(s2, l2, cout * g.patch(), "conv2d")?;
+        let b = contiguous_f32(s3, l3, cout, "conv2d")?;
+        let cols = im2col_vec(g, x);
+        let mut y: Vec<f32> = b.iter().copied().cycle().take(g.rows() * cout).collect();
+        matmul(
+            (g.rows(), cout, g.patch()),
+            &mut y,
+            true,
+            &cols,
+            (g.patch(), 1),
+            w,
+            (1, g.patch()),
+        );
+        Ok((CpuStorage::F32(y), Shape::from((g.b, g.oh(), g.ow(), cout))))
     }
 
     fn bwd(
         &self,
-        _a: &Tensor,
+        x: &Tensor,
+        w: &Tensor,
         _b: &Tensor,
-        _res: &Tensor,
+        _y: &Tensor,
         grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let grad = grad.contiguous()?;
-        let g_cols = grad.apply_op1(Im2Col(self.0, false))?;
-        let g_bias = grad.apply_op1(ChannelSum(self.0.c))?;
-        Ok((Some(g_cols), Some(g_bias)))
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (g, cout, kk) = (self.0, self.1, self.0.patch());
+        let (x, w, gy) = (values(x)?, values(w)?, values(grad)?);
+        let mut gcols = vec![0f32; g.rows() * kk];
+        matmul(
+            (g.rows(), kk, cout),
+            &mut gcols,
+            false,
+            &gy,
+            (cout, 1),
+            &w,
+            (kk, 1),
+        );
+        let mut gx = vec![0f32; g.len()];
+        col2im_into(g, kk, &gcols, &mut gx);
+        drop(gcols);
+        let cols = im2col_vec(g, &x);
+        let mut gw = vec![0f32; cout * kk];
+        matmul(
+            (cout, kk, g.rows()),
+            &mut gw,
+            false,
+            &gy,
+            (1, cout),
+            &cols,
+            (kk, 1),
+        );
+        let gb = channel_sums(&gy, cout);
+        Ok((
+            Some(tensor(gx, &[g.b, g.h, g.w, g.c])?),
+            Some(tensor(gw, &[cout, kk])?),
+            Some(tensor(gb, &[cout])?),
+        ))
     }
 }
 
-/// Sums of a `[..., c]` tensor over everything but the last dimension: the bias gradient
-/// (forward only).
-struct ChannelSum(usize);
+/// One whole transposed convolution as a single op: x `[b, h, w, c_in]`, weights
+/// `[c_in, k * k * c_out]` in (ky, kx, c_out) order, bias; `self.0` is the output's geometry.
+struct DeconvOp(Geom, usize);
 
-impl CustomOp1 for ChannelSum {
+impl CustomOp3 for DeconvOp {
     fn name(&self) -> &'static str {
-        "channel_sum"
+        "conv_transpose2d_nhwc"
     }
 
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let c = self.0;
-        let x = contiguous_f32(storage, layout, layout.shape().elem_count(), "channel_sum")?;
-        let partial: Vec<Vec<f64>> = x
-            .par_chunks(c * 1024)
-            .map(|chunk| {
-                let mut s = vec![0f64; c];
-                for px in chunk.chunks_exact(c) {
-                    s.iter_mut().zip(px).for_each(|(a, &v)| *a += v as f64);
-                }
-                s
-            })
-            .collect();
-        let mut out = vec![0f64; c];
-        for p in partial {
-            out.iter_mut().zip(p).for_each(|(a, v)| *a += v);
-        }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (g, cin) = (self.0, self.1);
+        let x = contiguous_f32(s1, l1, g.rows() * cin, "conv_transpose2d")?;
+        let w = contiguous_f32(s2, l2, cin * g.patch(), "conv_transpose2d")?;
+        let b = contiguous_f32(s3, l3, g.c, "conv_transpose2d")?;
+        let mut cols = vec![0f32; g.rows() * g.patch()];
+        matmul(
+            (g.rows(), g.patch(), cin),
+            &mut cols,
+            false,
+            x,
+            (cin, 1),
+            w,
+            (g.patch(), 1),
+        );
+        let mut y: Vec<f32> = b.iter().copied().cycle().take(g.len()).collect();
+        col2im_into(g, g.patch(), &cols, &mut y);
+        Ok((CpuStorage::F32(y), Shape::from((g.b, g.h, g.w, g.c))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _y: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (g, cin, kk) = (self.0, self.1, self.0.patch());
+        let (x, w, gy) = (values(x)?, values(w)?, values(grad)?);
+        let gcols = im2col_vec(g, &gy);
+        let mut gx = vec![0f32; g.rows() * cin];
+        matmul(
+            (g.rows(), cin, kk),
+            &mut gx,
+            false,
+            &gcols,
+            (kk, 1),
+            &w,
+            (1, kk),
+        );
+        let mut gw = vec![0f32; cin * kk];
+        matmul(
+            (cin, kk, g.rows()),
+            &mut gw,
+            false,
+            &x,
+            (1, cin),
+            &gcols,
+            (kk, 1),
+        );
+        let gb = channel_sums(&gy, g.c);
+        let (oh, ow) = (g.oh(), g.ow());
         Ok((
-            CpuStorage::F32(out.into_iter().map(|v| v as f32).collect()),
-            Shape::from(c),
+            Some(tensor(gx, &[g.b, oh, ow, cin])?),
+            Some(tensor(gw, &[cin, kk])?),
+            Some(tensor(gb, &[g.c])?),
         ))
     }
 }
@@ -222,10 +350,12 @@ pub fn conv2d(x: &Tensor, w: &Tensor, bias: &Tensor, stride: usize) -> Result<Te
         k,
         s: stride,
     };
-    let cols = x.contiguous()?.apply_op1(Im2Col(g, true))?;
-    let wm = w.permute((0, 2, 3, 1))?.reshape((cout, k * k * cin))?;
-    let wb = Tensor::cat(&[&wm, &bias.reshape((cout, 1))?], 1)?;
-    cols.matmul(&wb.t()?)?.reshape((b, g.oh(), g.ow(), cout))
+    let wm = w
+        .permute((0, 2, 3, 1))?
+        .contiguous()?
+        .reshape((cout, k * k * cin))?;
+    x.contiguous()?
+        .apply_op3(&wm, &bias.contiguous()?, ConvOp(g, cout))
 }
 
 /// `conv_transpose2d(x, w, stride) + b`, no padding; x `[b, h, w, c_in]` (NHWC),
@@ -236,9 +366,10 @@ pub fn conv_transpose2d(x: &Tensor, w: &Tensor, bias: &Tensor, stride: usize) ->
     if cin != c {
         bail!("conv_transpose2d: input has {c} channels, the kernel takes {cin}");
     }
-    let xm = x.contiguous()?.reshape((b * h * wd, c))?;
-    let wm = w.permute((0, 2, 3, 1))?.reshape((cin, k * k * cout))?;
-    let cols = xm.matmul(&wm)?;
+    let wm = w
+        .permute((0, 2, 3, 1))?
+        .contiguous()?
+        .reshape((cin, k * k * cout))?;
     let g = Geom {
         b,
         h: (h - 1) * stride + k,
@@ -247,7 +378,8 @@ pub fn conv_transpose2d(x: &Tensor, w: &Tensor, bias: &Tensor, stride: usize) ->
         k,
         s: stride,
     };
-    cols.apply_op2(&bias.contiguous()?, Col2ImBias(g))
+    x.contiguous()?
+        .apply_op3(&wm, &bias.contiguous()?, DeconvOp(g, cin))
 }
 
 /// ReLU as one pass forward and one backward (candle's takes three tensor ops backward).
