@@ -222,20 +222,26 @@ impl CustomOp3 for ConvOp {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (g, cout, kk) = (self.0, self.1, self.0.patch());
-        let (x, w, gy) = (values(x)?, values(w)?, values(grad)?);
-        let mut gcols = vec![0f32; g.rows() * kk];
-        matmul(
-            (g.rows(), kk, cout),
-            &mut gcols,
-            false,
-            &gy,
-            (cout, 1),
-            &w,
-            (kk, 1),
-        );
-        let mut gx = vec![0f32; g.len()];
-        col2im_into(g, kk, &gcols, &mut gx);
-        drop(gcols);
+        // The frames entering the first layer need no gradient: skip that half of the work.
+        let gx = if x.track_op() {
+            let (w, gy) = (values(w)?, values(grad)?);
+            let mut gcols = vec![0f32; g.rows() * kk];
+            matmul(
+                (g.rows(), kk, cout),
+                &mut gcols,
+                false,
+                &gy,
+                (cout, 1),
+                &w,
+                (kk, 1),
+            );
+            let mut gx = vec![0f32; g.len()];
+            col2im_into(g, kk, &gcols, &mut gx);
+            Some(tensor(gx, &[g.b, g.h, g.w, g.c])?)
+        } else {
+            None
+        };
+        let (x, gy) = (values(x)?, values(grad)?);
         let cols = im2col_vec(g, &x);
         let mut gw = vec![0f32; cout * kk];
         matmul(
@@ -249,7 +255,7 @@ impl CustomOp3 for ConvOp {
         );
         let gb = channel_sums(&gy, cout);
         Ok((
-            Some(tensor(gx, &[g.b, g.h, g.w, g.c])?),
+            gx,
             Some(tensor(gw, &[cout, kk])?),
             Some(tensor(gb, &[cout])?),
         ))

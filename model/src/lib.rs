@@ -1,7 +1,7 @@
-//! World Models' V, M and C for driving (paper Algorithm 1, steps 1 to 3, and the controller of
-//! step 4): the driving data set on disk, the VAE and the LSTM memory and their training in
-//! candle, a fast frozen inference path, the linear controller, the `Policy` that drives one or
-//! many episodes, and the hashed model bundle that workers and the coordinator agree on.
+//! The learned side of the driving agent: World Models' V (the VAE), M (the LSTM memory) and C
+//! (the linear controller) of paper Algorithm 1, steps 1 to 3 and the controller of step 4.
+//! The crate covers the driving data they learn from, their training, and the frozen, hashed form
+//! (`Bundle`, `Policy`, `BatchedPolicy`) that workers drive with. See README.md for the formats.
 
 pub mod bundle;
 pub mod collect;
