@@ -269,4 +269,40 @@ fn memory_beats_the_naive_predictor() {
     );
     assert!(last.val_kl < h[0].val_kl, "no progress: {h:?}");
     model::Memory::load(&out).unwrap();
+
+    // Resuming M after 2 of 4 epochs ends where 4 epochs in one go end, bit for bit.
+    let short = MemoryTrainOptions {
+        epochs: 4,
+        ..opts.clone()
+    };
+    let (a, b) = (tempdir("memory-a"), tempdir("memory-b"));
+    train_memory(&data, &a, &cfg, &short, false).unwrap();
+    train_memory(
+        &data,
+        &b,
+        &cfg,
+        &MemoryTrainOptions { epochs: 2, ..opts },
+        false,
+    )
+    .unwrap();
+    let h = train_memory(&data, &b, &cfg, &short, true).unwrap();
+    assert_eq!(h.len(), 4);
+    let (ma, mb) = (
+        model::Memory::load(&a).unwrap(),
+        model::Memory::load(&b).unwrap(),
+    );
+    for (name, t) in ma.params.tensors() {
+        let x = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let y = mb
+            .weight(&name)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert_eq!(
+            x, y,
+            "{name} differs between resumed and uninterrupted training"
+        );
+    }
 }
