@@ -215,6 +215,10 @@ pub fn train_memory(
     opts: &MemoryTrainOptions,
     resume: bool,
 ) -> Result<Vec<MemoryEpoch>> {
+    ensure!(
+        opts.seq > 0,
+        "the training window (--seq) must be at least 1 step"
+    );
     let (train, val) = split_shards(data.shards(), opts.val_fraction)?;
     let train_eps = load_episodes(data, &train)?;
     let val_eps = load_episodes(data, &val)?;

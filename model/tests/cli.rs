@@ -170,6 +170,19 @@ fn pipeline_from_frames_to_bundle() {
     ]);
     assert!(ok, "{err}");
     assert!(out.contains("naive predictor"), "{out}");
+    let (ok, _, err) = model(&[
+        "train-memory",
+        "--data",
+        &p("latents"),
+        "--out",
+        &p("m0"),
+        "--seq",
+        "0",
+    ]);
+    assert!(
+        !ok && err.contains("--seq") && !err.contains("panicked"),
+        "{err}"
+    );
 
     let (ok, hash, err) = model(&[
         "bundle",
