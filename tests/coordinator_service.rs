@@ -354,3 +354,40 @@ async fn a_stalled_worker_does_not_stall_the_generation() {
     drop(stalled);
     assert!(state_bytes(&summary.state) == expected);
 }
+
+/// An evaluator that fails, or panics, on every task.
+struct Broken {
+    panic: bool,
+}
+
+impl client::Evaluator for Broken {
+    fn evaluate(&self, _: &proto::Welcome, _: &Task) -> anyhow::Result<Vec<EpisodeStats>> {
+        if self.panic {
+            panic!("deliberate test panic");
+        }
+        anyhow::bail!("model file is corrupt")
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_failing_evaluator_stops_its_worker_with_the_reason_and_others_finish() {
+    let run = run_config(Objective::Sphere, 4, 5, 1);
+    let expected = state_bytes(&reference_state(&run));
+    let c = Coordinator::start(run, service_config()).await.unwrap();
+    for (panic, reason) in [
+        (false, "model file is corrupt"),
+        (true, "evaluator panicked"),
+    ] {
+        let w = worker_options(&c, "broken", 1);
+        let err = run_worker(w, Arc::new(Broken { panic })).await.unwrap_err();
+        let text = format!("{err:#}");
+        assert!(
+            text.contains(reason) && text.contains("generation 0"),
+            "{text}"
+        );
+    }
+    let workers = spawn_workers(&c, 1, 1);
+    let summary = c.wait().await.unwrap();
+    join_all(workers).await;
+    assert!(state_bytes(&summary.state) == expected);
+}

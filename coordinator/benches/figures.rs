@@ -222,24 +222,32 @@ fn service(rt: &tokio::runtime::Runtime) {
 fn overhead(rt: &tokio::runtime::Runtime) {
     let generations = 4;
     let delay = Duration::from_millis(10);
-    let mut es = CmaEs::new(vec![0.0; 1155], 0.1, run_config(generations).cma).unwrap();
-    let t = Instant::now();
-    while es.stopped().is_none() {
-        let xs = es.ask().unwrap();
-        let fit: Vec<f64> = xs
-            .iter()
-            .map(|x| {
-                std::thread::sleep(delay);
-                Objective::Sphere.evaluate(x)
-            })
-            .collect();
-        es.tell(&fit).unwrap();
+    let direct = || {
+        let mut es = CmaEs::new(vec![0.0; 1155], 0.1, run_config(generations).cma).unwrap();
+        let t = Instant::now();
+        while es.stopped().is_none() {
+            let xs = es.ask().unwrap();
+            let fit: Vec<f64> = xs
+                .iter()
+                .map(|x| {
+                    std::thread::sleep(delay);
+                    Objective::Sphere.evaluate(x)
+                })
+                .collect();
+            es.tell(&fit).unwrap();
+        }
+        t.elapsed().as_secs_f64()
+    };
+    // Alternate the two a few times and keep each one's best, so that a burst of load on the
+    // machine does not land on one side only.
+    let (mut best_direct, mut best_served) = (f64::MAX, f64::MAX);
+    for _ in 0..3 {
+        best_direct = best_direct.min(direct());
+        best_served = best_served.min(rt.block_on(through_service(generations, 1, 1, delay)));
     }
-    let direct = t.elapsed().as_secs_f64();
-    let served = rt.block_on(through_service(generations, 1, 1, delay));
     println!(
         "coordinator_overhead_pct_10ms {:.2}",
-        (served - direct) / direct * 100.0
+        (best_served - best_direct) / best_direct * 100.0
     );
     // 64 workers, each 10 ms per task: how much of the time they spend evaluating.
     let g64 = 10;

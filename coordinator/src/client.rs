@@ -40,13 +40,11 @@ use proto::{
     WorkerMessage,
 };
 use sha2::{Digest, Sha256};
-use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::io::AsyncWriteExt;
 use tokio::sync::mpsc;
-use tokio::task::JoinSet;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::service::Interceptor;
 use tonic::service::interceptor::InterceptedService;
@@ -388,20 +386,53 @@ async fn session(
         )
     })?;
     let welcome = Arc::new(welcome);
-    let mut running: JoinSet<Result<TaskResult>> = JoinSet::new();
-    // Prefetched tasks wait here until an evaluation slot frees.
-    let mut queued: VecDeque<Task> = VecDeque::new();
+    // `concurrency` evaluation threads share one task queue. A thread that finishes a task
+    // takes the next queued (prefetched) one at once, without a round trip through this async
+    // task, so a worker that is kept supplied never idles between two tasks.
+    let (task_tx, task_rx) = mpsc::unbounded_channel::<Task>();
+    let (result_tx, mut result_rx) = mpsc::unbounded_channel::<Result<TaskResult>>();
+    let task_rx = Arc::new(std::sync::Mutex::new(task_rx));
+    for _ in 0..concurrency {
+        let (ev, run, tasks, results) = (
+            evaluator.clone(),
+            welcome.clone(),
+            task_rx.clone(),
+            result_tx.clone(),
+        );
+        tokio::task::spawn_blocking(move || {
+            loop {
+                // The lock is held only while waiting for the next task.
+                let next = tasks
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .blocking_recv();
+                let Some(task) = next else { return };
+                // A panicking evaluator ends the worker with an error instead of a silent hang.
+                let (generation, candidate) = (task.generation, task.candidate);
+                let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    evaluate(&*ev, &run, task)
+                }))
+                .unwrap_or_else(|_| {
+                    Err(anyhow!(
+                        "the evaluator panicked on generation {generation} candidate {candidate}"
+                    ))
+                });
+                if results.send(outcome).is_err() {
+                    return;
+                }
+            }
+        });
+    }
+    drop(result_tx);
     loop {
-        while running.len() < concurrency
-            && let Some(task) = queued.pop_front()
-        {
-            let (ev, run) = (evaluator.clone(), welcome.clone());
-            running.spawn_blocking(move || evaluate(&*ev, &run, task));
-        }
         tokio::select! {
             incoming = inbound.message() => match incoming {
                 Ok(Some(proto::CoordinatorMessage { kind: Some(kind) })) => match kind {
-                    In::Task(task) => queued.push_back(task),
+                    In::Task(task) => {
+                        if task_tx.send(task).is_err() {
+                            bail!("every evaluation thread of worker {} has stopped", options.worker_id);
+                        }
+                    }
                     In::Rejection(r) => {
                         report.rejections += 1;
                         tracing::warn!(task = r.task_id, reason = %r.reason, "coordinator rejected a result");
@@ -413,8 +444,8 @@ async fn session(
                 Ok(None) => return Ok(SessionEnd::Transient(anyhow!("coordinator closed the stream"))),
                 Err(s) => return Ok(SessionEnd::Transient(anyhow!("work stream: {}", s.message()))),
             },
-            Some(done) = running.join_next() => {
-                let result = done.context("evaluation thread panicked")??;
+            Some(done) = result_rx.recv() => {
+                let result = done?;
                 report.tasks_done += 1;
                 if out_tx.send(WorkerMessage { kind: Some(Out::Result(result)) }).await.is_err() {
                     return Ok(SessionEnd::Transient(anyhow!("outbound stream closed")));
