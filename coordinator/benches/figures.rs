@@ -95,7 +95,6 @@ fn quality() {
         (Objective::Ellipsoid, 40, 48555.0),
         (Objective::Rosenbrock, 40, 62430.0),
     ];
-    println!("# objective n: median evaluations to f < 1e-8 over 10 seeds, pycma 4.6, ratio");
     for (objective, n, pycma) in reference {
         let x0 = if objective == Objective::Rosenbrock {
             0.0
