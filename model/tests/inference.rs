@@ -308,3 +308,50 @@ fn bundle_and_policies_cross_threads() {
     send::<Policy>();
     send::<BatchedPolicy>();
 }
+
+#[test]
+fn policy_drives_the_simulator() {
+    // What a worker does: frames from the simulator in, actions out, for a few episodes at once.
+    let dir = tempdir("drive");
+    let (vae, mem) = (tiny_vae(), tiny_memory());
+    let hash = Bundle::write_untrained(&dir, &vae, &mem, 3).unwrap();
+    let bundle = Arc::new(Bundle::load_expecting(&dir, &hash).unwrap());
+    let camera = sim::CameraConfig::sized(64, 64);
+    let mut envs: Vec<sim::Env> = (0..2)
+        .map(|_| {
+            sim::Env::new(sim::EnvConfig {
+                camera: Some(camera.clone()),
+                ..Default::default()
+            })
+            .unwrap()
+        })
+        .collect();
+    let (start, goal) = sim::benchmark::poses(sim::TownId::Town01, sim::Task::Straight)[0];
+    for (i, env) in envs.iter_mut().enumerate() {
+        let spec = sim::EpisodeSpec {
+            start,
+            goal,
+            traffic: Default::default(),
+        };
+        env.reset(spec, i as u64).unwrap();
+    }
+    let params: Vec<Vec<f32>> = (0..2)
+        .map(|i| random_params(bundle.controller_params(), 0.3, i))
+        .collect();
+    let refs: Vec<&[f32]> = params.iter().map(|p| p.as_slice()).collect();
+    let mut policy = BatchedPolicy::new(bundle, &refs).unwrap();
+    let mut returns = [0f32; 2];
+    for _ in 0..50 {
+        let frames: Vec<Option<&sim::Frame>> = envs
+            .iter()
+            .map(|e| (!e.done()).then(|| e.frame()))
+            .collect();
+        let actions = policy.step_frames(&frames).unwrap();
+        for (i, a) in actions.into_iter().enumerate() {
+            if let Some(a) = a {
+                returns[i] += envs[i].step(a.into()).unwrap().reward;
+            }
+        }
+    }
+    assert!(returns.iter().all(|r| r.is_finite()), "{returns:?}");
+}
