@@ -391,3 +391,20 @@ async fn a_failing_evaluator_stops_its_worker_with_the_reason_and_others_finish(
     join_all(workers).await;
     assert!(state_bytes(&summary.state) == expected);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ipop_restarts_change_the_population_mid_run_and_stay_deterministic() {
+    let mut run = run_config(Objective::Rastrigin, 4, 400, 1);
+    run.x0 = vec![3.0; 4];
+    run.sigma0 = 1.0;
+    run.cma.restarts = 2;
+    run.cma.stop.tol_fun = 1e-3;
+    let reference = reference_state(&run);
+    assert!(reference.restarts() >= 1, "the test needs a restart");
+    let c = Coordinator::start(run, service_config()).await.unwrap();
+    let workers = spawn_workers(&c, 3, 2);
+    let summary = c.wait().await.unwrap();
+    join_all(workers).await;
+    assert_eq!(summary.state.population_size(), reference.population_size());
+    assert!(state_bytes(&summary.state) == state_bytes(&reference));
+}
