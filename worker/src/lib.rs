@@ -1,1 +1,12 @@
-//! Driving workers: rollouts with the frozen V+M, evaluation and the one-process pipeline (not written yet: see issue 5).
+//! Driving workers: the driving fitness, lockstep rollouts with the frozen V + M, the worker side
+//! of the evolution service, the CoRL2017 evaluation with the paper's tables, and the
+//! one-process pipeline that runs the whole paper.
+
+pub mod evaluate;
+pub mod evaluator;
+pub mod fitness;
+pub mod pipeline;
+pub mod rollout;
+
+pub use evaluator::DrivingEvaluator;
+pub use fitness::{DrivingConfig, EpisodePlan};

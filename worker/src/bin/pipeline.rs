@@ -1,0 +1,64 @@
+//! `pipeline`: the whole paper in one command, on the embedded defaults.
+
+use anyhow::Result;
+use clap::Parser;
+use std::path::PathBuf;
+use worker::pipeline::{self, Preset};
+
+#[derive(Parser)]
+#[command(
+    name = "pipeline",
+    about = "Runs the paper end to end: collect expert driving, train V and M, evolve C with an in-process coordinator and local workers, evaluate on CoRL2017 and print the table.",
+    after_help = "Presets: quick (64x64, z 32, LSTM 64, 30 min of data; about half an hour on 2 cores) and paper (128x128, z 128, LSTM 256, 5 h of data, 1155 controller parameters).\nRerunning with the same --dir continues where the last run stopped."
+)]
+struct Cli {
+    #[arg(long, default_value = "quick")]
+    preset: String,
+    /// The run directory (default: runs/<preset>).
+    #[arg(long)]
+    dir: Option<PathBuf>,
+    /// Local workers during evolution (default: the preset's).
+    #[arg(long)]
+    workers: Option<usize>,
+    /// Generations of CMA-ES (default: the preset's).
+    #[arg(long)]
+    generations: Option<u64>,
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    if let Err(e) = run(Cli::parse()) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    let mut preset = Preset::named(&cli.preset)?;
+    if let Some(w) = cli.workers {
+        preset.workers = w;
+    }
+    if let Some(g) = cli.generations {
+        preset.generations = g;
+    }
+    let dir = cli
+        .dir
+        .unwrap_or_else(|| PathBuf::from("runs").join(&preset.name));
+    let report = pipeline::run(&dir, &preset, |line| eprintln!("{line}"))?;
+    println!("\nSuccess rate (%), Straight task, CoRL2017 benchmark in the embedded simulator:\n");
+    println!("{}", report.paper_table);
+    println!(
+        "bundle {}, best training return {:.1} after {} generations",
+        report.bundle_hash, report.best_fitness, report.generations
+    );
+    for (stage, secs) in &report.timings {
+        println!("  {stage:<13} {secs:>8.1} s");
+    }
+    println!("run directory: {}", dir.display());
+    Ok(())
+}

@@ -1,0 +1,206 @@
+//! `worker`: a stateless driving worker for a coordinator, and the benchmark evaluation of a
+//! controller.
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use coordinator::client::{ClientTls, ConnectOptions, WorkerOptions, fetch_bundle, run_worker};
+use model::Bundle;
+use sim::benchmark::{Condition, Task};
+use std::path::PathBuf;
+use std::sync::Arc;
+use worker::evaluate::{self, EvaluationOptions};
+use worker::pipeline::BestController;
+
+#[derive(Parser)]
+#[command(
+    name = "worker",
+    about = "Driving worker: evaluates candidate controllers for a coordinator on the frozen V + M bundle, or evaluates one controller on the CoRL2017 benchmark.",
+    after_help = "The token comes from the environment variable named by --token-env (COORDINATOR_TOKEN) or from --token-file, never from the command line."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Connect to a coordinator and evaluate its tasks until the run finishes.
+    Run {
+        /// Coordinator URL (https:// with TLS).
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        connect: String,
+        #[arg(long, default_value = "COORDINATOR_TOKEN")]
+        token_env: String,
+        #[arg(long)]
+        token_file: Option<PathBuf>,
+        /// CA certificate (PEM) that signed the coordinator's TLS certificate.
+        #[arg(long)]
+        tls_ca: Option<PathBuf>,
+        /// The frozen bundle on local disk; without it the worker fetches the coordinator's.
+        #[arg(long)]
+        bundle: Option<PathBuf>,
+        /// Where a fetched bundle is kept.
+        #[arg(long, default_value = "worker-bundle")]
+        bundle_cache: PathBuf,
+        /// Tasks evaluated at once (each drives its episodes in lockstep on one thread).
+        #[arg(long, default_value_t = 1)]
+        concurrency: u32,
+        /// Threads for the V encoder's batches (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Defaults to the host name and process id.
+        #[arg(long)]
+        worker_id: Option<String>,
+    },
+    /// Evaluate a controller on the CoRL2017 benchmark and write the paper's tables.
+    Evaluate {
+        #[arg(long)]
+        bundle: PathBuf,
+        /// best.json from an evolution (parameters and fitness).
+        #[arg(long)]
+        controller: PathBuf,
+        /// Tasks to evaluate (default: straight).
+        #[arg(long, value_delimiter = ',', default_value = "straight")]
+        tasks: Vec<Task>,
+        /// Conditions (default: all four).
+        #[arg(long, value_delimiter = ',')]
+        conditions: Vec<Condition>,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        #[arg(long, default_value = "report")]
+        out: PathBuf,
+    },
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    if let Err(e) = run(Cli::parse()) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Run {
+            connect,
+            token_env,
+            token_file,
+            tls_ca,
+            bundle,
+            bundle_cache,
+            concurrency,
+            threads,
+            worker_id,
+        } => {
+            if let Some(t) = threads {
+                rayon_threads(t)?;
+            }
+            let mut options = ConnectOptions::new(connect);
+            options.token =
+                coordinator::service::auth::load_token(&token_env, token_file.as_deref())?;
+            options.tls = tls_ca.map(|ca_pem| ClientTls {
+                ca_pem,
+                domain: None,
+            });
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()?;
+            rt.block_on(async move {
+                let dir = match bundle {
+                    Some(dir) => dir,
+                    None => {
+                        let sha = fetch_bundle(&options, &bundle_cache).await.context("fetching the coordinator's bundle")?;
+                        tracing::info!(%sha, dir = %bundle_cache.display(), "fetched bundle");
+                        bundle_cache
+                    }
+                };
+                let loaded = Arc::new(Bundle::load(&dir)?);
+                let id = worker_id.unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
+                let mut w = WorkerOptions::new(options, id.clone());
+                w.concurrency = concurrency;
+                w.bundle_sha256 = coordinator::service::bundle::hash_path(&dir)?;
+                w.max_attempts = None;
+                tracing::info!(worker = %id, bundle = %loaded.hash(), "driving worker starting");
+                let evaluator = Arc::new(worker::DrivingEvaluator::new(loaded));
+                tokio::select! {
+                    report = run_worker(w, evaluator) => {
+                        let r = report?;
+                        tracing::info!(tasks = r.tasks_done, reason = %r.finish_reason, "run finished");
+                    }
+                    signal = shutdown_signal() => {
+                        // In-flight tasks are abandoned: the coordinator re-issues them when the
+                        // stream closes, so nothing is lost.
+                        tracing::info!(%signal, "stopping; in-flight tasks go back to the coordinator");
+                    }
+                }
+                anyhow::Ok(())
+            })
+        }
+        Command::Evaluate {
+            bundle,
+            controller,
+            tasks,
+            conditions,
+            threads,
+            out,
+        } => {
+            let bundle = Arc::new(Bundle::load(&bundle)?);
+            let best: BestController = model::read_json(&controller)?;
+            let params: Vec<f32> = best.parameters.iter().map(|&v| v as f32).collect();
+            let conditions = if conditions.is_empty() {
+                Condition::ALL.to_vec()
+            } else {
+                conditions
+            };
+            let opts = EvaluationOptions {
+                tasks,
+                conditions,
+                batch: 25,
+                threads,
+            };
+            let eval = evaluate::evaluate(&bundle, &params, &opts, |d, n| {
+                eprintln!("evaluated {d}/{n} episodes")
+            })?;
+            eval.write(&out)?;
+            evaluate::write_gifs(&bundle, &params, &eval, &out)?;
+            println!("{}", eval.markdown());
+            println!("wrote {}", out.display());
+            Ok(())
+        }
+    }
+}
+
+/// Sizes rayon's global pool, which the model's encoder runs its batches on.
+fn rayon_threads(n: usize) -> Result<()> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(n.max(1))
+        .build_global()
+        .context("sizing the encoder's thread pool")
+}
+
+fn hostname() -> String {
+    std::fs::read_to_string("/etc/hostname")
+        .map(|s| s.trim().to_string())
+        .unwrap_or_else(|_| "worker".into())
+}
+
+/// Resolves on SIGTERM or Ctrl-C, naming which.
+async fn shutdown_signal() -> &'static str {
+    use tokio::signal::unix::{SignalKind, signal};
+    match signal(SignalKind::terminate()) {
+        Ok(mut term) => tokio::select! {
+            _ = term.recv() => "SIGTERM",
+            _ = tokio::signal::ctrl_c() => "Ctrl-C",
+        },
+        Err(_) => {
+            let _ = tokio::signal::ctrl_c().await;
+            "Ctrl-C"
+        }
+    }
+}

@@ -1,0 +1,262 @@
+//! The paper's evaluation: a controller on the CoRL2017 benchmark, with the paper's numbers
+//! side by side. Every figure in the tables is computed from the episodes driven here.
+
+use crate::fitness::EpisodePlan;
+use crate::rollout::{self, Driven};
+use anyhow::{Context, Result};
+use model::Bundle;
+use serde::{Deserialize, Serialize};
+use sim::benchmark::{self, BenchmarkEpisode, Condition, ConditionResult, Task};
+use sim::{EpisodeSummary, RewardConfig, picture};
+use std::fmt::Write as _;
+use std::path::Path;
+use std::sync::Arc;
+
+/// Success rates (%) on the Straight task from the paper's tables: modular pipeline (MP),
+/// imitation learning (IL), reinforcement learning (RL), and the paper's approach.
+pub const PAPER_STRAIGHT: [(Condition, [f32; 4]); 3] = [
+    (Condition::NewTown, [92.0, 97.0, 74.0, 98.0]),
+    (Condition::NewWeather, [100.0, 98.0, 86.0, 100.0]),
+    (Condition::NewTownWeather, [50.0, 80.0, 68.0, 88.0]),
+];
+
+#[derive(Clone, Debug)]
+pub struct EvaluationOptions {
+    pub tasks: Vec<Task>,
+    pub conditions: Vec<Condition>,
+    /// Episodes driven in lockstep (one batched V call per step for all of them).
+    pub batch: usize,
+    /// Threads, each driving its own batch.
+    pub threads: usize,
+}
+
+impl Default for EvaluationOptions {
+    fn default() -> Self {
+        EvaluationOptions {
+            tasks: vec![Task::Straight],
+            conditions: Condition::ALL.to_vec(),
+            batch: 25,
+            threads: 1,
+        }
+    }
+}
+
+/// One benchmark episode as driven.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    pub episode: BenchmarkEpisode,
+    pub summary: EpisodeSummary,
+    /// Where the car went, for the bird's-eye pictures (not written to JSON).
+    #[serde(skip)]
+    pub trajectory: Vec<sim::geom::Vec2>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Evaluation {
+    pub results: Vec<ConditionResult>,
+    pub episodes: Vec<EpisodeRecord>,
+}
+
+/// Drives every episode of every task x condition with one controller.
+pub fn evaluate(
+    bundle: &Arc<Bundle>,
+    params: &[f32],
+    opts: &EvaluationOptions,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<Evaluation> {
+    let all: Vec<BenchmarkEpisode> = opts
+        .tasks
+        .iter()
+        .flat_map(|&t| {
+            opts.conditions
+                .iter()
+                .flat_map(move |&c| benchmark::episodes(t, c))
+        })
+        .collect();
+    let chunks: Vec<&[BenchmarkEpisode]> = all.chunks(opts.batch.max(1)).collect();
+    let mut driven: Vec<Option<Vec<Driven>>> = vec![None; chunks.len()];
+    let mut done = 0;
+    for wave in (0..chunks.len())
+        .collect::<Vec<_>>()
+        .chunks(opts.threads.max(1))
+    {
+        let outs: Vec<Result<Vec<Driven>>> = std::thread::scope(|s| {
+            let handles: Vec<_> = wave
+                .iter()
+                .map(|&k| {
+                    let chunk = chunks[k];
+                    s.spawn(move || drive_chunk(bundle, params, chunk))
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("evaluation thread panicked"))
+                .collect()
+        });
+        for (&k, out) in wave.iter().zip(outs) {
+            done += chunks[k].len();
+            driven[k] = Some(out?);
+        }
+        progress(done, all.len());
+    }
+    let episodes: Vec<EpisodeRecord> = all
+        .iter()
+        .zip(driven.into_iter().flatten().flatten())
+        .map(|(e, d)| EpisodeRecord {
+            episode: *e,
+            summary: d.summary,
+            trajectory: d.trajectory,
+        })
+        .collect();
+    let mut results = Vec::new();
+    for &t in &opts.tasks {
+        for &c in &opts.conditions {
+            let eps: Vec<_> = episodes
+                .iter()
+                .filter(|r| r.episode.task == t && r.episode.condition == c)
+                .map(|r| (r.episode, r.summary.clone()))
+                .collect();
+            results.push(ConditionResult::from_episodes(t, c, &eps));
+        }
+    }
+    Ok(Evaluation { results, episodes })
+}
+
+fn plan(e: &BenchmarkEpisode) -> EpisodePlan {
+    EpisodePlan {
+        town: e.condition.town(),
+        weather: e.weather,
+        spec: e.spec,
+        seed: e.seed,
+    }
+}
+
+fn drive_chunk(
+    bundle: &Arc<Bundle>,
+    params: &[f32],
+    eps: &[BenchmarkEpisode],
+) -> Result<Vec<Driven>> {
+    let plans: Vec<EpisodePlan> = eps.iter().map(plan).collect();
+    let per: Vec<&[f32]> = plans.iter().map(|_| params).collect();
+    rollout::drive(bundle, &per, &plans, RewardConfig::default(), None, &[])
+}
+
+impl Evaluation {
+    /// The paper's table for the Straight task: its baselines and its result beside ours.
+    pub fn paper_table(&self) -> String {
+        let mut s = String::from(
+            "| condition | MP | IL | RL | paper | ours |\n|---|---|---|---|---|---|\n",
+        );
+        let ours = |c: Condition| {
+            self.results
+                .iter()
+                .find(|r| r.task == Task::Straight && r.condition == c)
+                .map_or("-".to_string(), |r| {
+                    format!(
+                        "{:.0} ({}/{})",
+                        100.0 * r.all.success_rate,
+                        r.all.successes,
+                        r.all.episodes
+                    )
+                })
+        };
+        if self
+            .results
+            .iter()
+            .any(|r| r.task == Task::Straight && r.condition == Condition::Training)
+        {
+            let _ = writeln!(
+                s,
+                "| training | - | - | - | - | {} |",
+                ours(Condition::Training)
+            );
+        }
+        for (c, [mp, il, rl, paper]) in PAPER_STRAIGHT {
+            let _ = writeln!(
+                s,
+                "| {} | {mp:.0} | {il:.0} | {rl:.0} | {paper:.0} | {} |",
+                c.name(),
+                ours(c)
+            );
+        }
+        s
+    }
+
+    /// Markdown: the paper's table, then CARLA-style tables for every task and condition.
+    pub fn markdown(&self) -> String {
+        let mut s = String::from("## Success rate (%), Straight task\n\n");
+        s += &self.paper_table();
+        s += "\n## Per task and condition\n\n";
+        for r in &self.results {
+            s += &r.table();
+            s += "\n";
+        }
+        s
+    }
+
+    /// Writes `results.json`, `results.md` and a bird's-eye PNG per task and condition (each
+    /// episode's trajectory: green when it succeeded, red when not, on its route in blue).
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        std::fs::write(
+            dir.join("results.json"),
+            serde_json::to_string_pretty(self)?,
+        )
+        .context("writing results.json")?;
+        std::fs::write(dir.join("results.md"), self.markdown()).context("writing results.md")?;
+        for r in &self.results {
+            let town = sim::Town::get(r.condition.town());
+            let mut map = picture::BirdsEye::new(&town, 0.6);
+            for x in self
+                .episodes
+                .iter()
+                .filter(|x| x.episode.task == r.task && x.episode.condition == r.condition)
+            {
+                if let Ok(route) = town.plan(x.episode.spec.start, x.episode.spec.goal) {
+                    map.polyline(&route.path.points, [70, 110, 230], 3);
+                }
+                map.polyline(
+                    &x.trajectory,
+                    if x.summary.success {
+                        [40, 220, 60]
+                    } else {
+                        [240, 50, 40]
+                    },
+                    1,
+                );
+            }
+            map.save(&dir.join(format!(
+                "birdseye_{}_{}.png",
+                r.task.name(),
+                r.condition.name()
+            )))?;
+        }
+        Ok(())
+    }
+}
+
+/// Writes a GIF of the camera for the first episode of each task and condition, driving it
+/// again with its frames recorded (episodes are deterministic, so it is the one evaluated).
+pub fn write_gifs(
+    bundle: &Arc<Bundle>,
+    params: &[f32],
+    eval: &Evaluation,
+    dir: &Path,
+) -> Result<()> {
+    for r in &eval.results {
+        let Some(first) = benchmark::episodes(r.task, r.condition).into_iter().next() else {
+            continue;
+        };
+        let driven = rollout::drive(
+            bundle,
+            &[params],
+            &[plan(&first)],
+            RewardConfig::default(),
+            None,
+            &[0],
+        )?;
+        let name = format!("episode_{}_{}.gif", r.task.name(), r.condition.name());
+        picture::save_gif(&driven[0].frames, 5, 2, &dir.join(name))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,167 @@
+//! The driving fitness: which training episodes a candidate controller is scored on.
+//!
+//! An episode is named by its seed: the seed picks the start/goal pair among the task's 25
+//! training poses and the weather among the training weathers, and seeds the episode's traffic
+//! and rain. So the return of (controller, seed) depends on nothing else, whichever worker runs
+//! it. The coordinator knows none of this: it passes the run's objective string to the workers,
+//! and [`DrivingConfig::objective`] / [`DrivingConfig::from_objective`] write and read it.
+
+use anyhow::{Result, bail};
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+use sim::benchmark::{self, Task};
+use sim::{EpisodeSpec, RewardConfig, TownId, Weather};
+
+/// What the driving fitness is made of: where the training episodes are drawn from.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DrivingConfig {
+    pub town: TownId,
+    pub weathers: Vec<Weather>,
+    /// The task whose 25 poses episodes start from (the paper trains for Straight).
+    pub task: Task,
+    /// Caps an episode's length in steps (None: the CoRL2017 time-out alone). A cap keeps
+    /// generations short in quick runs; the benchmark never caps.
+    pub max_steps: Option<u32>,
+    pub reward: RewardConfig,
+}
+
+impl Default for DrivingConfig {
+    fn default() -> Self {
+        DrivingConfig {
+            town: TownId::Town01,
+            weathers: Weather::TRAIN.to_vec(),
+            task: Task::Straight,
+            max_steps: None,
+            reward: RewardConfig::default(),
+        }
+    }
+}
+
+/// One episode to drive: where, in which weather, with which seed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EpisodePlan {
+    pub town: TownId,
+    pub weather: Weather,
+    pub spec: EpisodeSpec,
+    pub seed: u64,
+}
+
+impl DrivingConfig {
+    /// The objective string a coordinator passes to driving workers, e.g.
+    /// `driving:town=Town01,task=straight,weathers=1+3+6+8,max_steps=300`.
+    pub fn objective(&self) -> String {
+        let weathers: Vec<String> = self.weathers.iter().map(|w| w.id().to_string()).collect();
+        let mut s = format!(
+            "driving:town={},task={},weathers={}",
+            self.town,
+            self.task.name(),
+            weathers.join("+")
+        );
+        if let Some(m) = self.max_steps {
+            s += &format!(",max_steps={m}");
+        }
+        s
+    }
+
+    /// Reads an objective string written by [`DrivingConfig::objective`]; the reward is eq. 1's.
+    pub fn from_objective(objective: &str) -> Result<DrivingConfig> {
+        let Some(rest) = objective.strip_prefix("driving:") else {
+            bail!(
+                "objective '{objective}' is not a driving objective (expected 'driving:town=...,task=...,weathers=...')"
+            );
+        };
+        let mut cfg = DrivingConfig::default();
+        for part in rest.split(',').filter(|p| !p.is_empty()) {
+            let Some((key, value)) = part.split_once('=') else {
+                bail!("objective '{objective}': '{part}' is not key=value");
+            };
+            match key {
+                "town" => cfg.town = value.parse()?,
+                "task" => cfg.task = value.parse()?,
+                "weathers" => {
+                    cfg.weathers = value.split('+').map(str::parse).collect::<Result<_, _>>()?
+                }
+                "max_steps" => {
+                    cfg.max_steps = Some(value.parse().map_err(|_| {
+                        anyhow::anyhow!(
+                            "objective '{objective}': max_steps '{value}' is not a number"
+                        )
+                    })?)
+                }
+                _ => bail!(
+                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps)"
+                ),
+            }
+        }
+        if cfg.weathers.is_empty() {
+            bail!("objective '{objective}' names no weather");
+        }
+        Ok(cfg)
+    }
+
+    /// The training episode that `seed` names.
+    pub fn episode(&self, seed: u64) -> EpisodePlan {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let poses = benchmark::poses(self.town, self.task);
+        let (start, goal) = poses[rng.random_range(0..poses.len())];
+        let weather = self.weathers[rng.random_range(0..self.weathers.len())];
+        EpisodePlan {
+            town: self.town,
+            weather,
+            spec: EpisodeSpec {
+                start,
+                goal,
+                traffic: self.task.traffic(self.town),
+            },
+            seed,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn objective_strings_round_trip_and_bad_ones_are_explained() {
+        let cfg = DrivingConfig {
+            max_steps: Some(300),
+            ..DrivingConfig::default()
+        };
+        let s = cfg.objective();
+        assert_eq!(
+            s,
+            "driving:town=Town01,task=straight,weathers=1+3+6+8,max_steps=300"
+        );
+        assert_eq!(DrivingConfig::from_objective(&s).unwrap(), cfg);
+        assert!(
+            DrivingConfig::from_objective("sphere")
+                .unwrap_err()
+                .to_string()
+                .contains("not a driving objective")
+        );
+        let e = DrivingConfig::from_objective("driving:town=Town09").unwrap_err();
+        assert!(e.to_string().contains("Town09"), "{e}");
+        assert!(
+            DrivingConfig::from_objective("driving:speed=3")
+                .unwrap_err()
+                .to_string()
+                .contains("unknown key 'speed'")
+        );
+    }
+
+    #[test]
+    fn a_seed_names_one_training_episode() {
+        let cfg = DrivingConfig::default();
+        assert_eq!(cfg.episode(7), cfg.episode(7));
+        let plans: Vec<_> = (0..64).map(|s| cfg.episode(s)).collect();
+        assert!(
+            plans
+                .iter()
+                .all(|p| Weather::TRAIN.contains(&p.weather) && p.town == TownId::Town01)
+        );
+        let starts: std::collections::HashSet<_> = plans.iter().map(|p| p.spec.start).collect();
+        let weathers: std::collections::HashSet<_> = plans.iter().map(|p| p.weather).collect();
+        assert!(starts.len() > 10 && weathers.len() == 4);
+    }
+}

@@ -1,0 +1,488 @@
+//! The main job, in one process: collect driving data, train V, encode, train M, freeze the
+//! bundle, evolve C with an in-process coordinator and local driving workers, and evaluate on
+//! the CoRL2017 benchmark (paper Algorithm 1, then its tables).
+//!
+//! Everything lands in one run directory:
+//!
+//! ```text
+//! run/
+//!   preset.json          the preset in full (a rerun must use the same one)
+//!   timings.json         seconds per stage
+//!   data/                expert driving frames (Town01, training weathers)
+//!   heldout/             a few frames in the test town and weathers, for the reconstruction picture
+//!   vae/ latents/ memory/  V, the encoded data set, M
+//!   bundle/              frozen V + M, named by its hash
+//!   evolution/           checkpoint.json, history.jsonl, fitness.png, best.json (the controller)
+//!   report/              results.json, results.md, reconstructions.png, birdseye_*.png, episode_*.gif
+//! ```
+//!
+//! A stage whose output is complete (its `<stage>.done` marker is there) is skipped, so a rerun
+//! continues where the last one stopped; training and evolution resume from their checkpoints.
+
+use crate::DrivingEvaluator;
+use crate::evaluate::{self, EvaluationOptions};
+use crate::fitness::DrivingConfig;
+use anyhow::{Context, Result, bail, ensure};
+use coordinator::client::{ConnectOptions, WorkerOptions, run_worker};
+use coordinator::{
+    Coordinator, Direction, Options, RunConfig, Selection, ServiceConfig, StopCriteria,
+};
+use model::collect::{CollectOptions, collect, frames_for_hours};
+use model::dataset::Dataset;
+use model::train_memory::{MemoryTrainOptions, train_memory};
+use model::train_vae::{VaeTrainOptions, train_vae};
+use model::{Bundle, Memory, MemoryConfig, Vae, VaeConfig};
+use serde::{Deserialize, Serialize};
+use sim::benchmark::{Condition, Task};
+use sim::{TownId, Weather};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Every size and count of a run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Preset {
+    pub name: String,
+    pub image_size: usize,
+    pub latent: usize,
+    pub channels: [usize; 4],
+    pub hidden: usize,
+    /// Simulated hours of expert driving (10 frames a second).
+    pub data_hours: f64,
+    pub vae_epochs: usize,
+    pub vae_batch: usize,
+    pub memory_epochs: usize,
+    pub memory_seq: usize,
+    pub population: usize,
+    pub generations: u64,
+    pub episodes_per_candidate: usize,
+    pub sigma0: f64,
+    /// The paper's "best 20%" parents instead of CMA-ES's standard log weights on the best half.
+    pub paper_selection: bool,
+    pub max_steps: Option<u32>,
+    /// Local workers during evolution (one thread each).
+    pub workers: usize,
+    pub eval_tasks: Vec<Task>,
+    pub seed: u64,
+}
+
+impl Preset {
+    /// About half an hour on 2 cores: 64x64 frames, a narrow V, small M, a short evolution.
+    pub fn quick() -> Preset {
+        Preset {
+            name: "quick".into(),
+            image_size: 64,
+            latent: 32,
+            channels: [16, 32, 64, 128],
+            hidden: 64,
+            data_hours: 0.5,
+            vae_epochs: 3,
+            vae_batch: 32,
+            memory_epochs: 10,
+            memory_seq: 50,
+            population: 16,
+            generations: 40,
+            episodes_per_candidate: 4,
+            sigma0: 0.5,
+            paper_selection: false,
+            max_steps: Some(400),
+            workers: 2,
+            eval_tasks: vec![Task::Straight],
+            seed: 1,
+        }
+    }
+
+    /// The paper's sizes: 128x128 frames, z = 128, LSTM 256, 5 hours of data, 1155 controller
+    /// parameters. Days of CPU time, not minutes.
+    pub fn paper() -> Preset {
+        Preset {
+            name: "paper".into(),
+            image_size: 128,
+            latent: 128,
+            channels: [32, 64, 128, 256],
+            hidden: 256,
+            data_hours: 5.0,
+            vae_epochs: 10,
+            vae_batch: 32,
+            memory_epochs: 20,
+            memory_seq: 100,
+            population: 64,
+            generations: 300,
+            episodes_per_candidate: 8,
+            sigma0: 0.5,
+            paper_selection: true,
+            max_steps: None,
+            workers: 2,
+            eval_tasks: vec![Task::Straight],
+            seed: 1,
+        }
+    }
+
+    /// A smoke test of every stage in a minute or two: tiny models, a few generations.
+    pub fn tiny() -> Preset {
+        Preset {
+            name: "tiny".into(),
+            channels: [8, 16, 32, 64],
+            latent: 16,
+            hidden: 32,
+            data_hours: 0.02,
+            vae_epochs: 1,
+            memory_epochs: 2,
+            memory_seq: 20,
+            population: 8,
+            generations: 3,
+            episodes_per_candidate: 2,
+            max_steps: Some(100),
+            ..Preset::quick()
+        }
+    }
+
+    pub fn named(name: &str) -> Result<Preset> {
+        match name {
+            "quick" => Ok(Preset::quick()),
+            "paper" => Ok(Preset::paper()),
+            "tiny" => Ok(Preset::tiny()),
+            _ => bail!("unknown preset '{name}': expected quick, paper or tiny"),
+        }
+    }
+
+    pub fn driving(&self) -> DrivingConfig {
+        DrivingConfig {
+            max_steps: self.max_steps,
+            ..DrivingConfig::default()
+        }
+    }
+}
+
+/// What the pipeline produced.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct PipelineReport {
+    pub bundle_hash: String,
+    pub best_fitness: f64,
+    pub generations: u64,
+    pub paper_table: String,
+    pub timings: Vec<(String, f64)>,
+}
+
+/// A stage's work; it reports through the `say` it is given.
+type StageFn<'a> = dyn FnMut(&mut dyn FnMut(&str)) -> Result<()> + 'a;
+
+/// The run directory and its stage markers.
+struct RunDir(PathBuf);
+
+impl RunDir {
+    fn path(&self, name: &str) -> PathBuf {
+        self.0.join(name)
+    }
+    fn done(&self, stage: &str) -> bool {
+        self.path(&format!("{stage}.done")).exists()
+    }
+    fn mark(&self, stage: &str) -> Result<()> {
+        std::fs::write(self.path(&format!("{stage}.done")), b"")
+            .with_context(|| format!("marking stage {stage} done"))
+    }
+}
+
+/// Runs (or continues) the whole pipeline in `dir`. `say` receives one line per event.
+pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<PipelineReport> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let run = RunDir(dir.to_path_buf());
+    let preset_path = run.path("preset.json");
+    if preset_path.exists() {
+        let old: Preset = model::read_json(&preset_path)?;
+        ensure!(
+            &old == preset,
+            "{} was started with preset '{}' and other settings; use another directory or the same preset",
+            dir.display(),
+            old.name
+        );
+    } else {
+        model::write_json(&preset_path, preset)?;
+    }
+    let timings_path = run.path("timings.json");
+    let mut timings: Vec<(String, f64)> = if timings_path.exists() {
+        model::read_json(&timings_path)?
+    } else {
+        Vec::new()
+    };
+    let mut stage = |name: &str, say: &mut dyn FnMut(&str), f: &mut StageFn| -> Result<()> {
+        if run.done(name) {
+            say(&format!("[{name}] done already, skipped"));
+            return Ok(());
+        }
+        say(&format!("[{name}] ..."));
+        let t = Instant::now();
+        f(say)?;
+        let secs = t.elapsed().as_secs_f64();
+        timings.retain(|(n, _)| n != name);
+        timings.push((name.to_string(), secs));
+        model::write_json(&timings_path, &timings)?;
+        run.mark(name)?;
+        say(&format!("[{name}] finished in {secs:.1} s"));
+        Ok(())
+    };
+
+    let vae_config = VaeConfig {
+        image_size: preset.image_size,
+        latent: preset.latent,
+        channels: preset.channels,
+    };
+    stage("collect", &mut say, &mut |_say| {
+        let frames = frames_for_hours(preset.data_hours);
+        let opts = CollectOptions {
+            frames,
+            image_size: preset.image_size,
+            // At least ten shards, so that a validation split and shuffling across shards work.
+            shard_rows: (frames / 10).clamp(50, 1000),
+            seed: preset.seed,
+            ..CollectOptions::default()
+        };
+        fresh(&run.path("data"))?;
+        collect(&run.path("data"), &opts)?;
+        let heldout = CollectOptions {
+            town: TownId::Town02,
+            weathers: Weather::TEST.to_vec(),
+            frames: 400,
+            image_size: preset.image_size,
+            shard_rows: 400,
+            seed: preset.seed + 1,
+            ..CollectOptions::default()
+        };
+        fresh(&run.path("heldout"))?;
+        collect(&run.path("heldout"), &heldout).map(|_| ())
+    })?;
+    stage("train-vae", &mut say, &mut |_say| {
+        let opts = VaeTrainOptions {
+            epochs: preset.vae_epochs,
+            batch: preset.vae_batch,
+            seed: preset.seed,
+            ..VaeTrainOptions::default()
+        };
+        let resume = run.path("vae").exists();
+        train_vae(
+            &Dataset::open(&run.path("data"))?,
+            &run.path("vae"),
+            &vae_config,
+            &opts,
+            resume,
+        )
+        .map(|_| ())
+    })?;
+    stage("encode", &mut say, &mut |_say| {
+        fresh(&run.path("latents"))?;
+        let vae = Vae::load(&run.path("vae"))?;
+        model::encode::encode_dataset(
+            &vae,
+            &Dataset::open(&run.path("data"))?,
+            &run.path("latents"),
+            64,
+        )
+        .map(|_| ())
+    })?;
+    stage("train-memory", &mut say, &mut |_say| {
+        let config = MemoryConfig {
+            latent: preset.latent,
+            action: 2,
+            hidden: preset.hidden,
+        };
+        let opts = MemoryTrainOptions {
+            epochs: preset.memory_epochs,
+            seq: preset.memory_seq,
+            seed: preset.seed,
+            ..MemoryTrainOptions::default()
+        };
+        let resume = run.path("memory").exists();
+        train_memory(
+            &Dataset::open(&run.path("latents"))?,
+            &run.path("memory"),
+            &config,
+            &opts,
+            resume,
+        )
+        .map(|_| ())
+    })?;
+    stage("bundle", &mut say, &mut |_say| {
+        fresh(&run.path("bundle"))?;
+        let hash = Bundle::write(
+            &run.path("bundle"),
+            &Vae::load(&run.path("vae"))?,
+            &Memory::load(&run.path("memory"))?,
+        )?;
+        Bundle::load(&run.path("bundle"))?;
+        let pics = run.path("report");
+        std::fs::create_dir_all(&pics)?;
+        let vae = Vae::load(&run.path("vae"))?;
+        let groups = [
+            pick(&run.path("data"), &vae_config, 8)?,
+            pick(&run.path("heldout"), &vae_config, 8)?,
+        ];
+        model::picture::reconstruction_grid(&vae, &groups, &pics.join("reconstructions.png"))?;
+        let _ = hash;
+        Ok(())
+    })?;
+    let bundle = Arc::new(Bundle::load(&run.path("bundle"))?);
+    say(&format!(
+        "bundle {} ({} controller parameters)",
+        bundle.hash(),
+        bundle.controller_params()
+    ));
+
+    stage("evolve", &mut say, &mut |say| {
+        let evo = run.path("evolution");
+        std::fs::create_dir_all(&evo)?;
+        let best = evolve(&evo, &run.path("bundle"), bundle.clone(), preset, say)?;
+        model::write_json(&evo.join("best.json"), &best)
+    })?;
+    let best: BestController = model::read_json(&run.path("evolution").join("best.json"))?;
+
+    stage("evaluate", &mut say, &mut |_say| {
+        let opts = EvaluationOptions {
+            tasks: preset.eval_tasks.clone(),
+            conditions: Condition::ALL.to_vec(),
+            batch: 25,
+            threads: preset.workers.max(1),
+        };
+        let params: Vec<f32> = best.parameters.iter().map(|&v| v as f32).collect();
+        let eval = evaluate::evaluate(&bundle, &params, &opts, say_progress)?;
+        let report = run.path("report");
+        eval.write(&report)?;
+        evaluate::write_gifs(&bundle, &params, &eval, &report)
+    })?;
+    let eval: evaluate::Evaluation = model::read_json(&run.path("report").join("results.json"))?;
+    Ok(PipelineReport {
+        bundle_hash: bundle.hash().to_string(),
+        best_fitness: best.fitness,
+        generations: best.generations,
+        paper_table: eval.paper_table(),
+        timings: model::read_json(&timings_path)?,
+    })
+}
+
+fn say_progress(done: usize, all: usize) {
+    eprintln!("  evaluated {done}/{all} episodes");
+}
+
+/// Empties a stage's output directory before it is written again from scratch.
+fn fresh(dir: &Path) -> Result<()> {
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).with_context(|| format!("clearing {}", dir.display()))?;
+    }
+    Ok(())
+}
+
+/// `n` frames spread over a data set, for the reconstruction picture.
+fn pick(dir: &Path, config: &VaeConfig, n: usize) -> Result<Vec<Vec<u8>>> {
+    let data = Dataset::open(dir)?;
+    model::train_vae::check_frames(&data, config)?;
+    let shard = data.read_shard(0)?;
+    let frames = shard.u8("frames")?;
+    let fb = config.frame_bytes();
+    let rows = frames.len() / fb;
+    ensure!(rows > 0, "{} holds no frames", dir.display());
+    Ok((0..n)
+        .map(|i| frames[(i * rows / n) * fb..(i * rows / n + 1) * fb].to_vec())
+        .collect())
+}
+
+/// The evolved controller.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct BestController {
+    pub parameters: Vec<f64>,
+    pub fitness: f64,
+    pub generations: u64,
+    pub bundle_hash: String,
+}
+
+/// Evolves C: an in-process coordinator on 127.0.0.1 and `preset.workers` local driving
+/// workers, over real gRPC. Resumes from `evo/checkpoint.json` when one is there.
+fn evolve(
+    evo: &Path,
+    bundle_dir: &Path,
+    bundle: Arc<Bundle>,
+    preset: &Preset,
+    say: &mut dyn FnMut(&str),
+) -> Result<BestController> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    let dimension = bundle.controller_params();
+    let service = ServiceConfig {
+        listen: "127.0.0.1:0".parse()?,
+        bundle: Some(bundle_dir.to_path_buf()),
+        checkpoint: Some(evo.join("checkpoint.json")),
+        history: Some(evo.join("history.jsonl")),
+        plot: Some(evo.join("fitness.png")),
+        ..ServiceConfig::default()
+    };
+    let run = RunConfig {
+        run_id: format!("{}-{}", preset.name, &bundle.hash()[..12]),
+        objective: preset.driving().objective(),
+        episodes_per_candidate: preset.episodes_per_candidate,
+        episode_seed: preset.seed,
+        x0: vec![0.0; dimension],
+        sigma0: preset.sigma0,
+        cma: Options {
+            population: Some(preset.population),
+            selection: if preset.paper_selection {
+                Selection::PAPER
+            } else {
+                Selection::Standard
+            },
+            direction: Direction::Maximize,
+            seed: preset.seed,
+            stop: StopCriteria {
+                max_generations: Some(preset.generations),
+                ..StopCriteria::default()
+            },
+            ..Options::default()
+        },
+    };
+    let bundle_sha = coordinator::service::bundle::hash_path(bundle_dir)?;
+    let summary = rt.block_on(async {
+        let checkpoint = evo.join("checkpoint.json");
+        let coord = if checkpoint.exists() {
+            Coordinator::resume(&checkpoint, service.clone()).await?
+        } else {
+            Coordinator::start(run, service.clone()).await?
+        };
+        let mut workers = Vec::new();
+        for i in 0..preset.workers.max(1) {
+            let mut w = WorkerOptions::new(ConnectOptions::new(coord.url()), format!("local-{i}"));
+            w.bundle_sha256 = bundle_sha.clone();
+            workers.push(tokio::spawn(run_worker(w, Arc::new(DrivingEvaluator::new(bundle.clone())))));
+        }
+        let mut last = 0;
+        loop {
+            tokio::select! {
+                _ = coord.finished() => break,
+                _ = tokio::time::sleep(std::time::Duration::from_secs(5)) => {
+                    let s = coord.status();
+                    if s.generation != last {
+                        last = s.generation;
+                        eprintln!("  generation {} best {:.1} mean {:.1} sigma {:.3} ({:.1} evaluations/s)",
+                            s.generation, s.best_fitness, s.mean_fitness, s.sigma, s.evaluations_per_second);
+                    }
+                }
+            }
+        }
+        let summary = coord.wait().await?;
+        for w in workers {
+            w.abort();
+        }
+        anyhow::Ok(summary)
+    })?;
+    let (parameters, fitness) = summary
+        .best
+        .context("the evolution evaluated no candidate")?;
+    say(&format!(
+        "evolution ended after {} generations ({}): best return {fitness:.1}",
+        summary.generations,
+        summary.termination.name()
+    ));
+    Ok(BestController {
+        parameters,
+        fitness,
+        generations: summary.generations,
+        bundle_hash: bundle.hash().to_string(),
+    })
+}
