@@ -349,6 +349,11 @@ async fn a_stalled_worker_does_not_stall_the_generation() {
     stalled.task().await;
     stalled.task().await;
     let workers = spawn_workers(&c, 2, 1);
+    c.finished().await;
+    assert!(
+        c.status().tasks_reissued >= 2,
+        "the stalled tasks went to other workers"
+    );
     let summary = c.wait().await.unwrap();
     join_all(workers).await;
     drop(stalled);

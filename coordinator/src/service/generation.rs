@@ -32,6 +32,8 @@ pub struct Generation {
     pub results: Vec<Option<CandidateResult>>,
     /// Active leases per candidate (more than one while its tail is duplicated).
     pub leases: Vec<Vec<Lease>>,
+    /// Times each candidate has been issued (more than once: re-issued).
+    pub issued: Vec<u32>,
     pub remaining: usize,
     pub started: Instant,
 }
@@ -53,6 +55,7 @@ impl Generation {
             seeds,
             results: vec![None; lambda],
             leases: vec![Vec::new(); lambda],
+            issued: vec![0; lambda],
             remaining: lambda,
             started: Instant::now(),
         }

@@ -197,11 +197,10 @@ impl Run {
             };
             let task_id = self.next_task_id;
             self.next_task_id += 1;
-            if !generation.leases[candidate].is_empty()
-                || self.tasks.values().any(|t| t.1 == candidate)
-            {
+            if generation.issued[candidate] > 0 {
                 self.counters.tasks_reissued += 1;
             }
+            generation.issued[candidate] += 1;
             generation.leases[candidate].push(Lease {
                 task_id,
                 worker,
