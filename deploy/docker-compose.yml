@@ -1,0 +1,70 @@
+# One coordinator and N driving workers on a private network:
+#
+#   docker compose -f deploy/docker-compose.yml up -d --scale worker=4
+#
+# deploy/demo.sh builds the images, prepares a bundle in the run volume and runs a short
+# evolution end to end. The token comes from an env file (TOKEN_ENV_FILE, default
+# deploy/token.env with a line COORDINATOR_TOKEN=...); the gRPC and metrics ports are
+# published on 127.0.0.1 only. The run directory (bundle, checkpoint, history, plot) is the
+# named volume `rundir`, mounted at /data.
+#
+# The evolution's settings are variables (defaults: the demo's small run):
+#   OBJECTIVE, DIMENSION (the bundle's controller parameters), POPULATION, GENERATIONS,
+#   EPISODES, GRPC_PORT, METRICS_PORT, COORDINATOR_IMAGE, WORKER_IMAGE.
+name: driving
+
+services:
+  coordinator:
+    image: ${COORDINATOR_IMAGE:-driving-coordinator:latest}
+    env_file: [ "${TOKEN_ENV_FILE:-token.env}" ]
+    command:
+      - serve
+      - --listen=0.0.0.0:50051
+      - --metrics-listen=0.0.0.0:9100
+      - --objective=${OBJECTIVE:-driving:town=Town01,task=straight,weathers=1,max_steps=100}
+      - --dimension=${DIMENSION:-147}
+      - --population=${POPULATION:-8}
+      - --max-generations=${GENERATIONS:-3}
+      - --episodes=${EPISODES:-2}
+      - --selection=paper
+      - --maximize
+      - --sigma0=0.5
+      - --bundle=/data/bundle
+      - --checkpoint=/data/evolution/checkpoint
+      - --history=/data/evolution/history.jsonl
+      - --plot=/data/evolution/fitness.png
+      - --lease-seconds=${LEASE_SECONDS:-120}
+    volumes:
+      - rundir:/data
+    ports:
+      - "127.0.0.1:${GRPC_PORT:-50051}:50051"
+      - "127.0.0.1:${METRICS_PORT:-9100}:9100"
+    networks: [ evolution ]
+    restart: "no"
+    stop_grace_period: 30s
+
+  worker:
+    image: ${WORKER_IMAGE:-driving-worker:latest}
+    env_file: [ "${TOKEN_ENV_FILE:-token.env}" ]
+    environment:
+      COORDINATOR_URL: http://coordinator:50051
+    # Fetches the coordinator's bundle (verified by its SHA-256) into the container's home,
+    # so the workers stay stateless and can be scaled freely.
+    command: [ "run", "--connect", "http://coordinator:50051", "--bundle-cache", "/home/app/bundle", "--threads", "1" ]
+    depends_on:
+      coordinator:
+        condition: service_healthy
+    networks: [ evolution ]
+    # Exit 0 = the run finished; a failure (e.g. the coordinator restarting) starts it again.
+    restart: on-failure
+    deploy:
+      resources:
+        limits:
+          cpus: "1"
+
+volumes:
+  rundir: {}
+
+networks:
+  evolution:
+    driver: bridge
