@@ -76,16 +76,16 @@ impl Preset {
             channels: [16, 32, 64, 128],
             hidden: 64,
             data_hours: 0.5,
-            vae_epochs: 3,
+            vae_epochs: 4,
             vae_batch: 32,
             memory_epochs: 10,
             memory_seq: 50,
             population: 16,
-            generations: 40,
-            episodes_per_candidate: 4,
+            generations: 100,
+            episodes_per_candidate: 6,
             sigma0: 0.5,
             paper_selection: false,
-            max_steps: Some(400),
+            max_steps: Some(300),
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
@@ -384,11 +384,15 @@ fn pick(dir: &Path, config: &VaeConfig, n: usize) -> Result<Vec<Vec<u8>>> {
         .collect())
 }
 
-/// The evolved controller.
+/// The evolved controller: the search distribution's final mean, which averages out the luck
+/// of single samples (the best sample ever drawn was scored on only a few episodes). The best
+/// sample is kept beside it.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct BestController {
     pub parameters: Vec<f64>,
+    /// The best sample's mean return over its episodes (the training fitness).
     pub fitness: f64,
+    pub best_sample: Vec<f64>,
     pub generations: u64,
     pub bundle_hash: String,
 }
@@ -471,7 +475,7 @@ fn evolve(
         }
         anyhow::Ok(summary)
     })?;
-    let (parameters, fitness) = summary
+    let (best_sample, fitness) = summary
         .best
         .context("the evolution evaluated no candidate")?;
     say(&format!(
@@ -480,8 +484,9 @@ fn evolve(
         summary.termination.name()
     ));
     Ok(BestController {
-        parameters,
+        parameters: summary.state.mean().to_vec(),
         fitness,
+        best_sample,
         generations: summary.generations,
         bundle_hash: bundle.hash().to_string(),
     })

@@ -1,0 +1,261 @@
+//! End-to-end tests of the driving system: coordinator and driving workers over real gRPC on
+//! 127.0.0.1, in one process and across processes, on tiny models.
+
+use coordinator::client::{ConnectOptions, WorkerOptions, run_worker};
+use coordinator::{Coordinator, Direction, Options, RunConfig, ServiceConfig, StopCriteria};
+use model::{Bundle, MemoryConfig, VaeConfig};
+use sim::benchmark::{self, Condition, Task};
+use sim::{Action, Env, EnvConfig};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use worker::evaluate::{self, EvaluationOptions};
+use worker::{DrivingConfig, DrivingEvaluator};
+
+/// A tiny untrained bundle (64x64 frames, z = 8, LSTM 16): the controller still sees features
+/// of the frame, and its bias alone already decides how far the car gets.
+fn tiny_bundle(dir: &Path, seed: u64) -> Arc<Bundle> {
+    let vae = VaeConfig {
+        image_size: 64,
+        latent: 8,
+        channels: [4, 8, 8, 8],
+    };
+    let memory = MemoryConfig {
+        latent: 8,
+        action: 2,
+        hidden: 16,
+    };
+    Bundle::write_untrained(dir, &vae, &memory, seed).unwrap();
+    Arc::new(Bundle::load(dir).unwrap())
+}
+
+fn temp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("worker-e2e-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn run_config(dimension: usize, generations: u64) -> RunConfig {
+    let driving = DrivingConfig {
+        max_steps: Some(200),
+        ..DrivingConfig::default()
+    };
+    RunConfig {
+        run_id: "e2e-driving".into(),
+        objective: driving.objective(),
+        episodes_per_candidate: 2,
+        episode_seed: 5,
+        x0: vec![0.0; dimension],
+        sigma0: 1.0,
+        cma: Options {
+            population: Some(8),
+            direction: Direction::Maximize,
+            seed: 3,
+            stop: StopCriteria {
+                max_generations: Some(generations),
+                ..StopCriteria::default()
+            },
+            ..Options::default()
+        },
+    }
+}
+
+fn service(bundle_dir: &Path, dir: &Path) -> ServiceConfig {
+    std::fs::create_dir_all(dir).unwrap();
+    ServiceConfig {
+        listen: "127.0.0.1:0".parse().unwrap(),
+        bundle: Some(bundle_dir.to_path_buf()),
+        history: Some(dir.join("history.jsonl")),
+        ..ServiceConfig::default()
+    }
+}
+
+/// Runs an evolution with `workers` in-process driving workers; returns the final CMA-ES state
+/// (serialised) and the best fitness of each generation.
+async fn evolve(
+    bundle_dir: &Path,
+    bundle: Arc<Bundle>,
+    dir: &Path,
+    workers: usize,
+    generations: u64,
+) -> (Vec<u8>, Vec<f64>) {
+    let coord = Coordinator::start(
+        run_config(bundle.controller_params(), generations),
+        service(bundle_dir, dir),
+    )
+    .await
+    .unwrap();
+    let sha = coordinator::service::bundle::hash_path(bundle_dir).unwrap();
+    let handles: Vec<_> = (0..workers)
+        .map(|i| {
+            let mut w = WorkerOptions::new(ConnectOptions::new(coord.url()), format!("w{i}"));
+            w.bundle_sha256 = sha.clone();
+            tokio::spawn(run_worker(
+                w,
+                Arc::new(DrivingEvaluator::new(bundle.clone())),
+            ))
+        })
+        .collect();
+    let summary = coord.wait().await.unwrap();
+    for h in handles {
+        h.await.unwrap().unwrap();
+    }
+    let history = std::fs::read_to_string(dir.join("history.jsonl")).unwrap();
+    let best: Vec<f64> = history
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["best"]
+                .as_f64()
+                .expect("history lines carry the generation's best")
+        })
+        .collect();
+    (serde_json::to_vec(&summary.state).unwrap(), best)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn evolution_over_grpc_improves_on_the_first_generation_and_ignores_the_worker_count() {
+    let dir = temp("evolve");
+    let bundle = tiny_bundle(&dir.join("bundle"), 1);
+    let (state_two, best) =
+        evolve(&dir.join("bundle"), bundle.clone(), &dir.join("two"), 2, 8).await;
+    assert_eq!(best.len(), 8);
+    let later = best[1..].iter().copied().fold(f64::MIN, f64::max);
+    assert!(later > best[0], "best returns per generation: {best:?}");
+    let (state_one, _) = evolve(&dir.join("bundle"), bundle, &dir.join("one"), 1, 8).await;
+    assert!(
+        state_one == state_two,
+        "one worker and two workers must end in the same CMA-ES state"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_with_another_bundle_is_refused() {
+    let dir = temp("refuse");
+    let bundle = tiny_bundle(&dir.join("bundle"), 1);
+    let other = tiny_bundle(&dir.join("other"), 2);
+    let coord = Coordinator::start(
+        run_config(bundle.controller_params(), 2),
+        service(&dir.join("bundle"), &dir),
+    )
+    .await
+    .unwrap();
+    let mut w = WorkerOptions::new(ConnectOptions::new(coord.url()), "stranger");
+    w.bundle_sha256 = coordinator::service::bundle::hash_path(&dir.join("other")).unwrap();
+    let err = run_worker(w, Arc::new(DrivingEvaluator::new(other)))
+        .await
+        .unwrap_err();
+    assert!(format!("{err:#}").contains("bundle"), "{err:#}");
+    // The run itself still completes with a worker that holds the right bundle.
+    let mut good = WorkerOptions::new(ConnectOptions::new(coord.url()), "good");
+    good.bundle_sha256 = coordinator::service::bundle::hash_path(&dir.join("bundle")).unwrap();
+    run_worker(good, Arc::new(DrivingEvaluator::new(bundle)))
+        .await
+        .unwrap();
+    assert_eq!(coord.wait().await.unwrap().generations, 2);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn one_process_and_separate_worker_processes_end_in_the_same_state() {
+    let dir = temp("processes");
+    let bundle = tiny_bundle(&dir.join("bundle"), 1);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let (in_process, _) = rt.block_on(evolve(
+        &dir.join("bundle"),
+        bundle.clone(),
+        &dir.join("local"),
+        2,
+        3,
+    ));
+    let across = rt.block_on(async {
+        let coord = Coordinator::start(
+            run_config(bundle.controller_params(), 3),
+            service(&dir.join("bundle"), &dir.join("remote")),
+        )
+        .await
+        .unwrap();
+        // Two real `worker` processes that fetch the bundle from the coordinator.
+        let children: Vec<_> = (0..2)
+            .map(|i| {
+                std::process::Command::new(env!("CARGO_BIN_EXE_worker"))
+                    .args(["run", "--connect", &coord.url(), "--bundle-cache"])
+                    .arg(dir.join(format!("cache{i}")))
+                    .args(["--worker-id", &format!("proc{i}"), "--threads", "1"])
+                    .stderr(std::process::Stdio::null())
+                    .spawn()
+                    .unwrap()
+            })
+            .collect();
+        let summary = coord.wait().await.unwrap();
+        for mut c in children {
+            assert!(c.wait().unwrap().success(), "a worker process failed");
+        }
+        serde_json::to_vec(&summary.state).unwrap()
+    });
+    assert!(
+        in_process == across,
+        "the multi-process run must end in the same CMA-ES state"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn evaluation_tables_are_computed_from_the_episodes() {
+    // A scripted controller: W = 0 and a bias for gentle throttle, straight wheels. Its action
+    // is the same every step, so the benchmark's outcomes can be driven independently.
+    let dir = temp("evaluate");
+    let bundle = tiny_bundle(&dir.join("bundle"), 1);
+    let mut params = vec![0.0f32; bundle.controller_params()];
+    let n = params.len();
+    params[n - 2] = 0.0; // throttle = sigmoid(0) = 0.5
+    params[n - 1] = -3.0; // brake = sigmoid(-3) = 0.047
+    let action = model::controller::squash([params[n - 3], params[n - 2], params[n - 1]]);
+    let opts = EvaluationOptions {
+        tasks: vec![Task::Straight],
+        conditions: vec![Condition::NewTown],
+        batch: 25,
+        threads: 2,
+    };
+    let eval = evaluate::evaluate(&bundle, &params, &opts, |_, _| {}).unwrap();
+    let mut env = Env::new(EnvConfig {
+        town: Condition::NewTown.town(),
+        camera: None,
+        ..EnvConfig::default()
+    })
+    .unwrap();
+    let mut successes = 0;
+    for ep in benchmark::episodes(Task::Straight, Condition::NewTown) {
+        env.set_weather(ep.weather);
+        env.reset(ep.spec, ep.seed).unwrap();
+        while !env.done() {
+            env.step(Action::new(action.steer, action.throttle_brake))
+                .unwrap();
+        }
+        successes += env.summary().unwrap().success as usize;
+    }
+    let r = &eval.results[0];
+    assert_eq!(r.all.episodes, 100);
+    assert_eq!(
+        r.all.successes, successes,
+        "the table must count the episodes as driven"
+    );
+    assert_eq!(
+        eval.episodes.iter().filter(|e| e.summary.success).count(),
+        successes
+    );
+    assert!(eval.paper_table().contains(&format!(
+        "| new-town | 92 | 97 | 74 | 98 | {} ({successes}/100) |",
+        successes
+    )));
+    eval.write(&dir.join("report")).unwrap();
+    assert!(
+        dir.join("report/results.md").exists()
+            && dir.join("report/birdseye_straight_new-town.png").exists()
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
