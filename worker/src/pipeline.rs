@@ -154,6 +154,32 @@ impl Preset {
     }
 }
 
+/// The `coordinator serve` command that runs this preset's evolution as a service, for worker
+/// processes started by hand (`worker run --connect ...`): same run, same seeds, same result.
+pub fn serve_command(dir: &Path, preset: &Preset) -> Result<String> {
+    let bundle_dir = dir.join("bundle");
+    let bundle = Bundle::load(&bundle_dir).with_context(|| format!("run the pipeline up to its bundle stage in {} first", dir.display()))?;
+    let evo = dir.join("evolution-distributed");
+    Ok(format!(
+        "coordinator serve --run-id {}-{} --objective '{}' --dimension {} --x0 0 --sigma0 {} --population {} --selection {} \\\n  --maximize --seed {} --episodes {} --episode-seed {} --max-generations {} \\\n  --bundle {} --checkpoint {} --history {} --plot {}",
+        preset.name,
+        &bundle.hash()[..12],
+        preset.driving().objective(),
+        bundle.controller_params(),
+        preset.sigma0,
+        preset.population,
+        if preset.paper_selection { "paper" } else { "standard" },
+        preset.seed,
+        preset.episodes_per_candidate,
+        preset.seed,
+        preset.generations,
+        bundle_dir.display(),
+        evo.join("checkpoint.json").display(),
+        evo.join("history.jsonl").display(),
+        evo.join("fitness.png").display(),
+    ))
+}
+
 /// What the pipeline produced.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct PipelineReport {

@@ -23,6 +23,10 @@ struct Cli {
     /// Generations of CMA-ES (default: the preset's).
     #[arg(long)]
     generations: Option<u64>,
+    /// Print the `coordinator serve` command that runs this run's evolution as a service for
+    /// separate `worker` processes (after the bundle stage), and exit.
+    #[arg(long)]
+    serve_command: bool,
 }
 
 fn main() {
@@ -49,6 +53,10 @@ fn run(cli: Cli) -> Result<()> {
     let dir = cli
         .dir
         .unwrap_or_else(|| PathBuf::from("runs").join(&preset.name));
+    if cli.serve_command {
+        println!("{}", pipeline::serve_command(&dir, &preset)?);
+        return Ok(());
+    }
     let report = pipeline::run(&dir, &preset, |line| eprintln!("{line}"))?;
     println!("\nSuccess rate (%), Straight task, CoRL2017 benchmark in the embedded simulator:\n");
     println!("{}", report.paper_table);
