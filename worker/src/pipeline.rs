@@ -56,6 +56,8 @@ pub struct Preset {
     pub population: usize,
     pub generations: u64,
     pub episodes_per_candidate: usize,
+    /// Initial step size. Small, because z and h feed 3 outputs through tanh and sigmoids: with
+    /// 0.1 the first controllers steer gently instead of banging from lock to lock.
     pub sigma0: f64,
     /// The paper's "best 20%" parents instead of CMA-ES's standard log weights on the best half.
     pub paper_selection: bool,
@@ -83,7 +85,7 @@ impl Preset {
             population: 16,
             generations: 100,
             episodes_per_candidate: 6,
-            sigma0: 0.5,
+            sigma0: 0.1,
             paper_selection: false,
             max_steps: Some(300),
             workers: 2,
@@ -109,7 +111,7 @@ impl Preset {
             population: 64,
             generations: 300,
             episodes_per_candidate: 8,
-            sigma0: 0.5,
+            sigma0: 0.1,
             paper_selection: true,
             max_steps: None,
             workers: 2,
@@ -158,7 +160,12 @@ impl Preset {
 /// processes started by hand (`worker run --connect ...`): same run, same seeds, same result.
 pub fn serve_command(dir: &Path, preset: &Preset) -> Result<String> {
     let bundle_dir = dir.join("bundle");
-    let bundle = Bundle::load(&bundle_dir).with_context(|| format!("run the pipeline up to its bundle stage in {} first", dir.display()))?;
+    let bundle = Bundle::load(&bundle_dir).with_context(|| {
+        format!(
+            "run the pipeline up to its bundle stage in {} first",
+            dir.display()
+        )
+    })?;
     let evo = dir.join("evolution-distributed");
     Ok(format!(
         "coordinator serve --run-id {}-{} --objective '{}' --dimension {} --x0 0 --sigma0 {} --population {} --selection {} \\\n  --maximize --seed {} --episodes {} --episode-seed {} --max-generations {} \\\n  --bundle {} --checkpoint {} --history {} --plot {}",
@@ -168,7 +175,11 @@ pub fn serve_command(dir: &Path, preset: &Preset) -> Result<String> {
         bundle.controller_params(),
         preset.sigma0,
         preset.population,
-        if preset.paper_selection { "paper" } else { "standard" },
+        if preset.paper_selection {
+            "paper"
+        } else {
+            "standard"
+        },
         preset.seed,
         preset.episodes_per_candidate,
         preset.seed,

@@ -174,7 +174,7 @@ fn main() -> Result<()> {
             while !env.done() {
                 let a = expert.act(&env).applied;
                 let step = env.step(a)?;
-                if step.measurements.step as usize % stride == 0 {
+                if (step.measurements.step as usize).is_multiple_of(stride) {
                     frames.push(env.frame().clone());
                 }
             }
