@@ -61,6 +61,7 @@ case "$mode" in
     for b in coordinator worker pipeline model; do
       if [ -x "$target/release/$b" ]; then cp "$target/release/$b" "$ctx/"; fi
     done
+    chmod 755 "$ctx" "$ctx"/*
     [ -x "$ctx/coordinator" ] || { echo "no $target/release/coordinator: cargo build --release -p coordinator first" >&2; exit 1; }
     for t in coordinator worker; do
       docker build -q -f "$here/Dockerfile.host" --target "$t" \

@@ -54,15 +54,14 @@ teardown() {
 trap teardown EXIT
 
 if [ ! -s "$TOKEN_ENV_FILE" ]; then
-  umask 077
-  echo "COORDINATOR_TOKEN=$(od -An -N24 -tx1 /dev/urandom | tr -d ' \n')" >"$TOKEN_ENV_FILE"
+  (umask 077; echo "COORDINATOR_TOKEN=$(od -An -N24 -tx1 /dev/urandom | tr -d ' \n')" >"$TOKEN_ENV_FILE")
   echo "wrote a fresh token to $TOKEN_ENV_FILE"
 fi
 
 images() { bash "$here/build-images.sh" "$build_mode"; }
 
 # One-shot commands in the worker image with the run volume mounted.
-in_volume() { compose run --rm --no-deps -T --entrypoint "$1" worker "${@:2}"; }
+in_volume() { compose run --rm --no-deps -T tools "$@" 2> >(grep -v '^Creating driving_tools_run' >&2); }
 
 bundle() {
   if in_volume sh -c 'test -f /data/bundle/manifest.json' 2>/dev/null; then
@@ -87,7 +86,7 @@ evolution() {
   echo "  coordinator $(echo "$cid" | cut -c1-12), $WORKERS workers; gRPC 127.0.0.1:$GRPC_PORT, metrics http://127.0.0.1:$METRICS_PORT/metrics"
   local code
   code=$(timeout "$TIMEOUT" docker wait "$cid") || { echo "demo: the evolution did not end within $TIMEOUT s" >&2; compose logs --tail 30 >&2; exit 1; }
-  compose logs --no-color coordinator 2>/dev/null | grep -E 'finished:|run finished' | tail -2 | sed 's/^/  /'
+  compose logs --no-color coordinator 2>/dev/null | grep -E 'finished:' | tail -1 | sed 's/\x1b\[[0-9;]*m//g; s/^/  /'
   [ "$code" = 0 ] || { echo "demo: the coordinator exited with $code" >&2; compose logs --tail 30 >&2; exit 1; }
 }
 

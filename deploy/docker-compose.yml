@@ -1,6 +1,7 @@
 # One coordinator and N driving workers on a private network:
 #
-#   docker compose -f deploy/docker-compose.yml up -d --scale worker=4
+#   docker compose -p driving -f deploy/docker-compose.yml up -d --scale worker=4
+#   (or docker-compose 1.29, the same arguments)
 #
 # deploy/demo.sh builds the images, prepares a bundle in the run volume and runs a short
 # evolution end to end. The token comes from an env file (TOKEN_ENV_FILE, default
@@ -11,8 +12,6 @@
 # The evolution's settings are variables (defaults: the demo's small run):
 #   OBJECTIVE, DIMENSION (the bundle's controller parameters), POPULATION, GENERATIONS,
 #   EPISODES, GRPC_PORT, METRICS_PORT, COORDINATOR_IMAGE, WORKER_IMAGE.
-name: driving
-
 services:
   coordinator:
     image: ${COORDINATOR_IMAGE:-driving-coordinator:latest}
@@ -57,10 +56,17 @@ services:
     networks: [ evolution ]
     # Exit 0 = the run finished; a failure (e.g. the coordinator restarting) starts it again.
     restart: on-failure
-    deploy:
-      resources:
-        limits:
-          cpus: "1"
+    cpus: 1.0
+
+  # One-shot commands on the run volume (bundle preparation, reading results):
+  #   docker compose -p driving -f deploy/docker-compose.yml run --rm tools model inspect /data/bundle
+  tools:
+    image: ${WORKER_IMAGE:-driving-worker:latest}
+    profiles: [ "tools" ]
+    entrypoint: [ "sh", "-c", 'exec "$$@"', "tools" ]
+    volumes:
+      - rundir:/data
+    network_mode: none
 
 volumes:
   rundir: {}

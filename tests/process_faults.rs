@@ -1,0 +1,713 @@
+//! Fault tests across real processes: a `coordinator serve` process and several
+//! `coordinator worker` processes (built-in sphere objective) on 127.0.0.1, hit by the faults an
+//! operator meets: `kill -9` of a worker mid-generation, `kill -9` of the coordinator and a
+//! restart with `--resume`, a worker frozen with SIGSTOP past its lease and thawed with SIGCONT,
+//! workers with a wrong token or a wrong bundle, and a bounded chaos run.
+//!
+//! Every faulty run must end in the same CMA-ES state as a fault-free run of the same
+//! settings, bit for bit: the final checkpoint's `es` (postcard, exact f64 bits) is compared
+//! byte for byte, and its FNV-1a digest is printed.
+//!
+//! The binaries are found next to this test's executable (`target/release/deps/..`), and
+//! `cargo build --release -p coordinator -p worker` is run first (a no-op when they are fresh;
+//! set `PROCESS_FAULTS_NO_BUILD=1` to skip it). Every process a test starts is owned by a
+//! guard that kills it on drop, also when the test fails. The tests run one at a time (a
+//! global lock): their leases and timings assume they have the machine's cores to themselves.
+//!
+//! Run: `cargo test --release -p e2e --test process_faults -- --nocapture`
+
+use coordinator::client::{self, ConnectOptions};
+use coordinator::service::checkpoint::Checkpoint;
+use proto::StatusReply;
+use std::collections::HashMap;
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::{Mutex, MutexGuard, OnceLock};
+use std::time::{Duration, Instant};
+
+const TOKEN: &str = "process-faults-token";
+
+/// One test at a time: the timings (leases of 2 s) assume an otherwise idle machine.
+fn serial() -> MutexGuard<'static, ()> {
+    static LOCK: Mutex<()> = Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+struct Bins {
+    coordinator: PathBuf,
+}
+
+/// The release binaries of this target dir, built first unless PROCESS_FAULTS_NO_BUILD is set.
+fn bins() -> &'static Bins {
+    static BINS: OnceLock<Bins> = OnceLock::new();
+    BINS.get_or_init(|| {
+        let exe = std::env::current_exe().expect("current_exe");
+        // target/<profile>/deps/process_faults-HASH -> target/<profile>
+        let profile_dir = exe
+            .parent()
+            .and_then(Path::parent)
+            .expect("test executable lives in target/<profile>/deps")
+            .to_path_buf();
+        let target_dir = profile_dir.parent().expect("target dir").to_path_buf();
+        let coordinator = profile_dir.join("coordinator");
+        let workspace = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .parent()
+            .expect("workspace root");
+        // Built when missing or older than its sources. (An unconditional nested `cargo build
+        // -p coordinator` would resolve other features than the workspace build and recompile
+        // much of the dependency tree.)
+        let stale = std::fs::metadata(&coordinator)
+            .and_then(|m| m.modified())
+            .map_or(true, |built| {
+                ["coordinator/src", "proto/src", "proto/proto"]
+                    .iter()
+                    .map(|d| newest_source(&workspace.join(d)))
+                    .max()
+                    .is_some_and(|newest| newest > built)
+            });
+        let wanted = std::env::var_os("PROCESS_FAULTS_BUILD").is_some();
+        if (stale || wanted) && std::env::var_os("PROCESS_FAULTS_NO_BUILD").is_none() {
+            let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+            let status = Command::new(cargo)
+                .args(["build", "--release", "-p", "coordinator"])
+                .env("CARGO_TARGET_DIR", &target_dir)
+                .current_dir(workspace)
+                .status()
+                .expect("running cargo build for the coordinator binary");
+            assert!(
+                status.success(),
+                "cargo build --release -p coordinator failed"
+            );
+        }
+        assert!(
+            coordinator.exists(),
+            "{} is missing: run `cargo build --release -p coordinator` with this target dir",
+            coordinator.display()
+        );
+        Bins { coordinator }
+    })
+}
+
+/// The newest modification time of the files under `dir` (sources, manifests, protos).
+fn newest_source(dir: &Path) -> std::time::SystemTime {
+    let mut newest = std::time::SystemTime::UNIX_EPOCH;
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return newest;
+    };
+    for e in entries.flatten() {
+        let path = e.path();
+        let t = if path.is_dir() {
+            if path.file_name().is_some_and(|n| n == "target") {
+                continue;
+            }
+            newest_source(&path)
+        } else {
+            e.metadata()
+                .and_then(|m| m.modified())
+                .unwrap_or(std::time::SystemTime::UNIX_EPOCH)
+        };
+        newest = newest.max(t);
+    }
+    newest
+}
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("binding a free port on 127.0.0.1")
+        .port()
+}
+
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
+    })
+}
+
+fn signal(pid: u32, sig: &str) {
+    let ok = Command::new("kill")
+        .args([format!("-{sig}"), pid.to_string()])
+        .status()
+        .is_ok_and(|s| s.success());
+    assert!(ok, "kill -{sig} {pid} failed");
+}
+
+/// A started process, its log file, and what to call it in messages.
+struct Proc {
+    name: String,
+    child: Child,
+    log: PathBuf,
+    exit: Option<ExitStatus>,
+}
+
+impl Proc {
+    fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    fn alive(&mut self) -> bool {
+        if self.exit.is_none() {
+            self.exit = self.child.try_wait().expect("try_wait");
+        }
+        self.exit.is_none()
+    }
+
+    fn kill9(&mut self) {
+        if self.alive() {
+            let _ = self.child.kill();
+            self.exit = self.child.wait().ok();
+        }
+    }
+
+    /// Waits for the exit, at most `limit`.
+    fn wait_for(&mut self, limit: Duration) -> Option<ExitStatus> {
+        let deadline = Instant::now() + limit;
+        while self.alive() {
+            if Instant::now() > deadline {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        self.exit
+    }
+
+    fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+}
+
+/// Owns a test's folder and every process it starts; kills them all on drop (also on panic,
+/// when it prints the tail of each log).
+struct Cluster {
+    dir: PathBuf,
+    port: u16,
+    metrics_port: u16,
+    procs: Vec<Proc>,
+    next_worker: usize,
+    rt: tokio::runtime::Runtime,
+}
+
+/// The settings of one evolution; the fault-free reference depends on `generations` only.
+#[derive(Clone, Copy)]
+struct RunSpec {
+    generations: u64,
+    lease_seconds: f64,
+    delay_seconds: f64,
+    bundle: bool,
+}
+
+const DIMENSION: usize = 8;
+const POPULATION: usize = 12;
+
+impl Cluster {
+    fn new(name: &str) -> Cluster {
+        let dir =
+            std::env::temp_dir().join(format!("process-faults-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("creating the test folder");
+        Cluster {
+            dir,
+            port: free_port(),
+            metrics_port: free_port(),
+            procs: Vec::new(),
+            next_worker: 0,
+            // A thread of its own drives the Status connections' tasks, so they close as soon
+            // as each call is done: an idle open connection would hold up the coordinator's
+            // graceful shutdown at the end of the run.
+            rt: tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(1)
+                .enable_all()
+                .build()
+                .expect("tokio runtime"),
+        }
+    }
+
+    fn url(&self) -> String {
+        format!("http://127.0.0.1:{}", self.port)
+    }
+
+    fn checkpoint(&self) -> PathBuf {
+        self.dir.join("run.ckpt")
+    }
+
+    fn spawn(&mut self, name: &str, args: &[String], token: Option<&str>) -> usize {
+        let log = self.dir.join(format!("{name}.log"));
+        let file = std::fs::File::create(&log).expect("creating a log file");
+        let mut cmd = Command::new(&bins().coordinator);
+        cmd.args(args)
+            .env("RUST_LOG", "info")
+            .env_remove("COORDINATOR_TOKEN")
+            .stdin(Stdio::null())
+            .stdout(file.try_clone().expect("log file"))
+            .stderr(file);
+        if let Some(t) = token {
+            cmd.env("COORDINATOR_TOKEN", t);
+        }
+        let child = cmd.spawn().expect("starting the coordinator binary");
+        self.procs.push(Proc {
+            name: name.to_string(),
+            child,
+            log,
+            exit: None,
+        });
+        self.procs.len() - 1
+    }
+
+    /// Starts `coordinator serve` (or resumes it) and waits until it answers Status.
+    fn start_coordinator(&mut self, spec: RunSpec, resume: bool) -> usize {
+        let mut args: Vec<String> = vec!["serve".into()];
+        if !resume {
+            args.extend(
+                [
+                    "--objective",
+                    "sphere",
+                    "--x0",
+                    "1.5",
+                    "--sigma0",
+                    "0.5",
+                    "--seed",
+                    "7",
+                ]
+                .map(String::from),
+            );
+            args.extend([
+                "--dimension".into(),
+                DIMENSION.to_string(),
+                "--population".into(),
+                POPULATION.to_string(),
+                "--max-generations".into(),
+                spec.generations.to_string(),
+            ]);
+        }
+        args.extend([
+            "--listen".into(),
+            format!("127.0.0.1:{}", self.port),
+            "--metrics-listen".into(),
+            format!("127.0.0.1:{}", self.metrics_port),
+            "--lease-seconds".into(),
+            spec.lease_seconds.to_string(),
+            "--checkpoint".into(),
+            self.checkpoint().display().to_string(),
+        ]);
+        if spec.bundle {
+            let bundle = self.dir.join("bundle");
+            std::fs::create_dir_all(&bundle).unwrap();
+            std::fs::write(
+                bundle.join("weights.bin"),
+                b"frozen model of the process tests",
+            )
+            .unwrap();
+            args.extend(["--bundle".into(), bundle.display().to_string()]);
+        }
+        if resume {
+            args.push("--resume".into());
+        }
+        let name = if resume {
+            "coordinator-resumed"
+        } else {
+            "coordinator"
+        };
+        let i = self.spawn(name, &args, Some(TOKEN));
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while self.status().is_none() {
+            assert!(
+                self.procs[i].alive(),
+                "{name} exited early:\n{}",
+                self.procs[i].log_text()
+            );
+            assert!(
+                Instant::now() < deadline,
+                "{name} did not answer within 20 s"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        i
+    }
+
+    /// Starts a `coordinator worker` process; `extra` adds flags, `token` its token.
+    fn start_worker_with(&mut self, spec: RunSpec, token: Option<&str>, extra: &[&str]) -> usize {
+        let name = format!("worker-{}", self.next_worker);
+        self.next_worker += 1;
+        let mut args: Vec<String> = vec![
+            "worker".into(),
+            "--connect".into(),
+            self.url(),
+            "--worker-id".into(),
+            name.clone(),
+            "--delay-seconds".into(),
+            spec.delay_seconds.to_string(),
+        ];
+        args.extend(extra.iter().map(|s| s.to_string()));
+        self.spawn(&name, &args, token)
+    }
+
+    fn start_worker(&mut self, spec: RunSpec) -> usize {
+        if spec.bundle {
+            let cache = self.dir.join(format!("cache-{}", self.next_worker));
+            let cache = cache.display().to_string();
+            self.start_worker_with(spec, Some(TOKEN), &["--fetch-bundle", &cache])
+        } else {
+            self.start_worker_with(spec, Some(TOKEN), &[])
+        }
+    }
+
+    fn status(&self) -> Option<StatusReply> {
+        let mut c = ConnectOptions::new(self.url());
+        c.token = Some(TOKEN.into());
+        self.rt.block_on(async {
+            tokio::time::timeout(Duration::from_secs(2), client::status(&c))
+                .await
+                .ok()?
+                .ok()
+        })
+    }
+
+    /// One counter from the Prometheus endpoint (None when it cannot be read).
+    fn metric(&self, name: &str) -> Option<f64> {
+        let mut s = TcpStream::connect(("127.0.0.1", self.metrics_port)).ok()?;
+        s.set_read_timeout(Some(Duration::from_secs(2))).ok()?;
+        s.write_all(b"GET /metrics HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n")
+            .ok()?;
+        let mut text = String::new();
+        s.read_to_string(&mut text).ok()?;
+        text.lines()
+            .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.trim().parse().ok())
+    }
+
+    /// Polls Status until `pred` holds; panics after `limit`.
+    fn wait_status(
+        &self,
+        limit: Duration,
+        what: &str,
+        pred: impl Fn(&StatusReply) -> bool,
+    ) -> StatusReply {
+        let deadline = Instant::now() + limit;
+        loop {
+            if let Some(s) = self.status()
+                && pred(&s)
+            {
+                return s;
+            }
+            assert!(Instant::now() < deadline, "timed out waiting for {what}");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    /// Waits for process `i` to exit, asserting it exits 0 within `limit`.
+    fn expect_success(&mut self, i: usize, limit: Duration) {
+        let name = self.procs[i].name.clone();
+        match self.procs[i].wait_for(limit) {
+            Some(s) if s.success() => {}
+            Some(s) => panic!(
+                "{name} exited with {s}:\n{}",
+                tail(&self.procs[i].log_text())
+            ),
+            None => panic!("{name} still running after {limit:?}"),
+        }
+    }
+
+    /// The final CMA-ES state in the checkpoint, as postcard bytes.
+    fn final_state(&self) -> (Vec<u8>, u64) {
+        let cp = Checkpoint::load(&self.checkpoint()).expect("reading the final checkpoint");
+        let bytes = postcard::to_stdvec(&cp.es).expect("serialising the state");
+        (bytes, cp.es.generation())
+    }
+}
+
+impl Drop for Cluster {
+    fn drop(&mut self) {
+        let failing = std::thread::panicking();
+        for p in &mut self.procs {
+            p.kill9();
+            if failing {
+                eprintln!(
+                    "--- {} ({}) ---\n{}",
+                    p.name,
+                    p.log.display(),
+                    tail(&p.log_text())
+                );
+            }
+        }
+        if !failing {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        }
+    }
+}
+
+fn tail(text: &str) -> String {
+    let lines: Vec<&str> = text.lines().collect();
+    lines[lines.len().saturating_sub(25)..].join("\n")
+}
+
+/// The final state of a fault-free run of `generations` (two workers), computed once.
+fn reference(generations: u64) -> Vec<u8> {
+    static CACHE: Mutex<Option<HashMap<u64, Vec<u8>>>> = Mutex::new(None);
+    if let Some(s) = CACHE
+        .lock()
+        .unwrap()
+        .get_or_insert_with(HashMap::new)
+        .get(&generations)
+    {
+        return s.clone();
+    }
+    let spec = RunSpec {
+        generations,
+        lease_seconds: 10.0,
+        delay_seconds: 0.0,
+        bundle: false,
+    };
+    let mut c = Cluster::new(&format!("reference-{generations}"));
+    let coord = c.start_coordinator(spec, false);
+    let workers = [c.start_worker(spec), c.start_worker(spec)];
+    c.expect_success(coord, Duration::from_secs(60));
+    for w in workers {
+        c.expect_success(w, Duration::from_secs(10));
+    }
+    let (state, generation) = c.final_state();
+    assert_eq!(generation, generations, "the reference run stopped early");
+    println!(
+        "reference: {generations} generations, state digest {:016x}",
+        fnv1a(&state)
+    );
+    CACHE
+        .lock()
+        .unwrap()
+        .get_or_insert_with(HashMap::new)
+        .insert(generations, state.clone());
+    state
+}
+
+/// Asserts that the run in `c` ended in the reference state; prints both digests.
+fn assert_identical(c: &Cluster, generations: u64, label: &str) -> bool {
+    let want = reference(generations);
+    let (got, generation) = c.final_state();
+    let same = got == want;
+    println!(
+        "{label}: generation {generation}, state digest {:016x}, reference {:016x}, identical {same}",
+        fnv1a(&got),
+        fnv1a(&want)
+    );
+    same
+}
+
+#[test]
+fn kill9_worker_mid_generation() {
+    let _serial = serial();
+    let spec = RunSpec {
+        generations: 25,
+        lease_seconds: 3.0,
+        delay_seconds: 0.05,
+        bundle: false,
+    };
+    reference(spec.generations);
+    let mut c = Cluster::new("kill-worker");
+    let coord = c.start_coordinator(spec, false);
+    let victim = c.start_worker(spec);
+    let others = [c.start_worker(spec), c.start_worker(spec)];
+    c.wait_status(
+        Duration::from_secs(30),
+        "generation 5 with tasks in flight",
+        |s| s.generation >= 5 && s.tasks_in_flight > 0 && s.workers_connected == 3,
+    );
+    c.procs[victim].kill9();
+    c.expect_success(coord, Duration::from_secs(60));
+    for w in others {
+        c.expect_success(w, Duration::from_secs(10));
+    }
+    let log = c.procs[coord].log_text();
+    println!(
+        "kill9_worker: coordinator logged the victim's release: {}",
+        log.contains("worker left; its tasks will be re-issued")
+    );
+    assert!(
+        log.contains("worker stream closed"),
+        "the coordinator never saw the killed worker leave"
+    );
+    assert!(assert_identical(&c, spec.generations, "kill9_worker"));
+}
+
+#[test]
+fn kill9_coordinator_then_resume() {
+    let _serial = serial();
+    let spec = RunSpec {
+        generations: 25,
+        lease_seconds: 3.0,
+        delay_seconds: 0.05,
+        bundle: false,
+    };
+    reference(spec.generations);
+    let mut c = Cluster::new("kill-coordinator");
+    let first = c.start_coordinator(spec, false);
+    let workers = [
+        c.start_worker(spec),
+        c.start_worker(spec),
+        c.start_worker(spec),
+    ];
+    let before = c.wait_status(Duration::from_secs(30), "generation 8", |s| {
+        s.generation >= 8
+    });
+    c.procs[first].kill9();
+    std::thread::sleep(Duration::from_millis(500));
+    for w in workers {
+        assert!(c.procs[w].alive(), "a worker died with the coordinator");
+    }
+    let resumed = c.start_coordinator(spec, true);
+    let after = c.status().expect("status of the resumed coordinator");
+    println!(
+        "kill9_coordinator: killed at generation >= {}, resumed at generation {}",
+        before.generation, after.generation
+    );
+    assert!(after.generation >= 8 && after.generation < spec.generations);
+    // The same worker processes reconnect by themselves and finish the run.
+    c.wait_status(Duration::from_secs(30), "the workers to reconnect", |s| {
+        s.workers_connected == 3 || s.finished
+    });
+    c.expect_success(resumed, Duration::from_secs(60));
+    for w in workers {
+        c.expect_success(w, Duration::from_secs(10));
+        assert!(c.procs[w].log_text().contains("run finished"));
+    }
+    assert!(assert_identical(&c, spec.generations, "kill9_coordinator"));
+}
+
+#[test]
+fn sigstop_worker_past_its_lease() {
+    let _serial = serial();
+    let spec = RunSpec {
+        generations: 20,
+        lease_seconds: 2.0,
+        delay_seconds: 0.15,
+        bundle: false,
+    };
+    reference(spec.generations);
+    let mut c = Cluster::new("sigstop");
+    let coord = c.start_coordinator(spec, false);
+    let frozen = c.start_worker(spec);
+    let others = [c.start_worker(spec), c.start_worker(spec)];
+    c.wait_status(Duration::from_secs(30), "generation 3", |s| {
+        s.generation >= 3 && s.workers_connected == 3
+    });
+    let pid = c.procs[frozen].pid();
+    signal(pid, "STOP");
+    let stopped = c.status().expect("status");
+    // Two and a half leases: its leases expire and the others finish its candidates.
+    std::thread::sleep(Duration::from_secs_f64(2.5 * spec.lease_seconds));
+    let during = c.status().expect("status");
+    let expired = c
+        .metric("coordinator_leases_expired_total")
+        .unwrap_or(f64::NAN);
+    signal(pid, "CONT");
+    println!(
+        "sigstop: generations {} -> {} while stopped, tasks re-issued {} -> {}, leases expired {expired}",
+        stopped.generation, during.generation, stopped.tasks_reissued, during.tasks_reissued
+    );
+    assert!(
+        during.generation >= stopped.generation + 2,
+        "the run waited for the stopped worker"
+    );
+    assert!(during.tasks_reissued > stopped.tasks_reissued);
+    // Its late results arrive now: they are dropped, not counted.
+    std::thread::sleep(Duration::from_secs(1));
+    if let Some(after) = c.status() {
+        println!(
+            "sigstop: results dropped as duplicates {} -> {} within 1 s of SIGCONT, rejected {}",
+            during.results_duplicate, after.results_duplicate, after.results_rejected
+        );
+        assert!(after.results_duplicate > during.results_duplicate || after.finished);
+    }
+    c.expect_success(coord, Duration::from_secs(60));
+    c.expect_success(frozen, Duration::from_secs(10));
+    for w in others {
+        c.expect_success(w, Duration::from_secs(10));
+    }
+    assert!(assert_identical(&c, spec.generations, "sigstop"));
+}
+
+#[test]
+fn wrong_token_and_wrong_bundle_are_refused() {
+    let _serial = serial();
+    let spec = RunSpec {
+        generations: 25,
+        lease_seconds: 3.0,
+        delay_seconds: 0.05,
+        bundle: true,
+    };
+    reference(spec.generations);
+    let mut c = Cluster::new("refused");
+    let coord = c.start_coordinator(spec, false);
+    let good = [c.start_worker(spec), c.start_worker(spec)];
+    let cache = c.dir.join("cache-bad-token").display().to_string();
+    let bad_token = c.start_worker_with(spec, Some("not-the-token"), &["--fetch-bundle", &cache]);
+    let no_token = c.start_worker_with(spec, None, &[]);
+    // Announces no bundle (the run has one): refused with FAILED_PRECONDITION.
+    let wrong_bundle = c.start_worker_with(spec, Some(TOKEN), &[]);
+    for (i, what) in [
+        (bad_token, "wrong token"),
+        (no_token, "no token"),
+        (wrong_bundle, "wrong bundle"),
+    ] {
+        let exit = c.procs[i].wait_for(Duration::from_secs(20));
+        let log = c.procs[i].log_text();
+        assert!(
+            exit.is_some_and(|s| !s.success()),
+            "the worker with a {what} was not refused: {exit:?}\n{}",
+            tail(&log)
+        );
+        let line = log.lines().last().unwrap_or("").to_string();
+        println!("refused ({what}): {line}");
+    }
+    let bundle_log = c.procs[wrong_bundle].log_text();
+    assert!(bundle_log.contains("bundle"), "{bundle_log}");
+    c.expect_success(coord, Duration::from_secs(60));
+    for w in good {
+        c.expect_success(w, Duration::from_secs(10));
+    }
+    assert!(assert_identical(&c, spec.generations, "refused"));
+}
+
+#[test]
+fn chaos_kill_and_replace_workers() {
+    let _serial = serial();
+    let spec = RunSpec {
+        generations: 40,
+        lease_seconds: 2.0,
+        delay_seconds: 0.1,
+        bundle: false,
+    };
+    reference(spec.generations);
+    let mut c = Cluster::new("chaos");
+    let coord = c.start_coordinator(spec, false);
+    let mut live: Vec<usize> = (0..3).map(|_| c.start_worker(spec)).collect();
+    let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+    let mut faults = 0u32;
+    let deadline = Instant::now() + Duration::from_secs(90);
+    c.wait_status(Duration::from_secs(30), "generation 2", |s| {
+        s.generation >= 2
+    });
+    // Every 1.5 s: kill -9 a random worker and start a new one, for at most 8 rounds.
+    while faults < 8 && c.procs[coord].alive() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(1500));
+        match c.status() {
+            Some(s) if !s.finished && s.generation + 3 < spec.generations => {}
+            _ => break,
+        }
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        let victim = live.remove((rng % live.len() as u64) as usize);
+        c.procs[victim].kill9();
+        faults += 1;
+        live.push(c.start_worker(spec));
+    }
+    c.expect_success(coord, Duration::from_secs(90));
+    for w in live {
+        c.expect_success(w, Duration::from_secs(10));
+    }
+    let identical = assert_identical(&c, spec.generations, "chaos");
+    println!("faults_survived {faults}");
+    println!("final_state_identical {identical}");
+    assert!(faults >= 3, "only {faults} faults were injected");
+    assert!(identical);
+}
