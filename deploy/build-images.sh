@@ -9,7 +9,8 @@
 #                                          (needs a registry)
 #
 # Environment: SUITE (local base suite), TARGET_DIR (for --host; default $CARGO_TARGET_DIR or
-# target), BUILD=0 (--host: skip the cargo build of the binaries), TAG (latest).
+# target), BUILD=0 (--host: skip the cargo build of the binaries), TAG (latest),
+# CPU_SHARES (full build: docker's relative CPU weight, 1024; lower it on a shared machine).
 set -euo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
 root=$(cd "$here/.." && pwd)
@@ -37,7 +38,7 @@ case "$mode" in
   full|"")
     bash "$here/make-base-image.sh"
     for t in coordinator worker; do
-      docker build -q -f deploy/Dockerfile --target "$t" \
+      docker build -q -f deploy/Dockerfile --target "$t" --cpu-shares "${CPU_SHARES:-1024}" \
         --build-arg "BUILDER_IMAGE=driving-builder:$SUITE" \
         --build-arg "RUNTIME_IMAGE=driving-base:$SUITE" \
         -t "driving-$t:$TAG" - < <(source_context) >/dev/null
