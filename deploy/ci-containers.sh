@@ -22,8 +22,10 @@ target=${CARGO_TARGET_DIR:-$root/target}
 if [ "${BUILD:-1}" = 1 ]; then
   (cd "$root" && CARGO_TARGET_DIR=$target cargo build --release -q -p coordinator)
 fi
-BUILD=0 TARGET_DIR=$target bash "$here/build-images.sh" --host >/dev/null
-image=driving-coordinator:latest
+# Tagged :ci so that the demo's :latest images are left alone.
+BUILD=0 TAG=ci TARGET_DIR=$target bash "$here/build-images.sh" --host 2>&1 \
+  | { grep -v -e DEPRECATED -e buildx -e '^$' || true; } >&2
+image=driving-coordinator:ci
 
 id=pf$$
 net=$id-net
