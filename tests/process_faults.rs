@@ -8,9 +8,11 @@
 //! settings, bit for bit: the final checkpoint's `es` (postcard, exact f64 bits) is compared
 //! byte for byte, and its FNV-1a digest is printed.
 //!
-//! The binaries are found next to this test's executable (`target/release/deps/..`), and
-//! `cargo build --release -p coordinator -p worker` is run first (a no-op when they are fresh;
-//! set `PROCESS_FAULTS_NO_BUILD=1` to skip it). Every process a test starts is owned by a
+//! The `coordinator` binary is found next to this test's executable (`target/release/deps/..`,
+//! so any target dir works). It is built with `cargo build --release -p coordinator` when it is
+//! missing or older than `coordinator/src` and `proto/` (`PROCESS_FAULTS_BUILD=1` forces the
+//! build, `PROCESS_FAULTS_NO_BUILD=1` skips it). Build it beforehand in CI
+//! (`cargo build --release --workspace`), since a nested build resolves other features. Every process a test starts is owned by a
 //! guard that kills it on drop, also when the test fails. The tests run one at a time (a
 //! global lock): their leases and timings assume they have the machine's cores to themselves.
 //!
@@ -39,7 +41,7 @@ struct Bins {
     coordinator: PathBuf,
 }
 
-/// The release binaries of this target dir, built first unless PROCESS_FAULTS_NO_BUILD is set.
+/// The release binaries of this target dir, built when missing or stale (see the crate doc).
 fn bins() -> &'static Bins {
     static BINS: OnceLock<Bins> = OnceLock::new();
     BINS.get_or_init(|| {
