@@ -19,14 +19,22 @@ ARG RUNTIME_IMAGE=debian:bookworm-slim
 
 FROM ${BUILDER_IMAGE} AS build
 WORKDIR /src
-COPY . .
+# Only the workspace's manifests and crates (not deploy/ or docs), so that editing those does
+# not invalidate the compile step's cache.
+COPY Cargo.toml Cargo.lock ./
+COPY proto proto
+COPY sim sim
+COPY model model
+COPY coordinator coordinator
+COPY worker worker
+COPY tests tests
 # The local builder image sets CARGO_NET_OFFLINE=true and carries the crates; the public rust
 # image downloads them. Cargo.lock pins both to the same versions.
 RUN cargo build --release --locked -p coordinator -p worker -p model \
  && mkdir -p /out \
  && cp target/release/coordinator target/release/worker target/release/pipeline \
        target/release/model /out/ \
- && strip /out/* 2>/dev/null || true
+ && (strip /out/* 2>/dev/null || true)
 
 FROM ${RUNTIME_IMAGE} AS runtime-base
 # A fixed non-root user; /data is the run directory (bundle, checkpoints, history), created
