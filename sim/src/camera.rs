@@ -167,6 +167,8 @@ pub(crate) struct Rays {
     pub pixels: Vec<PixelRay>,
     /// Horizontal angle (relative to the car's heading) of each wall-depth bin.
     pub bin_angles: Vec<f32>,
+    /// Cosine and sine of each bin's angle.
+    pub bin_dirs: Vec<(f32, f32)>,
     pub tan_half_h: f32,
     pub tan_half_v: f32,
     pitch: f32,
@@ -224,11 +226,13 @@ impl Rays {
                 }
             })
             .collect();
-        let bin_angles = (0..bins).map(|b| lo + b as f32 / scale).collect();
+        let bin_angles: Vec<f32> = (0..bins).map(|b| lo + b as f32 / scale).collect();
+        let bin_dirs = bin_angles.iter().map(|a| (a.cos(), a.sin())).collect();
         Rays {
             cfg: cfg.clone(),
             pixels,
             bin_angles,
+            bin_dirs,
             tan_half_h,
             tan_half_v,
             pitch,

@@ -166,11 +166,12 @@ fn to_bytes(colour: &[f32], out: &mut [u8]) {
     }
 }
 
-/// `v` modulo `m` for the window pattern, without a call to fmod (coordinates are > -1000 m).
-#[inline]
+/// `v` modulo `m` for the window pattern, without a call to fmod or a division (coordinates
+/// are > -1000 m).
+#[inline(always)]
 fn wrap(v: f32, m: f32) -> f32 {
     let v = v + 999.0 * m;
-    v - (v / m) as i32 as f32 * m
+    v - (v * (1.0 / m)) as i32 as f32 * m
 }
 
 /// Colours of the town's surfaces, looked up by surface code.
@@ -235,6 +236,7 @@ impl Renderer {
         town.buildings_near(cam, max_dist, &mut self.near);
         let angles = &self.rays.bin_angles;
         let (lo, hi) = (angles[0], angles[angles.len() - 1]);
+        let (sy, cy) = yaw.sin_cos();
         let scale = (angles.len() - 1) as f32 / (hi - lo);
         for &bi in &self.near {
             let rect = town.buildings[bi as usize].rect;
@@ -257,8 +259,9 @@ impl Renderer {
             }
             let b0 = ((amin - lo) * scale).floor().max(0.0) as usize;
             let b1 = (((amax - lo) * scale).ceil() as usize).min(angles.len() - 1);
-            for (b, &angle) in angles.iter().enumerate().take(b1 + 1).skip(b0) {
-                let dir = Vec2::from_angle(yaw + angle);
+            for (b, &(c, sn)) in self.rays.bin_dirs.iter().enumerate().take(b1 + 1).skip(b0) {
+                // The bin's direction turned by the car's heading (no sin/cos per bin).
+                let dir = Vec2::new(c * cy - sn * sy, c * sy + sn * cy);
                 let Some((dist, face)) = rect.ray_entry(cam, dir) else {
                     continue;
                 };
