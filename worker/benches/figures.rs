@@ -1,7 +1,9 @@
 //! Worker throughput: environment steps per second with the frozen V + M and a controller, at
-//! the quick preset's sizes and the paper's, single and batched, on all cores; the share of a
-//! step spent in rendering, V, M + C and physics; and the time of one generation with 1 and 2
-//! local workers. Prints one `name value` line per figure.
+//! the quick preset's sizes and the paper's: one episode (`_b1`), 8 in lockstep (`_b8`), and one
+//! lockstep batch per core (no suffix: the worker's figure); the share of a step spent in
+//! rendering, physics, V alone and the whole policy (V + M + C); and the time of one generation
+//! with 1 and 2 local workers. The encoder spreads a batch over rayon's pool, so even `_b8` uses
+//! every core. Prints one `name value` line per figure.
 
 use coordinator::client::{ConnectOptions, WorkerOptions, run_worker};
 use coordinator::{Coordinator, Direction, Options, RunConfig, ServiceConfig, StopCriteria};
@@ -235,9 +237,9 @@ fn main() {
             100.0 * t_v.min(t_policy) / total
         );
         println!(
-            "worker_share_m_c_pct_{} {:.1}",
+            "worker_share_policy_pct_{} {:.1}",
             s.name,
-            100.0 * (t_policy - t_v).max(0.0) / total
+            100.0 * t_policy / total
         );
     }
     let b = bundle(&root.join("gen"), &sizes[0]);
