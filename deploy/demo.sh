@@ -7,6 +7,8 @@
 #   bash deploy/demo.sh --host          images from this machine's release binaries (fast)
 #   WORKERS=4 GENERATIONS=5 bash deploy/demo.sh --host
 #   bash deploy/demo.sh --host --clean  also delete the run volume at the end
+#   COORDINATOR_IMAGE=driving-coordinator:full WORKER_IMAGE=driving-worker:full \
+#     bash deploy/demo.sh --no-build      images already built (any tag)
 #
 # Environment: WORKERS (2), GENERATIONS (3), POPULATION (8), EPISODES (2), GRPC_PORT (50051),
 # METRICS_PORT (9100), TIMEOUT (seconds for the evolution, 900).
@@ -19,7 +21,8 @@ for a in "$@"; do
     --host) build_mode=--host ;;
     --public) build_mode=--public ;;
     --clean) clean=1 ;;
-    *) echo "usage: $0 [--host|--public] [--clean]" >&2; exit 2 ;;
+    --no-build) build_mode=none ;;
+    *) echo "usage: $0 [--host|--public|--no-build] [--clean]" >&2; exit 2 ;;
   esac
 done
 export WORKERS=${WORKERS:-2} GENERATIONS=${GENERATIONS:-3} POPULATION=${POPULATION:-8}
@@ -58,7 +61,13 @@ if [ ! -s "$TOKEN_ENV_FILE" ]; then
   echo "wrote a fresh token to $TOKEN_ENV_FILE"
 fi
 
-images() { bash "$here/build-images.sh" "$build_mode"; }
+images() {
+  if [ "$build_mode" = none ]; then
+    echo "  using ${COORDINATOR_IMAGE:-driving-coordinator:latest} and ${WORKER_IMAGE:-driving-worker:latest} as they are"
+  else
+    bash "$here/build-images.sh" "$build_mode" 2>&1 | { grep -v -e DEPRECATED -e buildx -e '^$' || true; }
+  fi
+}
 
 # One-shot commands in the worker image with the run volume mounted.
 in_volume() { compose run --rm --no-deps -T tools "$@" 2> >(grep -v '^Creating driving_tools_run' >&2); }
