@@ -340,21 +340,21 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
     })?;
     stage("bundle", &mut say, &mut |_say| {
         fresh(&run.path("bundle"))?;
+        let vae = Vae::load(&run.path("vae"))?;
         let hash = Bundle::write(
             &run.path("bundle"),
-            &Vae::load(&run.path("vae"))?,
+            &vae,
             &Memory::load(&run.path("memory"))?,
         )?;
-        Bundle::load(&run.path("bundle"))?;
+        // Read it back as a worker will, checking every file against the hash just written.
+        Bundle::load_expecting(&run.path("bundle"), &hash)?;
         let pics = run.path("report");
         std::fs::create_dir_all(&pics)?;
-        let vae = Vae::load(&run.path("vae"))?;
         let groups = [
             pick(&run.path("data"), &vae_config, 8)?,
             pick(&run.path("heldout"), &vae_config, 8)?,
         ];
         model::picture::reconstruction_grid(&vae, &groups, &pics.join("reconstructions.png"))?;
-        let _ = hash;
         Ok(())
     })?;
     let bundle = Arc::new(Bundle::load(&run.path("bundle"))?);
