@@ -248,11 +248,7 @@ impl Aggregate {
         for e in eps {
             a.episodes += 1;
             a.successes += e.success as usize;
-            a.average_completion += if e.success {
-                1.0
-            } else {
-                (1.0 - e.final_distance_km / e.route_km.max(1e-6)).clamp(0.0, 1.0)
-            };
+            a.average_completion += e.completion();
             a.km_driven += e.km_driven;
             a.offroad_infractions += e.offroad_infractions;
             a.otherlane_infractions += e.otherlane_infractions;

@@ -107,6 +107,18 @@ pub struct EpisodeSummary {
     pub collisions_other: usize,
 }
 
+impl EpisodeSummary {
+    /// Fraction of the route's distance covered (1 when the goal was reached), as CARLA's
+    /// benchmark averages it.
+    pub fn completion(&self) -> f32 {
+        if self.success {
+            1.0
+        } else {
+            (1.0 - self.final_distance_km / self.route_km.max(1e-6)).clamp(0.0, 1.0)
+        }
+    }
+}
+
 struct Episode {
     spec: EpisodeSpec,
     route: Route,

@@ -54,11 +54,7 @@ impl Evaluator for DrivingEvaluator {
             .into_iter()
             .map(|d| {
                 let s = d.summary;
-                let completion = if s.success {
-                    1.0
-                } else {
-                    (1.0 - s.final_distance_km / s.route_km.max(1e-6)).clamp(0.0, 1.0)
-                };
+                let completion = s.completion();
                 let metrics = HashMap::from([
                     ("success".to_string(), s.success as u8 as f64),
                     ("completion".to_string(), completion as f64),
