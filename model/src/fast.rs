@@ -21,6 +21,11 @@ use crate::vae::{Vae, pixel};
 
 const TILE_ROWS: usize = 256;
 const TILE_COLS: usize = 64;
+/// Frames per GEMM of the mean/log-variance head. Its weights (9 MB at paper sizes) are read
+/// once per tile instead of once per frame; a fixed tile keeps a frame's latent independent of
+/// the batch it came in (a lone frame is padded with zero rows).
+const HEAD_ROWS: usize = 8;
+const HEAD_COLS: usize = 128;
 
 /// `dst[m x n] += lhs[m x k] * rhs[k x n]`, all row-major with the given row strides.
 ///
@@ -252,22 +257,59 @@ impl FastEncoder {
     /// mean then the log-variance.
     pub fn encode(&self, frames: &[&[u8]]) -> Result<Vec<f32>> {
         self.check(frames)?;
-        let mut out = vec![0f32; frames.len() * 2 * self.latent];
+        let two_l = 2 * self.latent;
+        let flat = self.head_w.len() / two_l;
+        // Rows for the head, padded with zeros to whole tiles of HEAD_ROWS frames.
+        let padded = frames.len().div_ceil(HEAD_ROWS) * HEAD_ROWS;
+        let mut features = vec![0f32; padded * flat];
         let threads = rayon::current_num_threads();
         if frames.len() >= threads && frames.len() > 1 {
             // Enough frames to keep every thread busy: one frame per task, tiles in sequence.
-            out.par_chunks_mut(2 * self.latent)
+            features
+                .par_chunks_mut(flat)
                 .zip(frames.par_iter())
-                .for_each(|(o, f)| self.encode_one(f, o, false));
+                .for_each(|(o, f)| self.features(f, o, false));
         } else {
-            for (o, f) in out.chunks_mut(2 * self.latent).zip(frames) {
-                self.encode_one(f, o, threads > 1);
+            for (o, f) in features.chunks_mut(flat).zip(frames) {
+                self.features(f, o, threads > 1);
             }
         }
+        // Head tiles: HEAD_ROWS frames x HEAD_COLS outputs, so that even one frame's head
+        // spreads over the threads.
+        let mut out = vec![0f32; padded * two_l];
+        for row in out.chunks_exact_mut(two_l) {
+            row.copy_from_slice(&self.head_b);
+        }
+        let dst = SendPtr(out.as_mut_ptr());
+        let tiles: Vec<(usize, usize)> = (0..padded)
+            .step_by(HEAD_ROWS)
+            .flat_map(|r0| (0..two_l).step_by(HEAD_COLS).map(move |c0| (r0, c0)))
+            .collect();
+        tiles.par_iter().for_each(|&(r0, c0)| {
+            let nc = HEAD_COLS.min(two_l - c0);
+            let dst = dst;
+            // SAFETY: features is padded x flat, head_w is flat x 2l, out is padded x 2l; tiles
+            // write disjoint blocks of out.
+            unsafe {
+                gemm_acc(
+                    HEAD_ROWS,
+                    nc,
+                    flat,
+                    dst.0.add(r0 * two_l + c0),
+                    two_l,
+                    features.as_ptr().add(r0 * flat),
+                    flat,
+                    self.head_w.as_ptr().add(c0),
+                    two_l,
+                )
+            };
+        });
+        out.truncate(frames.len() * two_l);
         Ok(out)
     }
 
-    fn encode_one(&self, frame: &[u8], out: &mut [f32], parallel_tiles: bool) {
+    /// The last conv layer's feature map of one frame, flattened (y, x, channel) into `out`.
+    fn features(&self, frame: &[u8], out: &mut [f32], parallel_tiles: bool) {
         // Buffers are kept per thread: fresh multi-megabyte allocations would page-fault on
         // every frame. They are taken out while in use, so a re-entrant call (rayon may run
         // another frame on this thread while it waits for tiles) just allocates its own.
@@ -297,22 +339,7 @@ impl FastEncoder {
             }
             std::mem::swap(act, next);
         }
-        out.copy_from_slice(&self.head_b);
-        let n = 2 * self.latent;
-        // SAFETY: act is 1 x flat, head_w is flat x n, out is 1 x n.
-        unsafe {
-            gemm_acc(
-                1,
-                n,
-                act.len(),
-                out.as_mut_ptr(),
-                n,
-                act.as_ptr(),
-                act.len(),
-                self.head_w.as_ptr(),
-                n,
-            )
-        };
+        out.copy_from_slice(act);
         SCRATCH.with_borrow_mut(|s| *s = bufs);
     }
 }

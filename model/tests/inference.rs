@@ -54,7 +54,8 @@ fn fast_encoder_matches_candle() {
 fn fast_encoder_is_batch_invariant_bit_for_bit() {
     let cfg = tiny_vae();
     let enc = FastEncoder::from_vae(&Vae::new(&cfg, 1).unwrap()).unwrap();
-    let frames = random_frames(5, cfg.image_size, 2);
+    // 11 frames: more than one head tile of 8, the last one partly padding.
+    let frames = random_frames(11, cfg.image_size, 2);
     let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
     let batched = enc.encode(&refs).unwrap();
     let single: Vec<f32> = refs
@@ -62,6 +63,10 @@ fn fast_encoder_is_batch_invariant_bit_for_bit() {
         .flat_map(|f| enc.encode(&[f]).unwrap())
         .collect();
     assert_eq!(batched, single);
+    // The same frames at other positions in another batch.
+    let per_frame = batched.len() / refs.len();
+    let tail = enc.encode(&refs[3..]).unwrap();
+    assert_eq!(tail, batched[3 * per_frame..]);
 }
 
 #[test]
