@@ -55,6 +55,25 @@ fn cmaes_generation() {
         es.params().eigen_gap
     );
 
+    // What a generation waits for in the service: from the last fitness in to the next
+    // candidates out (tell + ask), when evaluations take 10 ms and so leave the background
+    // work (sampling ahead, C's update, decompositions) that long to run.
+    let mut es = CmaEs::new(vec![0.0; n], 0.1, options_n1155()).unwrap();
+    let mut xs = es.ask().unwrap();
+    let mut critical = Vec::with_capacity(generations);
+    for _ in 0..generations {
+        let fit: Vec<f64> = xs.iter().map(|x| Objective::Sphere.evaluate(x)).collect();
+        std::thread::sleep(std::time::Duration::from_millis(10));
+        let t = Instant::now();
+        es.tell(&fit).unwrap();
+        xs = es.ask().unwrap();
+        critical.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    println!(
+        "cmaes_critical_path_ms_n1155_l64_10ms {:.2}",
+        critical.iter().sum::<f64>() / critical.len() as f64
+    );
+
     let run = RunConfig {
         run_id: "bench".into(),
         objective: "sphere".into(),
@@ -249,7 +268,7 @@ fn overhead(rt: &tokio::runtime::Runtime) {
         (best_served - best_direct) / best_direct * 100.0
     );
     // 64 workers, each 10 ms per task: how much of the time they spend evaluating.
-    let g64 = 10;
+    let g64 = 20;
     let served = rt.block_on(through_service(g64, 64, 1, delay));
     let busy = g64 as f64 * 0.010 / served * 100.0;
     println!("coordinator_worker_busy_pct_w64_10ms {busy:.1}");

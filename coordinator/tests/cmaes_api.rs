@@ -158,8 +158,9 @@ fn misuse_gives_clear_errors() {
 
 #[test]
 fn background_eigendecomposition_is_deterministic_and_checkpointable() {
-    // n = 300 decomposes on a thread (every ~59 generations here); a copy saved while that
-    // decomposition is pending recomputes it and continues bit for bit.
+    // n = 300 samples, updates C and decomposes on threads (every ~59 generations here, each
+    // decomposition swapped in a quarter gap later); a copy saved while one is pending
+    // continues bit for bit, through the swap, as does the uninterrupted run.
     let n = 300;
     let mut a = CmaEs::new(vec![1.0; n], 0.5, options(3)).unwrap();
     let gap = a.params().eigen_gap;
@@ -173,11 +174,27 @@ fn background_eigendecomposition_is_deterministic_and_checkpointable() {
     for _ in 0..gap {
         step(&mut fresh, Objective::Ellipsoid);
     }
-    for _ in 0..3 {
+    for _ in 0..gap / 4 + 3 {
         step(&mut a, Objective::Ellipsoid);
         step(&mut b, Objective::Ellipsoid);
         step(&mut fresh, Objective::Ellipsoid);
     }
+    // The same run with every computation inline, on this thread.
+    let mut inline = CmaEs::new(
+        vec![1.0; n],
+        0.5,
+        Options {
+            background_threads: false,
+            ..options(3)
+        },
+    )
+    .unwrap();
+    for _ in 0..gap + gap / 4 + 3 {
+        step(&mut inline, Objective::Ellipsoid);
+    }
+    assert_eq!(inline.mean(), a.mean());
+    assert_eq!(inline.sigma(), a.sigma());
+    assert_eq!(inline.standard_deviations(), a.standard_deviations());
     let bytes = postcard::to_stdvec(&a).unwrap();
     assert_eq!(bytes, postcard::to_stdvec(&b).unwrap());
     assert_eq!(bytes, postcard::to_stdvec(&fresh).unwrap());

@@ -74,6 +74,17 @@ struct SendPtr(*mut f32);
 unsafe impl Send for SendPtr {}
 unsafe impl Sync for SendPtr {}
 
+impl SendPtr {
+    /// The pointer `offset` elements on. A method, so that closures capture the whole
+    /// (Send) wrapper rather than its raw-pointer field.
+    ///
+    /// # Safety
+    /// As for `pointer::add`.
+    unsafe fn at(self, offset: usize) -> *mut f32 {
+        unsafe { self.0.add(offset) }
+    }
+}
+
 struct ConvLayer {
     cin: usize,
     cout: usize,
@@ -287,7 +298,6 @@ impl FastEncoder {
             .collect();
         tiles.par_iter().for_each(|&(r0, c0)| {
             let nc = HEAD_COLS.min(two_l - c0);
-            let dst = dst;
             // SAFETY: features is padded x flat, head_w is flat x 2l, out is padded x 2l; tiles
             // write disjoint blocks of out.
             unsafe {
@@ -295,7 +305,7 @@ impl FastEncoder {
                     HEAD_ROWS,
                     nc,
                     flat,
-                    dst.0.add(r0 * two_l + c0),
+                    dst.at(r0 * two_l + c0),
                     two_l,
                     features.as_ptr().add(r0 * flat),
                     flat,

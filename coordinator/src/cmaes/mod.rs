@@ -16,6 +16,7 @@
 //! assert_eq!(es.stopped(), Some(&Termination::TargetFitness));
 //! ```
 
+mod deferred;
 mod eigen;
 mod linalg;
 pub mod options;
@@ -26,6 +27,8 @@ pub use options::{Direction, Options, Selection, StopCriteria};
 pub use params::{Params, default_lambda};
 pub use termination::Termination;
 
+use deferred::Deferred;
+use eigen::Factors;
 use nalgebra::{DMatrix, DVector};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -34,7 +37,7 @@ use serde::{Deserialize, Serialize};
 use termination::Recent;
 
 /// What can go wrong when using the optimiser; the message says what and where.
-#[derive(Debug, thiserror::Error, PartialEq)]
+#[derive(Clone, Debug, thiserror::Error, PartialEq, Serialize, Deserialize)]
 pub enum CmaError {
     #[error("invalid CMA-ES setting: {0}")]
     InvalidOption(String),
@@ -50,20 +53,27 @@ pub enum CmaError {
     Numerical(String),
 }
 
+/// B and D of C, or why C could not be decomposed.
+type Decomposition = Deferred<Result<Factors, CmaError>>;
+
 /// The covariance matrix C, full or diagonal.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 enum Covariance {
     /// C = B diag(D^2) B^T; B and D are refreshed lazily, every `eigen_gap` generations.
-    /// Only C's lower triangle is kept up to date between decompositions (the rank-mu update
-    /// computes just that half); it is symmetrised before each decomposition.
+    /// Only C's lower triangle is kept up to date (the rank-mu update computes just that half,
+    /// and the eigensolver reads just that half). For large n, C's update runs in the
+    /// background while the next generation is evaluated; its diagonal, which the termination
+    /// criteria and the standard deviations read, is kept here at once.
     Full {
-        c: DMatrix<f64>,
-        b: DMatrix<f64>,
-        d: DVector<f64>,
+        c: Deferred<DMatrix<f64>>,
+        diag: DVector<f64>,
+        factors: Deferred<Factors>,
+        /// The generation whose decomposition gave `factors` (0: the identity of a (re)start).
+        factors_from: u64,
         eigen_generation: u64,
-        /// A background decomposition (large n), swapped in at the next tell().
-        #[serde(default)]
-        eigen_pending: Option<eigen::PendingEigen>,
+        /// A decomposition under way: its result, the generation it started at, and the
+        /// generation whose tell() swaps it in.
+        eigen_pending: Option<(Decomposition, u64, u64)>,
     },
     /// C = diag(c); D = sqrt(c).
     Diagonal { c: DVector<f64> },
@@ -76,6 +86,72 @@ struct Pending {
     z: DMatrix<f64>,
     /// y = B D z, one column per candidate; x = mean + sigma y.
     y: DMatrix<f64>,
+    /// B z = C^-1/2 y, for the step-size path (full covariance only; empty when diagonal).
+    /// Drawn with the samples, so tell() need not read all of B.
+    bz: DMatrix<f64>,
+}
+
+/// The next generation's draws, made ahead (large n) while this one is evaluated: the same
+/// numbers ask() would draw, valid while the distribution's shape is the one they were made for.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+struct Ahead {
+    generation: u64,
+    restarts: u32,
+    factors_from: u64,
+    samples: Pending,
+    /// The RNG after these draws: ask() continues from it when it uses them.
+    rng: ChaCha8Rng,
+}
+
+/// The distribution shape a generation is drawn with.
+enum Shape {
+    /// B and D in use, from the decomposition of that generation.
+    Current(Deferred<Factors>, u64),
+    /// B and D of a decomposition still under way, from that generation.
+    Coming(Decomposition, u64),
+    /// sqrt of the diagonal C.
+    Diagonal(DVector<f64>),
+}
+
+/// lambda candidates' standard normal draws z (column by column: candidate k's draws are
+/// contiguous in the RNG stream) and y = B D z.
+fn draw(n: usize, mut rng: ChaCha8Rng, lambda: usize, shape: Shape) -> Result<Ahead, CmaError> {
+    let mut z = DMatrix::zeros(n, lambda);
+    for v in z.iter_mut() {
+        *v = rng.sample(StandardNormal);
+    }
+    let full = |(b, d): &Factors| {
+        let mut dz = z.clone();
+        for mut col in dz.column_iter_mut() {
+            col.component_mul_assign(d);
+        }
+        let mut y = DMatrix::zeros(n, lambda);
+        linalg::mul_into(&mut y, b, &dz);
+        let mut bz = DMatrix::zeros(n, lambda);
+        linalg::mul_into(&mut bz, b, &z);
+        (y, bz)
+    };
+    let ((y, bz), factors_from) = match shape {
+        Shape::Current(f, from) => (full(f.get()), from),
+        Shape::Coming(job, from) => match job.get() {
+            Ok(f) => (full(f), from),
+            Err(e) => return Err(e.clone()),
+        },
+        Shape::Diagonal(d) => {
+            let mut y = z.clone();
+            for mut col in y.column_iter_mut() {
+                col.component_mul_assign(&d);
+            }
+            ((y, DMatrix::zeros(0, 0)), 0)
+        }
+    };
+    Ok(Ahead {
+        generation: 0,
+        restarts: 0,
+        factors_from,
+        samples: Pending { z, y, bz },
+        rng,
+    })
 }
 
 /// The whole optimiser state. It serialises with serde (RNG included), so a checkpoint restores
@@ -93,6 +169,7 @@ pub struct CmaEs {
     ps: DVector<f64>,
     rng: ChaCha8Rng,
     pending: Option<Pending>,
+    ahead: Option<Deferred<Result<Ahead, CmaError>>>,
     /// Generations since the last (re)start: drives the CSA bias correction.
     local_generation: u64,
     generation: u64,
@@ -156,6 +233,7 @@ impl CmaEs {
             options,
             rng,
             pending: None,
+            ahead: None,
             local_generation: 0,
             generation: 0,
             evaluations: 0,
@@ -177,15 +255,17 @@ impl CmaEs {
         self.ps = DVector::zeros(n);
         self.local_generation = 0;
         self.recent = Recent::new(n, self.params.lambda);
+        self.ahead = None;
         self.cov = if self.options.separable {
             Covariance::Diagonal {
                 c: DVector::from_element(n, 1.0),
             }
         } else {
             Covariance::Full {
-                c: DMatrix::identity(n, n),
-                b: DMatrix::identity(n, n),
-                d: DVector::from_element(n, 1.0),
+                c: Deferred::ready(DMatrix::identity(n, n)),
+                diag: DVector::from_element(n, 1.0),
+                factors: Deferred::ready((DMatrix::identity(n, n), DVector::from_element(n, 1.0))),
+                factors_from: 0,
                 eigen_generation: 0,
                 eigen_pending: None,
             }
@@ -242,7 +322,7 @@ impl CmaEs {
     /// Condition number of C (from the last eigendecomposition when full).
     pub fn condition_number(&self) -> f64 {
         let d = match &self.cov {
-            Covariance::Full { d, .. } => d.clone(),
+            Covariance::Full { factors, .. } => factors.get().1.clone(),
             Covariance::Diagonal { c } => c.map(f64::sqrt),
         };
         (d.max() / d.min()).powi(2)
@@ -250,9 +330,20 @@ impl CmaEs {
 
     fn diag_c(&self) -> DVector<f64> {
         match &self.cov {
-            Covariance::Full { c, .. } => c.diagonal(),
+            Covariance::Full { diag, .. } => diag.clone(),
             Covariance::Diagonal { c } => c.clone(),
         }
+    }
+
+    /// Large n: decompositions are swapped in [`eigen::swap_delay`] generations after they
+    /// start, which lets the dense work run in the background.
+    fn large(&self) -> bool {
+        !self.options.separable && self.dimension() >= eigen::BACKGROUND_MIN_N
+    }
+
+    /// Whether the dense work (sampling, C's update, decompositions) runs on threads.
+    fn background(&self) -> bool {
+        self.large() && self.options.background_threads
     }
 
     /// lambda new candidates. Asking again before tell() returns the same candidates.
@@ -261,32 +352,29 @@ impl CmaEs {
             return Err(CmaError::Stopped(t.clone()));
         }
         if self.pending.is_none() {
-            let (n, lambda) = (self.dimension(), self.params.lambda);
-            // Column by column: candidate k's draws are contiguous in the RNG stream.
-            let mut z = DMatrix::zeros(n, lambda);
-            for v in z.iter_mut() {
-                *v = self.rng.sample(StandardNormal);
-            }
-            let y = match &self.cov {
-                Covariance::Full { b, d, .. } => {
-                    let mut dz = z.clone();
-                    for mut col in dz.column_iter_mut() {
-                        col.component_mul_assign(d);
-                    }
-                    let mut y = DMatrix::zeros(n, lambda);
-                    linalg::mul_into(&mut y, b, &dz);
-                    y
+            let ahead = match self.ahead.take() {
+                Some(job) => Some(job.into_value()?),
+                None => None,
+            };
+            let ahead = match ahead {
+                Some(a)
+                    if a.generation == self.generation
+                        && a.restarts == self.restarts
+                        && Some(a.factors_from) == self.factors_from() =>
+                {
+                    a
                 }
-                Covariance::Diagonal { c } => {
-                    let d = c.map(f64::sqrt);
-                    let mut y = z.clone();
-                    for mut col in y.column_iter_mut() {
-                        col.component_mul_assign(&d);
-                    }
-                    y
+                _ => {
+                    let lambda = self.params.lambda;
+                    let shape = self.shape_now();
+                    self.draw(self.rng.clone(), lambda, shape)?
                 }
             };
-            self.pending = Some(Pending { z, y });
+            self.rng = ahead.rng;
+            self.pending = Some(ahead.samples);
+            if self.background() {
+                self.draw_next_ahead();
+            }
         }
         let pending = self.pending.as_ref().expect("set above");
         Ok(pending
@@ -294,6 +382,59 @@ impl CmaEs {
             .column_iter()
             .map(|y| (&self.mean + self.sigma * y).as_slice().to_vec())
             .collect())
+    }
+
+    fn factors_from(&self) -> Option<u64> {
+        match &self.cov {
+            Covariance::Full { factors_from, .. } => Some(*factors_from),
+            Covariance::Diagonal { .. } => None,
+        }
+    }
+
+    /// What sampling uses now: B and D (full) or sqrt(c) (diagonal).
+    fn shape_now(&self) -> Shape {
+        match &self.cov {
+            Covariance::Full {
+                factors,
+                factors_from,
+                ..
+            } => Shape::Current(factors.clone(), *factors_from),
+            Covariance::Diagonal { c } => Shape::Diagonal(c.map(f64::sqrt)),
+        }
+    }
+
+    /// Starts drawing the generation after the pending one, with the factors it will use:
+    /// those of a decomposition that the coming tell() swaps in, or the current ones.
+    fn draw_next_ahead(&mut self) {
+        let Covariance::Full {
+            factors,
+            factors_from,
+            eigen_pending,
+            ..
+        } = &self.cov
+        else {
+            return;
+        };
+        let next = self.generation + 1;
+        let shape = match eigen_pending {
+            Some((job, from, swap_at)) if *swap_at == next => Shape::Coming(job.clone(), *from),
+            _ => Shape::Current(factors.clone(), *factors_from),
+        };
+        let (rng, lambda, restarts) = (self.rng.clone(), self.params.lambda, self.restarts);
+        let n = self.dimension();
+        self.ahead = Some(Deferred::spawn(true, move || {
+            let mut a = draw(n, rng, lambda, shape)?;
+            a.generation = next;
+            a.restarts = restarts;
+            Ok(a)
+        }));
+    }
+
+    fn draw(&self, rng: ChaCha8Rng, lambda: usize, shape: Shape) -> Result<Ahead, CmaError> {
+        let mut a = draw(self.dimension(), rng, lambda, shape)?;
+        a.generation = self.generation;
+        a.restarts = self.restarts;
+        Ok(a)
     }
 
     /// Updates the distribution from the fitness of the last ask()'s candidates, in their order.
@@ -356,20 +497,18 @@ impl CmaEs {
         let p = &self.params;
         let nf = n as f64;
         let mu = p.mu;
-        // Recombination of the mu best: y_w and z_w (z_w = C^-1/2 y_w before the B rotation).
+        // Recombination of the mu best: y_w and C^-1/2 y_w (B z_w, or z_w when diagonal).
+        let full = matches!(self.cov, Covariance::Full { .. });
         let mut y_w = DVector::zeros(n);
-        let mut z_w = DVector::zeros(n);
+        let mut c_inv_sqrt_yw = DVector::zeros(n);
         for (rank, &k) in order.iter().take(mu).enumerate() {
             y_w.axpy(p.weights[rank], &pending.y.column(k), 1.0);
-            z_w.axpy(p.weights[rank], &pending.z.column(k), 1.0);
+            let whitened = if full { &pending.bz } else { &pending.z };
+            c_inv_sqrt_yw.axpy(p.weights[rank], &whitened.column(k), 1.0);
         }
         self.mean.axpy(self.sigma, &y_w, 1.0);
 
         // Step-size path: ps <- (1-cs) ps + sqrt(cs (2-cs) mueff) C^-1/2 y_w.
-        let c_inv_sqrt_yw = match &self.cov {
-            Covariance::Full { b, .. } => b * &z_w,
-            Covariance::Diagonal { .. } => z_w.clone(),
-        };
         let cs_norm = (p.cs * (2.0 - p.cs) * p.mueff).sqrt();
         self.ps = (1.0 - p.cs) * &self.ps + cs_norm * c_inv_sqrt_yw;
         let ps_norm = self.ps.norm();
@@ -402,35 +541,60 @@ impl CmaEs {
         let weight_sum: f64 = p.weights.iter().sum();
         let decay = 1.0 + p.c1 * delta_h - p.c1 - p.cmu * weight_sum;
 
+        let (background, large) = (self.background(), self.large());
+        let told = self.generation + 1;
         match &mut self.cov {
             Covariance::Full {
                 c,
-                b,
-                d,
+                diag,
+                factors,
+                factors_from,
                 eigen_generation,
                 eigen_pending,
             } => {
-                *c *= decay;
-                c.ger(p.c1, &self.pc, &self.pc, 1.0);
-                let mut yw = DMatrix::zeros(n, used.len());
-                let mut ys = DMatrix::zeros(n, used.len());
-                for (j, &(k, w)) in used.iter().enumerate() {
-                    ys.set_column(j, &pending.y.column(k));
-                    yw.set_column(j, &(pending.y.column(k) * w));
+                // The diagonal now (termination reads it), the whole lower triangle maybe later.
+                let mut rank_mu = DVector::<f64>::zeros(n);
+                for &(k, w) in &used {
+                    for (r, y) in rank_mu.iter_mut().zip(pending.y.column(k).iter()) {
+                        *r += w * y * y;
+                    }
                 }
-                linalg::add_mul_transposed_lower(c, p.cmu, &yw, &ys);
-                let max_condition = self.options.stop.max_condition;
-                if let Some(job) = eigen_pending.take() {
-                    (*b, *d) = job.finish()?;
+                for ((v, r), pc) in diag.iter_mut().zip(rank_mu.iter()).zip(self.pc.iter()) {
+                    *v = *v * decay + p.c1 * pc * pc + p.cmu * r;
                 }
-                if self.generation + 1 - *eigen_generation >= p.eigen_gap {
-                    *eigen_generation = self.generation + 1;
-                    // Enforce symmetry: the rank-mu product is symmetric only up to rounding.
-                    c.fill_upper_triangle_with_lower_triangle();
-                    if n >= eigen::BACKGROUND_MIN_N {
-                        *eigen_pending = Some(eigen::PendingEigen::start(c.clone(), max_condition));
+                let (previous, pc, c1, cmu) = (c.clone(), self.pc.clone(), p.c1, p.cmu);
+                let y = pending.y.clone();
+                *c = Deferred::spawn(background, move || {
+                    let mut yw = DMatrix::zeros(n, used.len());
+                    let mut ys = DMatrix::zeros(n, used.len());
+                    for (j, &(k, w)) in used.iter().enumerate() {
+                        ys.set_column(j, &y.column(k));
+                        yw.set_column(j, &(y.column(k) * w));
+                    }
+                    let mut c = previous.into_value();
+                    c *= decay;
+                    c.ger(c1, &pc, &pc, 1.0);
+                    linalg::add_mul_transposed_lower(&mut c, cmu, &yw, &ys);
+                    c
+                });
+                if let Some((_, _, swap_at)) = eigen_pending
+                    && *swap_at <= told
+                {
+                    let (job, from, _) = eigen_pending.take().expect("matched above");
+                    *factors = Deferred::ready(job.into_value()?);
+                    *factors_from = from;
+                }
+                if told - *eigen_generation >= p.eigen_gap {
+                    *eigen_generation = told;
+                    let (source, max_condition) = (c.clone(), self.options.stop.max_condition);
+                    let job = Deferred::spawn(background, move || {
+                        eigen::decompose(source.get(), max_condition)
+                    });
+                    if large {
+                        *eigen_pending = Some((job, told, told + eigen::swap_delay(p.eigen_gap)));
                     } else {
-                        (*b, *d) = eigen::decompose(c, max_condition)?;
+                        *factors = Deferred::ready(job.into_value()?);
+                        *factors_from = told;
                     }
                 }
             }

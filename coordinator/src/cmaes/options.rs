@@ -97,6 +97,15 @@ pub struct Options {
     pub restarts: u32,
     /// IPOP: population growth factor at each restart.
     pub restart_population_factor: f64,
+    /// For n >= 256 (full covariance), compute the next generation's samples, C's update and
+    /// the eigendecompositions on background threads while candidates are evaluated. Off, the
+    /// same numbers are computed inline: the run is bit-identical either way.
+    #[serde(default = "on")]
+    pub background_threads: bool,
+}
+
+fn on() -> bool {
+    true
 }
 
 impl Default for Options {
@@ -111,6 +120,7 @@ impl Default for Options {
             stop: StopCriteria::default(),
             restarts: 0,
             restart_population_factor: 2.0,
+            background_threads: true,
         }
     }
 }

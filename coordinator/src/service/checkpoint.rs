@@ -11,7 +11,7 @@ use std::io::Write;
 use std::path::Path;
 
 const MAGIC: &str = "cma-coordinator-checkpoint";
-const FORMAT_VERSION: u32 = 1;
+const FORMAT_VERSION: u32 = 2;
 
 /// Everything a resumed run needs to continue exactly where the checkpoint was taken.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]

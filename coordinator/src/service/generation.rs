@@ -5,7 +5,11 @@
 use proto::EpisodeStats;
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::time::Instant;
+use std::time::{Duration, Instant};
+
+/// A task counts as a straggler, worth a second copy on an idle worker, once it has run this
+/// many times longer than the generation's median result so far.
+pub const STRAGGLER_FACTOR: u32 = 2;
 
 /// Identifies one connected worker stream (a reconnecting worker gets a new key).
 pub type WorkerKey = u64;
@@ -15,6 +19,7 @@ pub type WorkerKey = u64;
 pub struct Lease {
     pub task_id: u64,
     pub worker: WorkerKey,
+    pub issued: Instant,
     pub deadline: Instant,
 }
 
@@ -36,6 +41,10 @@ pub struct Generation {
     pub issued: Vec<u32>,
     pub remaining: usize,
     pub started: Instant,
+    /// How long each accepted result took, from issue to acceptance.
+    pub durations: Vec<Duration>,
+    /// Candidates the lease timer already woke idle workers for (once each).
+    pub nudged: Vec<bool>,
 }
 
 /// The k episode seeds every candidate of generation `generation` shares (common random
@@ -58,13 +67,17 @@ impl Generation {
             issued: vec![0; lambda],
             remaining: lambda,
             started: Instant::now(),
+            durations: Vec::new(),
+            nudged: vec![false; lambda],
         }
     }
 
     /// The next candidate to give `worker`: the first one nobody holds; failing that (the
-    /// generation's tail), an unfinished one held by fewest other workers, up to `max_copies`
-    /// leases, so a slow worker cannot stall the generation (the first result wins).
-    pub fn pick(&self, worker: WorkerKey, max_copies: usize) -> Option<usize> {
+    /// generation's tail), a straggler held by fewest other workers, up to `max_copies`
+    /// leases, so a slow worker cannot stall the generation (the first result wins). Tasks
+    /// that are merely still running are not copied: a copy would keep its worker busy into
+    /// the next generation for nothing.
+    pub fn pick(&self, worker: WorkerKey, max_copies: usize, now: Instant) -> Option<usize> {
         let open = |i: &usize| self.results[*i].is_none();
         if let Some(i) = (0..self.candidates.len()).find(|i| open(i) && self.leases[*i].is_empty())
         {
@@ -75,8 +88,33 @@ impl Generation {
                 open(i)
                     && self.leases[*i].len() < max_copies
                     && self.leases[*i].iter().all(|l| l.worker != worker)
+                    && self.straggler_from(*i).is_some_and(|t| t <= now)
             })
             .min_by_key(|i| self.leases[*i].len())
+    }
+
+    /// When candidate `i`'s newest lease becomes a straggler: STRAGGLER_FACTOR times the median
+    /// of this generation's results after it was issued (unknown before any result is in).
+    pub fn straggler_from(&self, i: usize) -> Option<Instant> {
+        let newest = self.leases[i].iter().map(|l| l.issued).max()?;
+        let mut d = self.durations.clone();
+        d.sort();
+        let median = *d.get(d.len() / 2)?;
+        Some(newest + median * STRAGGLER_FACTOR)
+    }
+
+    /// The next moment an open candidate that can take another copy becomes a straggler, for
+    /// the lease timer to wake idle workers once.
+    pub fn next_straggler(&self, max_copies: usize) -> Option<(usize, Instant)> {
+        (0..self.candidates.len())
+            .filter(|&i| {
+                self.results[i].is_none()
+                    && !self.nudged[i]
+                    && !self.leases[i].is_empty()
+                    && self.leases[i].len() < max_copies
+            })
+            .filter_map(|i| Some((i, self.straggler_from(i)?)))
+            .min_by_key(|&(_, t)| t)
     }
 
     /// Drops leases past their deadline; returns how many.
@@ -123,26 +161,43 @@ mod tests {
         Lease {
             task_id,
             worker,
+            issued: Instant::now(),
             deadline: Instant::now() + Duration::from_secs(seconds),
         }
     }
 
     #[test]
-    fn fresh_candidates_first_then_the_tail_to_other_workers() {
-        let mut g = Generation::new(0, vec![vec![0.0]; 3], vec![1]);
-        assert_eq!(g.pick(1, 2), Some(0));
+    fn fresh_candidates_first_then_stragglers_to_other_workers() {
+        let t0 = Instant::now();
+        let ms = |n: u64| t0 + Duration::from_millis(n);
+        let mut g = Generation::new(0, vec![vec![0.0]; 4], vec![1]);
+        assert_eq!(g.pick(1, 2, t0), Some(0));
         g.leases[0].push(lease(1, 1, 60));
         g.leases[1].push(lease(2, 1, 60));
         g.leases[2].push(lease(3, 2, 60));
-        // Worker 1 gets no second copy of its own tasks, but may duplicate worker 2's.
-        assert_eq!(g.pick(1, 2), Some(2));
-        g.leases[2].push(lease(4, 1, 60));
-        assert_eq!(g.pick(1, 2), None);
-        // At most two copies.
-        assert_eq!(g.pick(3, 2), Some(0));
-        g.leases[0].push(lease(5, 3, 60));
-        g.leases[1].push(lease(6, 3, 60));
-        assert_eq!(g.pick(4, 2), None);
+        g.leases[3].push(lease(4, 3, 60));
+        // Nothing is a straggler before any result has come in.
+        assert_eq!(g.pick(3, 2, ms(1000)), None);
+        assert_eq!(g.next_straggler(2), None);
+        g.results[3] = Some(CandidateResult {
+            fitness: 0.0,
+            episodes: Vec::new(),
+        });
+        g.leases[3].clear();
+        g.durations.push(Duration::from_millis(10));
+        // Still running, not yet twice the median: no copies.
+        assert_eq!(g.pick(3, 2, ms(5)), None);
+        let (_, at) = g.next_straggler(2).unwrap();
+        assert!(at >= ms(20) && at < ms(40), "{:?}", at - t0);
+        // Stragglers now. Worker 1 gets no second copy of its own tasks, but may copy worker 2's.
+        assert_eq!(g.pick(1, 2, ms(50)), Some(2));
+        g.leases[2].push(lease(5, 1, 60));
+        assert_eq!(g.pick(1, 2, ms(50)), None);
+        // At most two copies; a new copy is young again.
+        assert_eq!(g.pick(3, 2, ms(50)), Some(0));
+        g.leases[0].push(lease(6, 3, 60));
+        g.leases[1].push(lease(7, 3, 60));
+        assert_eq!(g.pick(4, 2, ms(50)), None);
     }
 
     #[test]
@@ -151,7 +206,7 @@ mod tests {
         g.leases[0].push(lease(1, 1, 0));
         g.leases[1].push(lease(2, 2, 60));
         assert_eq!(g.expire(Instant::now() + Duration::from_millis(1)), 1);
-        assert_eq!(g.pick(2, 2), Some(0));
+        assert_eq!(g.pick(2, 2, Instant::now()), Some(0));
         assert_eq!(g.release_worker(2), 1);
         assert_eq!(g.in_flight(), 0);
     }

@@ -191,8 +191,9 @@ impl Run {
         let Some(generation) = self.generation.as_mut() else {
             return out;
         };
+        let now = Instant::now();
         while slot.outstanding.len() < slot.concurrency {
-            let Some(candidate) = generation.pick(worker, self.service.max_copies) else {
+            let Some(candidate) = generation.pick(worker, self.service.max_copies, now) else {
                 break;
             };
             let task_id = self.next_task_id;
@@ -204,7 +205,8 @@ impl Run {
             generation.leases[candidate].push(Lease {
                 task_id,
                 worker,
-                deadline: Instant::now() + self.service.lease,
+                issued: now,
+                deadline: now + self.service.lease,
             });
             self.tasks
                 .insert(task_id, (generation.index, candidate, worker));
@@ -223,24 +225,33 @@ impl Run {
     }
 
     /// Drops leases past their deadline (their candidates are issued again); true if any.
+    /// Drops leases past their deadline and marks the stragglers due by `now`; true if idle
+    /// workers should look for work again.
     pub fn expire_leases(&mut self, now: Instant) -> bool {
-        let expired = self.generation.as_mut().map_or(0, |g| g.expire(now));
+        let Some(g) = self.generation.as_mut() else {
+            return false;
+        };
+        let expired = g.expire(now);
         self.counters.leases_expired += expired as u64;
         if expired > 0 {
             tracing::warn!(expired, "leases missed their deadline; re-issuing");
         }
-        expired > 0
+        let mut nudged = false;
+        while let Some((i, at)) = g.next_straggler(self.service.max_copies)
+            && at <= now
+        {
+            g.nudged[i] = true;
+            nudged = true;
+        }
+        expired > 0 || nudged
     }
 
-    /// The earliest lease deadline, so the caller knows when to call `expire_leases`.
+    /// When to call `expire_leases` next: the earliest lease deadline or straggler.
     pub fn next_deadline(&self) -> Option<Instant> {
-        self.generation
-            .as_ref()?
-            .leases
-            .iter()
-            .flatten()
-            .map(|l| l.deadline)
-            .min()
+        let g = self.generation.as_ref()?;
+        let deadline = g.leases.iter().flatten().map(|l| l.deadline).min();
+        let straggler = g.next_straggler(self.service.max_copies).map(|(_, t)| t);
+        deadline.into_iter().chain(straggler).min()
     }
 
     /// Tasks `worker` holds whose results have not come back.
@@ -332,6 +343,12 @@ impl Run {
             fitness,
             episodes: result.episodes.clone(),
         });
+        if let Some(lease) = generation.leases[candidate]
+            .iter()
+            .find(|l| l.task_id == result.task_id)
+        {
+            generation.durations.push(lease.issued.elapsed());
+        }
         generation.leases[candidate].clear();
         generation.remaining -= 1;
         Outcome::Accepted
@@ -376,8 +393,12 @@ impl Run {
         let due = record
             .generation
             .is_multiple_of(self.service.checkpoint_every.max(1));
-        if due || self.finished.is_some() {
+        // Written in the background; only the last one is waited for, so that the next
+        // generation goes out without waiting for the disk.
+        if self.finished.is_some() {
             self.write_checkpoint()?;
+        } else if due {
+            self.queue_checkpoint()?;
         }
         if let Some(path) = &self.service.history {
             history::append(path, &record)?;

@@ -213,6 +213,9 @@ async fn send_bundle(
     Ok(())
 }
 
+/// How long a finishing coordinator waits for its streams to deliver RunFinished.
+const STREAMS_DRAIN: Duration = Duration::from_secs(2);
+
 /// One worker's stream: keep it supplied with up to `concurrency` tasks, take its results.
 /// The stream stays open until the run finishes (so no buffered result is ever dropped).
 async fn serve_worker(
@@ -473,8 +476,19 @@ impl Coordinator {
         self.health
             .set_not_serving::<EvolutionServer<EvolutionService>>()
             .await;
-        // Let streams deliver RunFinished before the server goes away.
-        tokio::time::sleep(Duration::from_millis(50)).await;
+        // Let every stream deliver RunFinished (its worker then leaves) before the server goes
+        // away, so no worker is left retrying a coordinator that is gone; one that does not read
+        // its stream is not waited for long.
+        let deadline = tokio::time::Instant::now() + STREAMS_DRAIN;
+        let mut changed = self.shared.changed.subscribe();
+        while self.shared.lock().worker_count() > 0 {
+            if tokio::time::timeout_at(deadline, changed.changed())
+                .await
+                .is_err()
+            {
+                break;
+            }
+        }
         self.shared.stopping.send_replace(true);
         let served = self.server.await;
         if let Some((m, _)) = self.metrics {
