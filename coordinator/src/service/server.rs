@@ -279,6 +279,11 @@ async fn serve_worker(
             },
             _ = changed.changed() => {}
             _ = stopping.changed() => {
+                // A finished run tells the worker so (at the loop's top) even now, so that a
+                // stream that joined during the drain does not go on retrying.
+                if shared.lock().finished().is_some() {
+                    continue;
+                }
                 let _ = tx.send(Err(Status::unavailable("coordinator is shutting down"))).await;
                 return;
             }
