@@ -267,11 +267,15 @@ fn overhead(rt: &tokio::runtime::Runtime) {
         "coordinator_overhead_pct_10ms {:.2}",
         (best_served - best_direct) / best_direct * 100.0
     );
-    // 64 workers, each 10 ms per task: how much of the time they spend evaluating.
-    let g64 = 20;
-    let served = rt.block_on(through_service(g64, 64, 1, delay));
-    let busy = g64 as f64 * 0.010 / served * 100.0;
-    println!("coordinator_worker_busy_pct_w64_10ms {busy:.1}");
+    // 64 evaluation slots, each 10 ms per task: how much of the time they spend evaluating.
+    // As 64 single-slot workers (64 streams), and as 8 workers of 8 slots (8 machines of 8
+    // cores). All of them share this machine's cores with the coordinator.
+    let generations = 20;
+    for (name, workers, slots) in [("w64", 64, 1), ("w8c8", 8, 8)] {
+        let served = rt.block_on(through_service(generations, workers, slots, delay));
+        let busy = generations as f64 * 0.010 / served * 100.0;
+        println!("coordinator_worker_busy_pct_{name}_10ms {busy:.1}");
+    }
 }
 
 fn main() {

@@ -61,6 +61,10 @@ pub struct Preset {
     pub sigma0: f64,
     /// The paper's "best 20%" parents instead of CMA-ES's standard log weights on the best half.
     pub paper_selection: bool,
+    /// Separable CMA-ES (a diagonal covariance): faster to adapt when the generations are few
+    /// for the dimension.
+    #[serde(default)]
+    pub separable: bool,
     pub max_steps: Option<u32>,
     /// Local workers during evolution (one thread each).
     pub workers: usize,
@@ -87,6 +91,7 @@ impl Preset {
             episodes_per_candidate: 6,
             sigma0: 0.1,
             paper_selection: false,
+            separable: false,
             max_steps: Some(300),
             workers: 2,
             eval_tasks: vec![Task::Straight],
@@ -113,6 +118,7 @@ impl Preset {
             episodes_per_candidate: 8,
             sigma0: 0.1,
             paper_selection: true,
+            separable: false,
             max_steps: None,
             workers: 2,
             eval_tasks: vec![Task::Straight],
@@ -168,7 +174,7 @@ pub fn serve_command(dir: &Path, preset: &Preset) -> Result<String> {
     })?;
     let evo = dir.join("evolution-distributed");
     Ok(format!(
-        "coordinator serve --run-id {}-{} --objective '{}' --dimension {} --x0 0 --sigma0 {} --population {} --selection {} \\\n  --maximize --seed {} --episodes {} --episode-seed {} --max-generations {} \\\n  --bundle {} --checkpoint {} --history {} --plot {}",
+        "coordinator serve --run-id {}-{} --objective '{}' --dimension {} --x0 0 --sigma0 {} --population {} --selection {}{} \\\n  --maximize --seed {} --episodes {} --episode-seed {} --max-generations {} \\\n  --bundle {} --checkpoint {} --history {} --plot {}",
         preset.name,
         &bundle.hash()[..12],
         preset.driving().objective(),
@@ -180,6 +186,7 @@ pub fn serve_command(dir: &Path, preset: &Preset) -> Result<String> {
         } else {
             "standard"
         },
+        if preset.separable { " --separable" } else { "" },
         preset.seed,
         preset.episodes_per_candidate,
         preset.seed,
@@ -470,6 +477,7 @@ fn evolve(
                 Selection::Standard
             },
             direction: Direction::Maximize,
+            separable: preset.separable,
             seed: preset.seed,
             stop: StopCriteria {
                 max_generations: Some(preset.generations),

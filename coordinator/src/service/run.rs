@@ -15,8 +15,17 @@ use std::time::{Duration, Instant};
 /// A connected worker and the task ids it holds.
 struct WorkerSlot {
     id: String,
+    /// Tasks it evaluates at once.
     concurrency: usize,
+    /// Tasks it may hold queued beyond those.
+    prefetch: usize,
     outstanding: HashSet<u64>,
+}
+
+impl WorkerSlot {
+    fn idle_slots(&self) -> bool {
+        self.outstanding.len() < self.concurrency
+    }
 }
 
 /// What became of a submitted result.
@@ -149,7 +158,12 @@ impl Run {
     }
 
     /// Registers a worker stream; refuses past `max_workers`.
-    pub fn join(&mut self, id: &str, concurrency: usize) -> Result<WorkerKey, String> {
+    pub fn join(
+        &mut self,
+        id: &str,
+        concurrency: usize,
+        prefetch: usize,
+    ) -> Result<WorkerKey, String> {
         if self.workers.len() >= self.service.max_workers {
             return Err(format!(
                 "coordinator already has {} workers (the limit)",
@@ -163,6 +177,7 @@ impl Run {
             WorkerSlot {
                 id: id.to_string(),
                 concurrency,
+                prefetch,
                 outstanding: HashSet::new(),
             },
         );
@@ -182,17 +197,31 @@ impl Run {
         }
     }
 
-    /// New tasks for `worker`, up to its free concurrency.
-    pub fn next_tasks(&mut self, worker: WorkerKey) -> Vec<Task> {
+    /// New tasks for `worker`: up to its free evaluation slots, and prefetch beyond them only
+    /// while no other worker has a free slot, one queue level at a time across workers (else a
+    /// generation's candidates pile up on the first workers to ask, and wait there while
+    /// others sit idle). The flag says that candidates are left that the others may now take.
+    pub fn next_tasks(&mut self, worker: WorkerKey) -> (Vec<Task>, bool) {
         let mut out = Vec::new();
+        let others = || self.workers.iter().filter(|(k, _)| **k != worker);
+        let others_idle = others().any(|(_, s)| s.idle_slots());
+        let shallowest_queue = others()
+            .map(|(_, s)| s.outstanding.len().saturating_sub(s.concurrency))
+            .min();
         let Some(slot) = self.workers.get_mut(&worker) else {
-            return out;
+            return (out, false);
         };
         let Some(generation) = self.generation.as_mut() else {
-            return out;
+            return (out, false);
         };
+        let queue = match (others_idle, shallowest_queue) {
+            (true, _) => 0,
+            (false, Some(q)) => slot.prefetch.min(q + 1),
+            (false, None) => slot.prefetch,
+        };
+        let limit = slot.concurrency + queue;
         let now = Instant::now();
-        while slot.outstanding.len() < slot.concurrency {
+        while slot.outstanding.len() < limit {
             let Some(candidate) = generation.pick(worker, self.service.max_copies, now) else {
                 break;
             };
@@ -221,7 +250,13 @@ impl Run {
                 episode_seeds: generation.seeds.clone(),
             });
         }
-        out
+        let unissued = generation
+            .leases
+            .iter()
+            .zip(&generation.results)
+            .any(|(l, r)| l.is_empty() && r.is_none());
+        let nudge = !out.is_empty() && !others_idle && unissued;
+        (out, nudge)
     }
 
     /// Drops leases past their deadline (their candidates are issued again); true if any.
@@ -512,4 +547,43 @@ fn validate_episodes(result: &TaskResult, seeds: &[u64]) -> Result<(), String> {
         ));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cmaes::Options;
+
+    fn run(lambda: usize) -> Run {
+        let config = RunConfig {
+            run_id: "t".into(),
+            objective: "sphere".into(),
+            episodes_per_candidate: 1,
+            episode_seed: 1,
+            x0: vec![0.0; 3],
+            sigma0: 1.0,
+            cma: Options {
+                population: Some(lambda),
+                ..Options::default()
+            },
+        };
+        Run::new(config, ServiceConfig::default()).unwrap()
+    }
+
+    #[test]
+    fn prefetch_waits_until_every_worker_has_work() {
+        let mut r = run(4);
+        let a = r.join("a", 1, 2).unwrap();
+        let b = r.join("b", 1, 2).unwrap();
+        // a asks first while b is idle: one task, no prefetch yet.
+        let (tasks, nudge) = r.next_tasks(a);
+        assert_eq!((tasks.len(), nudge), (1, false));
+        // b takes the last free slot and queues one; one candidate is left: a is nudged.
+        let (tasks, nudge) = r.next_tasks(b);
+        assert_eq!((tasks.len(), nudge), (2, true));
+        // a queues the last one; b, already a level deeper, gets nothing more.
+        let (tasks, nudge) = r.next_tasks(a);
+        assert_eq!((tasks.len(), nudge), (1, false));
+        assert_eq!(r.next_tasks(b).0.len(), 0);
+    }
 }

@@ -72,8 +72,9 @@ fn message(kind: Out) -> Result<CoordinatorMessage, Status> {
 }
 
 impl EvolutionService {
-    /// Checks a Hello; returns how many tasks the worker may hold at once.
-    fn check_hello(&self, hello: &Hello) -> Result<usize, Status> {
+    /// Checks a Hello; returns how many tasks the worker evaluates at once, and how many more
+    /// it may hold queued.
+    fn check_hello(&self, hello: &Hello) -> Result<(usize, usize), Status> {
         if hello.protocol_version != proto::PROTOCOL_VERSION {
             return Err(Status::failed_precondition(format!(
                 "worker {:?} speaks protocol {}, this coordinator speaks {}",
@@ -100,7 +101,7 @@ impl EvolutionService {
                 hello.concurrency, hello.prefetch
             )));
         }
-        Ok((hello.concurrency + hello.prefetch) as usize)
+        Ok((hello.concurrency as usize, hello.prefetch as usize))
     }
 }
 
@@ -125,11 +126,11 @@ impl Evolution for EvolutionService {
                 "the first message of a Work stream must be Hello",
             ));
         };
-        let concurrency = self.check_hello(&hello)?;
+        let (concurrency, prefetch) = self.check_hello(&hello)?;
         let (key, welcome) = {
             let mut run = self.shared.lock();
             let key = run
-                .join(&hello.worker_id, concurrency)
+                .join(&hello.worker_id, concurrency, prefetch)
                 .map_err(Status::resource_exhausted)?;
             let welcome = Welcome {
                 protocol_version: proto::PROTOCOL_VERSION,
@@ -227,10 +228,15 @@ async fn serve_worker(
     let mut changed = shared.changed.subscribe();
     let mut stopping = shared.stopping.subscribe();
     loop {
-        let (tasks, finished) = {
+        let (tasks, finished, nudge) = {
             let mut run = shared.lock();
-            (run.next_tasks(key), run.finished().cloned())
+            let (tasks, nudge) = run.next_tasks(key);
+            (tasks, run.finished().cloned(), nudge)
         };
+        if nudge {
+            // Every evaluation slot is taken: the others may now prefetch what is left.
+            shared.bump();
+        }
         for task in tasks {
             if tx.send(message(Out::Task(task))).await.is_err() {
                 return;

@@ -23,6 +23,18 @@ struct Cli {
     /// Generations of CMA-ES (default: the preset's).
     #[arg(long)]
     generations: Option<u64>,
+    /// CMA-ES population lambda (default: the preset's).
+    #[arg(long)]
+    population: Option<usize>,
+    /// Initial CMA-ES step size (default: the preset's).
+    #[arg(long)]
+    sigma0: Option<f64>,
+    /// Episodes per candidate and generation (default: the preset's).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Separable CMA-ES (diagonal covariance) instead of the full one.
+    #[arg(long)]
+    separable: bool,
     /// Print the `coordinator serve` command that runs this run's evolution as a service for
     /// separate `worker` processes (after the bundle stage), and exit.
     #[arg(long)]
@@ -50,6 +62,21 @@ fn run(cli: Cli) -> Result<()> {
     if let Some(g) = cli.generations {
         preset.generations = g;
     }
+    if let Some(p) = cli.population {
+        preset.population = p;
+    }
+    if let Some(s) = cli.sigma0 {
+        anyhow::ensure!(
+            s.is_finite() && s > 0.0,
+            "--sigma0 must be a positive number, got {s}"
+        );
+        preset.sigma0 = s;
+    }
+    if let Some(e) = cli.episodes {
+        anyhow::ensure!(e > 0, "--episodes must be at least 1");
+        preset.episodes_per_candidate = e;
+    }
+    preset.separable |= cli.separable;
     let dir = cli
         .dir
         .unwrap_or_else(|| PathBuf::from("runs").join(&preset.name));
