@@ -73,7 +73,8 @@ pub struct Preset {
 }
 
 impl Preset {
-    /// About half an hour on 2 cores: 64x64 frames, a narrow V, small M, a short evolution.
+    /// About 10 minutes on 2 quiet cores (20 on a busy machine): 64x64 frames, a narrow V, small
+    /// M, a short evolution.
     pub fn quick() -> Preset {
         Preset {
             name: "quick".into(),
@@ -91,7 +92,10 @@ impl Preset {
             episodes_per_candidate: 6,
             sigma0: 0.1,
             paper_selection: false,
-            separable: false,
+            // 291 parameters and 1,600 evaluations: full CMA-ES barely adapts its covariance
+            // in that budget (c_mu ~ 1e-4), the diagonal one does. Measured on the same bundle
+            // and seeds: Straight success 82/31/82/22% against 75/9/64/2% with the full one.
+            separable: true,
             max_steps: Some(300),
             workers: 2,
             eval_tasks: vec![Task::Straight],

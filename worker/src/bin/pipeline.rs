@@ -9,7 +9,7 @@ use worker::pipeline::{self, Preset};
 #[command(
     name = "pipeline",
     about = "Runs the paper end to end: collect expert driving, train V and M, evolve C with an in-process coordinator and local workers, evaluate on CoRL2017 and print the table.",
-    after_help = "Presets: quick (64x64, z 32, LSTM 64, 30 min of data; about half an hour on 2 cores) and paper (128x128, z 128, LSTM 256, 5 h of data, 1155 controller parameters).\nRerunning with the same --dir continues where the last run stopped."
+    after_help = "Presets: quick (64x64, z 32, LSTM 64, 30 min of data, separable CMA-ES; about 10 minutes on 2 quiet cores) and paper (128x128, z 128, LSTM 256, 5 h of data, 1155 controller parameters).\nRerunning with the same --dir continues where the last run stopped."
 )]
 struct Cli {
     #[arg(long, default_value = "quick")]
@@ -35,6 +35,12 @@ struct Cli {
     /// Separable CMA-ES (diagonal covariance) instead of the full one.
     #[arg(long)]
     separable: bool,
+    /// Simulated hours of expert driving to collect (default: the preset's).
+    #[arg(long)]
+    data_hours: Option<f64>,
+    /// Epochs of V training (default: the preset's).
+    #[arg(long)]
+    vae_epochs: Option<usize>,
     /// Print the `coordinator serve` command that runs this run's evolution as a service for
     /// separate `worker` processes (after the bundle stage), and exit.
     #[arg(long)]
@@ -77,6 +83,17 @@ fn run(cli: Cli) -> Result<()> {
         preset.episodes_per_candidate = e;
     }
     preset.separable |= cli.separable;
+    if let Some(h) = cli.data_hours {
+        anyhow::ensure!(
+            h.is_finite() && h > 0.0,
+            "--data-hours must be a positive number, got {h}"
+        );
+        preset.data_hours = h;
+    }
+    if let Some(e) = cli.vae_epochs {
+        anyhow::ensure!(e > 0, "--vae-epochs must be at least 1");
+        preset.vae_epochs = e;
+    }
     let dir = cli
         .dir
         .unwrap_or_else(|| PathBuf::from("runs").join(&preset.name));
