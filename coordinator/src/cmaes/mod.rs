@@ -21,6 +21,7 @@ mod eigen;
 mod linalg;
 pub mod options;
 mod params;
+mod sampling;
 mod termination;
 
 pub use options::{Direction, Options, Selection, StopCriteria};
@@ -30,9 +31,9 @@ pub use termination::Termination;
 use deferred::Deferred;
 use eigen::Factors;
 use nalgebra::{DMatrix, DVector};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
+use sampling::{Ahead, Pending, Shape, draw};
 use serde::{Deserialize, Serialize};
 use termination::Recent;
 
@@ -77,81 +78,6 @@ enum Covariance {
     },
     /// C = diag(c); D = sqrt(c).
     Diagonal { c: DVector<f64> },
-}
-
-/// Samples of the last ask(), kept so tell() updates from exactly what was evaluated.
-#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
-struct Pending {
-    /// Standard normal draws, one column per candidate.
-    z: DMatrix<f64>,
-    /// y = B D z, one column per candidate; x = mean + sigma y.
-    y: DMatrix<f64>,
-    /// B z = C^-1/2 y, for the step-size path (full covariance only; empty when diagonal).
-    /// Drawn with the samples, so tell() need not read all of B.
-    bz: DMatrix<f64>,
-}
-
-/// The next generation's draws, made ahead (large n) while this one is evaluated: the same
-/// numbers ask() would draw, valid while the distribution's shape is the one they were made for.
-#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
-struct Ahead {
-    generation: u64,
-    restarts: u32,
-    factors_from: u64,
-    samples: Pending,
-    /// The RNG after these draws: ask() continues from it when it uses them.
-    rng: ChaCha8Rng,
-}
-
-/// The distribution shape a generation is drawn with.
-enum Shape {
-    /// B and D in use, from the decomposition of that generation.
-    Current(Deferred<Factors>, u64),
-    /// B and D of a decomposition still under way, from that generation.
-    Coming(Decomposition, u64),
-    /// sqrt of the diagonal C.
-    Diagonal(DVector<f64>),
-}
-
-/// lambda candidates' standard normal draws z (column by column: candidate k's draws are
-/// contiguous in the RNG stream) and y = B D z.
-fn draw(n: usize, mut rng: ChaCha8Rng, lambda: usize, shape: Shape) -> Result<Ahead, CmaError> {
-    let mut z = DMatrix::zeros(n, lambda);
-    for v in z.iter_mut() {
-        *v = rng.sample(StandardNormal);
-    }
-    let full = |(b, d): &Factors| {
-        let mut dz = z.clone();
-        for mut col in dz.column_iter_mut() {
-            col.component_mul_assign(d);
-        }
-        let mut y = DMatrix::zeros(n, lambda);
-        linalg::mul_into(&mut y, b, &dz);
-        let mut bz = DMatrix::zeros(n, lambda);
-        linalg::mul_into(&mut bz, b, &z);
-        (y, bz)
-    };
-    let ((y, bz), factors_from) = match shape {
-        Shape::Current(f, from) => (full(f.get()), from),
-        Shape::Coming(job, from) => match job.get() {
-            Ok(f) => (full(f), from),
-            Err(e) => return Err(e.clone()),
-        },
-        Shape::Diagonal(d) => {
-            let mut y = z.clone();
-            for mut col in y.column_iter_mut() {
-                col.component_mul_assign(&d);
-            }
-            ((y, DMatrix::zeros(0, 0)), 0)
-        }
-    };
-    Ok(Ahead {
-        generation: 0,
-        restarts: 0,
-        factors_from,
-        samples: Pending { z, y, bz },
-        rng,
-    })
 }
 
 /// The whole optimiser state. It serialises with serde (RNG included), so a checkpoint restores
