@@ -27,19 +27,19 @@ struct Cli {
     #[arg(long)]
     population: Option<usize>,
     /// Initial CMA-ES step size (default: the preset's).
-    #[arg(long)]
+    #[arg(long, value_parser = positive)]
     sigma0: Option<f64>,
     /// Episodes per candidate and generation (default: the preset's).
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one)]
     episodes: Option<usize>,
     /// Separable CMA-ES (diagonal covariance) instead of the full one.
     #[arg(long)]
     separable: bool,
     /// Simulated hours of expert driving to collect (default: the preset's).
-    #[arg(long)]
+    #[arg(long, value_parser = positive)]
     data_hours: Option<f64>,
     /// Epochs of V training (default: the preset's).
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one)]
     vae_epochs: Option<usize>,
     /// Print the `coordinator serve` command that runs this run's evolution as a service for
     /// separate `worker` processes (after the bundle stage), and exit.
@@ -60,6 +60,20 @@ fn main() {
     }
 }
 
+fn positive(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("'{s}' is not a positive number")),
+    }
+}
+
+fn at_least_one(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(v) if v >= 1 => Ok(v),
+        _ => Err(format!("'{s}' is not a whole number of at least 1")),
+    }
+}
+
 fn run(cli: Cli) -> Result<()> {
     let mut preset = Preset::named(&cli.preset)?;
     if let Some(w) = cli.workers {
@@ -72,26 +86,16 @@ fn run(cli: Cli) -> Result<()> {
         preset.population = p;
     }
     if let Some(s) = cli.sigma0 {
-        anyhow::ensure!(
-            s.is_finite() && s > 0.0,
-            "--sigma0 must be a positive number, got {s}"
-        );
         preset.sigma0 = s;
     }
     if let Some(e) = cli.episodes {
-        anyhow::ensure!(e > 0, "--episodes must be at least 1");
         preset.episodes_per_candidate = e;
     }
     preset.separable |= cli.separable;
     if let Some(h) = cli.data_hours {
-        anyhow::ensure!(
-            h.is_finite() && h > 0.0,
-            "--data-hours must be a positive number, got {h}"
-        );
         preset.data_hours = h;
     }
     if let Some(e) = cli.vae_epochs {
-        anyhow::ensure!(e > 0, "--vae-epochs must be at least 1");
         preset.vae_epochs = e;
     }
     let dir = cli
