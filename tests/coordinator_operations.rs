@@ -63,7 +63,6 @@ async fn metrics_history_plot_and_status_report_the_run() {
     service.history = Some(dir.join("history.jsonl"));
     service.plot = Some(dir.join("fitness.png"));
     service.plot_every = 5;
-    service.history_means_every = 5;
     let run = run_config(Objective::Ellipsoid, 6, 12, 2);
     let c = Coordinator::start(run, service).await.unwrap();
     let metrics = c.metrics_addr().unwrap();
@@ -93,17 +92,6 @@ async fn metrics_history_plot_and_status_report_the_run() {
     assert_eq!(last.evaluations, summary.evaluations);
     assert!(last.best <= last.median && last.median <= last.worst);
     assert_eq!(last.best_ever, summary.best.unwrap().1);
-    // The distribution's mean on generations 5 and 10, and at the end.
-    let with_mean: Vec<u64> = history
-        .iter()
-        .filter(|r| r.distribution_mean.is_some())
-        .map(|r| r.generation)
-        .collect();
-    assert_eq!(with_mean, [5, 10, 12]);
-    assert_eq!(
-        last.distribution_mean.as_deref(),
-        Some(summary.state.mean())
-    );
     let png = std::fs::read(dir.join("fitness.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
 }

@@ -7,7 +7,6 @@ pub mod evaluator;
 pub mod fitness;
 pub mod pipeline;
 pub mod rollout;
-pub mod select;
 
 pub use evaluator::DrivingEvaluator;
 pub use fitness::{DrivingConfig, EpisodePlan};

@@ -22,7 +22,6 @@
 use crate::DrivingEvaluator;
 use crate::evaluate::{self, EvaluationOptions};
 use crate::fitness::DrivingConfig;
-use crate::select;
 use anyhow::{Context, Result, bail, ensure};
 use coordinator::client::{ConnectOptions, WorkerOptions, run_worker};
 use coordinator::{
@@ -433,10 +432,9 @@ fn pick(dir: &Path, config: &VaeConfig, n: usize) -> Result<Vec<Vec<u8>>> {
         .collect())
 }
 
-/// The evolved controller: a mean of the search distribution, which averages out the luck of
-/// single samples (the best sample ever drawn was scored on only a few episodes). Of the means
-/// the run recorded (every [`MEANS_EVERY`] generations and the last), the one that drove the
-/// validation episodes best ([`crate::select`]). The best sample is kept beside it.
+/// The evolved controller: the search distribution's final mean, which averages out the luck
+/// of single samples (the best sample ever drawn was scored on only a few episodes). The best
+/// sample is kept beside it.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct BestController {
     pub parameters: Vec<f64>,
@@ -445,18 +443,7 @@ pub struct BestController {
     pub best_sample: Vec<f64>,
     pub generations: u64,
     pub bundle_hash: String,
-    /// The generation whose mean `parameters` is.
-    #[serde(default)]
-    pub chosen_generation: u64,
-    /// (generation, mean return on the validation episodes) of every recorded mean.
-    #[serde(default)]
-    pub validation: Vec<(u64, f64)>,
 }
-
-/// Generations between two recorded means of the search distribution.
-pub const MEANS_EVERY: u64 = 10;
-/// Episodes each recorded mean is validated on.
-pub const VALIDATION_EPISODES: usize = 24;
 
 /// Evolves C: an in-process coordinator on 127.0.0.1 and `preset.workers` local driving
 /// workers, over real gRPC. Resumes from `evo/checkpoint.json` when one is there.
@@ -476,7 +463,6 @@ fn evolve(
         bundle: Some(bundle_dir.to_path_buf()),
         checkpoint: Some(evo.join("checkpoint.json")),
         history: Some(evo.join("history.jsonl")),
-        history_means_every: MEANS_EVERY,
         plot: Some(evo.join("fitness.png")),
         ..ServiceConfig::default()
     };
@@ -546,37 +532,11 @@ fn evolve(
         summary.generations,
         summary.termination.name()
     ));
-    let (generations, means): (Vec<u64>, Vec<Vec<f64>>) =
-        coordinator::service::history::read(&evo.join("history.jsonl"))?
-            .into_iter()
-            .filter_map(|r| Some((r.generation, r.distribution_mean?)))
-            .unzip();
-    ensure!(
-        !means.is_empty(),
-        "the evolution's history recorded no mean"
-    );
-    let cfg = preset.driving();
-    let plans = select::validation_episodes(&cfg, preset.seed, VALIDATION_EPISODES);
-    say(&format!(
-        "validating {} recorded means on {} episodes",
-        means.len(),
-        plans.len()
-    ));
-    let returns = select::validation_returns(&bundle, &cfg, &plans, &means, preset.workers.max(1))?;
-    let k = select::best_index(&returns).expect("means is not empty");
-    say(&format!(
-        "chose the mean after generation {} (validation return {:.1}; the last mean's {:.1})",
-        generations[k],
-        returns[k],
-        returns[returns.len() - 1]
-    ));
     Ok(BestController {
-        parameters: means[k].clone(),
+        parameters: summary.state.mean().to_vec(),
         fitness,
         best_sample,
         generations: summary.generations,
         bundle_hash: bundle.hash().to_string(),
-        chosen_generation: generations[k],
-        validation: generations.into_iter().zip(returns).collect(),
     })
 }

@@ -51,9 +51,6 @@ pub struct ServiceConfig {
     pub checkpoint_every: u64,
     /// Per-generation history, JSON lines.
     pub history: Option<PathBuf>,
-    /// Also record the distribution's mean in the history every this many generations and at
-    /// the end (0: never), for choosing among the run's means afterwards.
-    pub history_means_every: u64,
     /// PNG plot of the fitness curve, redrawn every `plot_every` generations and at the end.
     pub plot: Option<PathBuf>,
     pub plot_every: u64,
@@ -76,7 +73,6 @@ impl Default for ServiceConfig {
             checkpoint: None,
             checkpoint_every: 1,
             history: None,
-            history_means_every: 0,
             plot: None,
             plot_every: 10,
             metrics_listen: None,

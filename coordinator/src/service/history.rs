@@ -21,10 +21,6 @@ pub struct GenerationRecord {
     pub restarts: u32,
     /// Wall time of the generation, from its first task to its last result.
     pub seconds: f64,
-    /// The distribution's mean after this generation, on the generations
-    /// `ServiceConfig::history_means_every` names.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub distribution_mean: Option<Vec<f64>>,
 }
 
 /// Summary statistics of a generation's fitness values (best first in the run's sense).

@@ -408,7 +408,6 @@ impl Run {
             sigma: self.es.sigma(),
             restarts: self.es.restarts(),
             seconds: generation.started.elapsed().as_secs_f64(),
-            distribution_mean: None,
         };
         tracing::info!(
             generation = record.generation,
@@ -437,11 +436,6 @@ impl Run {
             self.queue_checkpoint()?;
         }
         if let Some(path) = &self.service.history {
-            let every = self.service.history_means_every;
-            let mut record = record.clone();
-            if every > 0 && (record.generation.is_multiple_of(every) || self.finished.is_some()) {
-                record.distribution_mean = Some(self.es.mean().to_vec());
-            }
             history::append(path, &record)?;
         }
         if let Some(path) = &self.service.plot {
