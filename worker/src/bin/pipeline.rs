@@ -41,6 +41,10 @@ struct Cli {
     /// Epochs of V training (default: the preset's).
     #[arg(long, value_parser = at_least_one)]
     vae_epochs: Option<usize>,
+    /// The seed of every random draw of the run: data, training, evolution (default: the
+    /// preset's).
+    #[arg(long)]
+    seed: Option<u64>,
     /// Print the `coordinator serve` command that runs this run's evolution as a service for
     /// separate `worker` processes (after the bundle stage), and exit.
     #[arg(long)]
@@ -97,6 +101,9 @@ fn run(cli: Cli) -> Result<()> {
     }
     if let Some(e) = cli.vae_epochs {
         preset.vae_epochs = e;
+    }
+    if let Some(s) = cli.seed {
+        preset.seed = s;
     }
     let dir = cli
         .dir
