@@ -217,6 +217,17 @@ struct RunSpec {
     bundle: bool,
 }
 
+impl RunSpec {
+    /// 25 generations of 12 candidates, 50 ms each, 3 s leases: long enough to hit mid-run.
+    const STANDARD: RunSpec = RunSpec {
+        generations: 25,
+        population: 12,
+        lease_seconds: 3.0,
+        delay_seconds: 0.05,
+        bundle: false,
+    };
+}
+
 const DIMENSION: usize = 8;
 
 impl Cluster {
@@ -413,6 +424,26 @@ impl Cluster {
         }
     }
 
+    /// A cluster named `name` with its coordinator started on a fresh run of `spec`.
+    fn with_coordinator(name: &str, spec: RunSpec) -> (Cluster, usize) {
+        let mut c = Cluster::new(name);
+        let coord = c.start_coordinator(spec, false);
+        (c, coord)
+    }
+
+    /// The end of a run: the coordinator exits 0 within `limit`, then the workers.
+    fn finish_run(
+        &mut self,
+        coord: usize,
+        limit: Duration,
+        workers: impl IntoIterator<Item = usize>,
+    ) {
+        self.expect_success(coord, limit);
+        for w in workers {
+            self.finish_worker(w);
+        }
+    }
+
     /// Waits for process `i` to exit, asserting it exits 0 within `limit`.
     fn expect_success(&mut self, i: usize, limit: Duration) {
         let name = self.procs[i].name.clone();
@@ -500,13 +531,10 @@ fn reference(of: RunSpec) -> Vec<u8> {
         delay_seconds: 0.0,
         bundle: false,
     };
-    let mut c = Cluster::new(&format!("reference-{generations}-{}", of.population));
-    let coord = c.start_coordinator(spec, false);
+    let (mut c, coord) =
+        Cluster::with_coordinator(&format!("reference-{generations}-{}", of.population), spec);
     let workers = [c.start_worker(spec), c.start_worker(spec)];
-    c.expect_success(coord, Duration::from_secs(60));
-    for w in workers {
-        c.finish_worker(w);
-    }
+    c.finish_run(coord, Duration::from_secs(60), workers);
     let (state, generation) = c.final_state();
     assert_eq!(generation, generations, "the reference run stopped early");
     println!(
@@ -538,16 +566,9 @@ fn assert_identical(c: &Cluster, spec: RunSpec, label: &str) -> bool {
 #[test]
 fn kill9_worker_mid_generation() {
     let _serial = serial();
-    let spec = RunSpec {
-        generations: 25,
-        population: 12,
-        lease_seconds: 3.0,
-        delay_seconds: 0.05,
-        bundle: false,
-    };
+    let spec = RunSpec::STANDARD;
     reference(spec);
-    let mut c = Cluster::new("kill-worker");
-    let coord = c.start_coordinator(spec, false);
+    let (mut c, coord) = Cluster::with_coordinator("kill-worker", spec);
     let victim = c.start_worker(spec);
     let others = [c.start_worker(spec), c.start_worker(spec)];
     c.wait_status(
@@ -556,10 +577,7 @@ fn kill9_worker_mid_generation() {
         |s| s.generation >= 5 && s.tasks_in_flight > 0 && s.workers_connected == 3,
     );
     c.procs[victim].kill9();
-    c.expect_success(coord, Duration::from_secs(60));
-    for w in others {
-        c.finish_worker(w);
-    }
+    c.finish_run(coord, Duration::from_secs(60), others);
     let log = c.procs[coord].log_text();
     println!(
         "kill9_worker: coordinator logged the victim's release: {}",
@@ -575,16 +593,9 @@ fn kill9_worker_mid_generation() {
 #[test]
 fn kill9_coordinator_then_resume() {
     let _serial = serial();
-    let spec = RunSpec {
-        generations: 25,
-        population: 12,
-        lease_seconds: 3.0,
-        delay_seconds: 0.05,
-        bundle: false,
-    };
+    let spec = RunSpec::STANDARD;
     reference(spec);
-    let mut c = Cluster::new("kill-coordinator");
-    let first = c.start_coordinator(spec, false);
+    let (mut c, first) = Cluster::with_coordinator("kill-coordinator", spec);
     let workers = [
         c.start_worker(spec),
         c.start_worker(spec),
@@ -636,8 +647,7 @@ fn sigstop_worker_past_its_lease() {
         bundle: false,
     };
     reference(spec);
-    let mut c = Cluster::new("sigstop");
-    let coord = c.start_coordinator(spec, false);
+    let (mut c, coord) = Cluster::with_coordinator("sigstop", spec);
     let frozen = c.start_worker(spec);
     let others = [c.start_worker(spec), c.start_worker(spec)];
     c.wait_status(Duration::from_secs(30), "generation 2", |s| {
@@ -680,11 +690,11 @@ fn sigstop_worker_past_its_lease() {
         );
         assert!(after.results_duplicate > during.results_duplicate || after.finished);
     }
-    c.expect_success(coord, Duration::from_secs(60));
-    c.finish_worker(frozen);
-    for w in others {
-        c.finish_worker(w);
-    }
+    c.finish_run(
+        coord,
+        Duration::from_secs(60),
+        [frozen, others[0], others[1]],
+    );
     assert!(assert_identical(&c, spec, "sigstop"));
 }
 
@@ -692,15 +702,11 @@ fn sigstop_worker_past_its_lease() {
 fn wrong_token_and_wrong_bundle_are_refused() {
     let _serial = serial();
     let spec = RunSpec {
-        generations: 25,
-        population: 12,
-        lease_seconds: 3.0,
-        delay_seconds: 0.05,
         bundle: true,
+        ..RunSpec::STANDARD
     };
     reference(spec);
-    let mut c = Cluster::new("refused");
-    let coord = c.start_coordinator(spec, false);
+    let (mut c, coord) = Cluster::with_coordinator("refused", spec);
     let good = [c.start_worker(spec), c.start_worker(spec)];
     let cache = c.dir.join("cache-bad-token").display().to_string();
     let bad_token = c.start_worker_with(spec, Some("not-the-token"), &["--fetch-bundle", &cache]);
@@ -724,10 +730,7 @@ fn wrong_token_and_wrong_bundle_are_refused() {
     }
     let bundle_log = c.procs[wrong_bundle].log_text();
     assert!(bundle_log.contains("bundle"), "{bundle_log}");
-    c.expect_success(coord, Duration::from_secs(60));
-    for w in good {
-        c.finish_worker(w);
-    }
+    c.finish_run(coord, Duration::from_secs(60), good);
     assert!(assert_identical(&c, spec, "refused"));
 }
 
@@ -742,8 +745,7 @@ fn chaos_kill_and_replace_workers() {
         bundle: false,
     };
     reference(spec);
-    let mut c = Cluster::new("chaos");
-    let coord = c.start_coordinator(spec, false);
+    let (mut c, coord) = Cluster::with_coordinator("chaos", spec);
     let mut live: Vec<usize> = (0..3).map(|_| c.start_worker(spec)).collect();
     let mut rng = 0x9e37_79b9_7f4a_7c15u64;
     let mut faults = 0u32;
@@ -766,10 +768,7 @@ fn chaos_kill_and_replace_workers() {
         faults += 1;
         live.push(c.start_worker(spec));
     }
-    c.expect_success(coord, Duration::from_secs(90));
-    for w in live {
-        c.finish_worker(w);
-    }
+    c.finish_run(coord, Duration::from_secs(90), live);
     let identical = assert_identical(&c, spec, "chaos");
     println!("faults_survived {faults}");
     println!("final_state_identical {identical}");

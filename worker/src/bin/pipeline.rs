@@ -78,33 +78,24 @@ fn at_least_one(s: &str) -> Result<usize, String> {
     }
 }
 
+/// A flag that was given replaces the preset's value.
+fn set<T>(field: &mut T, flag: Option<T>) {
+    if let Some(v) = flag {
+        *field = v;
+    }
+}
+
 fn run(cli: Cli) -> Result<()> {
     let mut preset = Preset::named(&cli.preset)?;
-    if let Some(w) = cli.workers {
-        preset.workers = w;
-    }
-    if let Some(g) = cli.generations {
-        preset.generations = g;
-    }
-    if let Some(p) = cli.population {
-        preset.population = p;
-    }
-    if let Some(s) = cli.sigma0 {
-        preset.sigma0 = s;
-    }
-    if let Some(e) = cli.episodes {
-        preset.episodes_per_candidate = e;
-    }
+    set(&mut preset.workers, cli.workers);
+    set(&mut preset.generations, cli.generations);
+    set(&mut preset.population, cli.population);
+    set(&mut preset.episodes_per_candidate, cli.episodes);
+    set(&mut preset.vae_epochs, cli.vae_epochs);
+    set(&mut preset.seed, cli.seed);
+    set(&mut preset.sigma0, cli.sigma0);
+    set(&mut preset.data_hours, cli.data_hours);
     preset.separable |= cli.separable;
-    if let Some(h) = cli.data_hours {
-        preset.data_hours = h;
-    }
-    if let Some(e) = cli.vae_epochs {
-        preset.vae_epochs = e;
-    }
-    if let Some(s) = cli.seed {
-        preset.seed = s;
-    }
     let dir = cli
         .dir
         .unwrap_or_else(|| PathBuf::from("runs").join(&preset.name));
