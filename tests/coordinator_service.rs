@@ -91,7 +91,7 @@ fn sphere_result(task: &Task) -> TaskResult {
                 seed,
                 episode_return: f,
                 steps: 1,
-                metrics: Default::default(),
+                ..Default::default()
             })
             .collect(),
         wall_seconds: 0.0,

@@ -15,7 +15,7 @@
 //!             seed,
 //!             episode_return: 1.0,
 //!             steps: 1,
-//!             metrics: Default::default(),
+//!             ..Default::default()
 //!         }).collect())
 //!     }
 //! }
@@ -511,7 +511,7 @@ impl Evaluator for BuiltinEvaluator {
                 seed,
                 episode_return: f,
                 steps: 1,
-                metrics: Default::default(),
+                ..Default::default()
             })
             .collect())
     }

@@ -1,14 +1,56 @@
 //! The driving worker's side of the protocol: each task's parameter vector becomes a controller
-//! on the frozen V + M, and the task's episodes are driven in lockstep.
+//! on the frozen V + M, and the task's episodes are driven in lockstep. A run's objective says
+//! which episodes its seeds name: training episodes of an evolution ([`DrivingConfig`]) or
+//! benchmark episodes of an evaluation ([`BENCHMARK_OBJECTIVE`]).
 
+use crate::evaluate::distributed::{BENCHMARK_OBJECTIVE, EpisodeDetail, episode_from_seed};
 use crate::fitness::DrivingConfig;
 use crate::rollout;
 use anyhow::{Result, bail, ensure};
-use coordinator::client::Evaluator;
+use coordinator::client::{ConnectOptions, Evaluator, WorkerOptions, WorkerReport, run_worker};
 use model::Bundle;
 use proto::{EpisodeStats, Task, Welcome};
+use sim::RewardConfig;
 use std::collections::HashMap;
 use std::sync::Arc;
+use tokio::task::JoinHandle;
+
+/// What the episode seeds of a run's tasks name, read from its objective.
+enum Episodes {
+    Training(DrivingConfig),
+    Benchmark,
+}
+
+impl Episodes {
+    fn of(objective: &str) -> Result<Episodes> {
+        if objective == BENCHMARK_OBJECTIVE {
+            return Ok(Episodes::Benchmark);
+        }
+        Ok(Episodes::Training(DrivingConfig::from_objective(
+            objective,
+        )?))
+    }
+}
+
+/// `n` driving workers in this process for the coordinator at `url`, holding `bundle` (whose
+/// files hash to `bundle_sha256`); they end when its run does.
+pub fn spawn_local_workers(
+    url: &str,
+    bundle_sha256: &str,
+    bundle: &Arc<Bundle>,
+    n: usize,
+) -> Vec<JoinHandle<Result<WorkerReport>>> {
+    (0..n)
+        .map(|i| {
+            let mut w = WorkerOptions::new(ConnectOptions::new(url), format!("local-{i}"));
+            w.bundle_sha256 = bundle_sha256.to_string();
+            tokio::spawn(run_worker(
+                w,
+                Arc::new(DrivingEvaluator::new(bundle.clone())),
+            ))
+        })
+        .collect()
+}
 
 pub struct DrivingEvaluator {
     bundle: Arc<Bundle>,
@@ -22,7 +64,7 @@ impl DrivingEvaluator {
 
 impl Evaluator for DrivingEvaluator {
     fn prepare(&self, run: &Welcome) -> Result<()> {
-        DrivingConfig::from_objective(&run.objective)?;
+        Episodes::of(&run.objective)?;
         let want = self.bundle.controller_params();
         ensure!(
             run.dimension as usize == want,
@@ -35,24 +77,41 @@ impl Evaluator for DrivingEvaluator {
     }
 
     fn evaluate(&self, run: &Welcome, task: &Task) -> Result<Vec<EpisodeStats>> {
-        let cfg = DrivingConfig::from_objective(&run.objective)?;
         if task.parameters.iter().any(|v| !v.is_finite()) {
             bail!("task {} has a non-finite parameter", task.task_id);
         }
         let params: Vec<f32> = task.parameters.iter().map(|&v| v as f32).collect();
-        let plans: Vec<_> = task.episode_seeds.iter().map(|&s| cfg.episode(s)).collect();
+        let episodes = Episodes::of(&run.objective)?;
+        let (plans, reward, max_steps) = match &episodes {
+            Episodes::Training(cfg) => {
+                let plans: Vec<_> = task.episode_seeds.iter().map(|&s| cfg.episode(s)).collect();
+                (plans, cfg.reward, cfg.max_steps)
+            }
+            // The benchmark as the paper runs it: eq. 1's reward, no cap but the time-out.
+            Episodes::Benchmark => {
+                let plans = task
+                    .episode_seeds
+                    .iter()
+                    .map(|&s| episode_from_seed(s).map(|e| crate::evaluate::plan(&e)))
+                    .collect::<Result<Vec<_>>>()?;
+                (plans, RewardConfig::default(), None)
+            }
+        };
         let per_episode: Vec<&[f32]> = plans.iter().map(|_| params.as_slice()).collect();
-        let driven = rollout::drive(
-            &self.bundle,
-            &per_episode,
-            &plans,
-            cfg.reward,
-            cfg.max_steps,
-            &[],
-        )?;
+        let driven = rollout::drive(&self.bundle, &per_episode, &plans, reward, max_steps, &[])?;
+        let seeds = &task.episode_seeds;
         Ok(driven
             .into_iter()
-            .map(|d| {
+            .zip(seeds)
+            .map(|(d, &seed)| {
+                let detail = match episodes {
+                    Episodes::Benchmark => EpisodeDetail {
+                        summary: d.summary.clone(),
+                        trajectory: d.trajectory,
+                    }
+                    .to_bytes(),
+                    Episodes::Training(_) => Vec::new(),
+                };
                 let s = d.summary;
                 let completion = s.completion();
                 let metrics = HashMap::from([
@@ -75,10 +134,11 @@ impl Evaluator for DrivingEvaluator {
                     ),
                 ]);
                 EpisodeStats {
-                    seed: d.plan.seed,
+                    seed,
                     episode_return: s.return_ as f64,
                     steps: s.steps as u64,
                     metrics,
+                    detail,
                 }
             })
             .collect())

@@ -19,11 +19,10 @@
 //! A stage whose output is complete (its `<stage>.done` marker is there) is skipped, so a rerun
 //! continues where the last one stopped; training and evolution resume from their checkpoints.
 
-use crate::DrivingEvaluator;
 use crate::evaluate::{self, EvaluationOptions};
+use crate::evaluator::spawn_local_workers;
 use crate::fitness::DrivingConfig;
 use anyhow::{Context, Result, bail, ensure};
-use coordinator::client::{ConnectOptions, WorkerOptions, run_worker};
 use coordinator::{
     Coordinator, Direction, Options, RunConfig, Selection, ServiceConfig, StopCriteria,
 };
@@ -498,12 +497,7 @@ fn evolve(
         } else {
             Coordinator::start(run, service.clone()).await?
         };
-        let mut workers = Vec::new();
-        for i in 0..preset.workers.max(1) {
-            let mut w = WorkerOptions::new(ConnectOptions::new(coord.url()), format!("local-{i}"));
-            w.bundle_sha256 = bundle_sha.clone();
-            workers.push(tokio::spawn(run_worker(w, Arc::new(DrivingEvaluator::new(bundle.clone())))));
-        }
+        let workers = spawn_local_workers(&coord.url(), &bundle_sha, &bundle, preset.workers.max(1));
         let mut last = 0;
         loop {
             tokio::select! {

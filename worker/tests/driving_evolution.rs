@@ -259,3 +259,50 @@ fn evaluation_tables_are_computed_from_the_episodes() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn evaluation_spread_over_workers_matches_the_local_one() {
+    let dir = temp("spread");
+    let bundle_dir = dir.join("bundle");
+    let bundle = tiny_bundle(&bundle_dir, 2);
+    // A controller that reads the latent and the LSTM state, so batching across episodes counts.
+    let n = bundle.controller_params();
+    let mut params: Vec<f32> = (0..n).map(|i| 0.3 * (i as f32 * 0.37).sin()).collect();
+    params[n - 2] = 0.5;
+    params[n - 1] = -3.0;
+    let opts = EvaluationOptions {
+        tasks: vec![Task::Straight],
+        conditions: vec![Condition::NewWeather],
+        batch: 5,
+        threads: 2,
+    };
+    let here = evaluate::evaluate(&bundle, &params, &opts, |_, _| {}).unwrap();
+    let service = ServiceConfig {
+        listen: "127.0.0.1:0".parse().unwrap(),
+        bundle: Some(bundle_dir.clone()),
+        ..ServiceConfig::default()
+    };
+    let mut seen = Vec::new();
+    let spread = evaluate::distributed::evaluate_over_workers(
+        &bundle,
+        &params,
+        &opts,
+        service,
+        2,
+        |d, all| seen.push((d, all)),
+    )
+    .await
+    .unwrap();
+    assert_eq!(seen.last(), Some(&(50, 50)));
+    let json = |e: &evaluate::Evaluation| serde_json::to_string(e).unwrap();
+    assert!(
+        json(&spread) == json(&here),
+        "the workers' tables must be the ones driven here"
+    );
+    let paths = |e: &evaluate::Evaluation| -> Vec<_> {
+        e.episodes.iter().map(|r| r.trajectory.clone()).collect()
+    };
+    assert_eq!(paths(&spread), paths(&here));
+    assert!(here.episodes.iter().any(|r| r.trajectory.len() > 10));
+    let _ = std::fs::remove_dir_all(&dir);
+}

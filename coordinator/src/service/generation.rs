@@ -1,4 +1,4 @@
-//! One generation's bookkeeping: its candidates, the shared episode seeds, the leases handed to
+//! One generation's bookkeeping: its candidates, their episode seeds, the leases handed to
 //! workers and the results that came back. Results are stored by candidate index, so the order in
 //! which they arrive never matters.
 
@@ -33,7 +33,9 @@ pub struct CandidateResult {
 pub struct Generation {
     pub index: u64,
     pub candidates: Vec<Vec<f64>>,
-    pub seeds: Vec<u64>,
+    /// Each candidate's episode seeds: in an evolution the same for all (common random
+    /// numbers); in a batch each task names its own episodes.
+    pub seeds: Vec<Vec<u64>>,
     pub results: Vec<Option<CandidateResult>>,
     /// Active leases per candidate (more than one while its tail is duplicated).
     pub leases: Vec<Vec<Lease>>,
@@ -56,8 +58,13 @@ pub fn episode_seeds(episode_seed: u64, generation: u64, k: usize) -> Vec<u64> {
 }
 
 impl Generation {
-    pub fn new(index: u64, candidates: Vec<Vec<f64>>, seeds: Vec<u64>) -> Generation {
+    pub fn new(index: u64, candidates: Vec<Vec<f64>>, seeds: Vec<Vec<u64>>) -> Generation {
         let lambda = candidates.len();
+        assert_eq!(
+            seeds.len(),
+            lambda,
+            "one list of episode seeds per candidate"
+        );
         Generation {
             index,
             candidates,
@@ -170,7 +177,7 @@ mod tests {
     fn fresh_candidates_first_then_stragglers_to_other_workers() {
         let t0 = Instant::now();
         let ms = |n: u64| t0 + Duration::from_millis(n);
-        let mut g = Generation::new(0, vec![vec![0.0]; 4], vec![1]);
+        let mut g = Generation::new(0, vec![vec![0.0]; 4], vec![vec![1]; 4]);
         assert_eq!(g.pick(1, 2, t0), Some(0));
         g.leases[0].push(lease(1, 1, 60));
         g.leases[1].push(lease(2, 1, 60));
@@ -202,7 +209,7 @@ mod tests {
 
     #[test]
     fn expired_and_released_leases_free_their_candidates() {
-        let mut g = Generation::new(0, vec![vec![0.0]; 2], vec![1]);
+        let mut g = Generation::new(0, vec![vec![0.0]; 2], vec![vec![1]; 2]);
         g.leases[0].push(lease(1, 1, 0));
         g.leases[1].push(lease(2, 2, 60));
         assert_eq!(g.expire(Instant::now() + Duration::from_millis(1)), 1);

@@ -1,4 +1,5 @@
-//! The coordinator service: a run (CMA-ES plus leases, validation, checkpoints) served over gRPC.
+//! The coordinator service: a run (CMA-ES plus leases, validation, checkpoints), or a batch of
+//! fixed tasks, served over gRPC.
 
 pub mod auth;
 pub mod bundle;
@@ -9,7 +10,9 @@ pub mod history;
 mod metrics;
 mod plot;
 pub mod run;
+pub mod search;
 mod server;
 
 pub use config::{RunConfig, ServerTls, ServiceConfig};
+pub use search::{BatchConfig, BatchTask};
 pub use server::{Coordinator, RunSummary};

@@ -1,16 +1,18 @@
 //! The run's state machine, free of networking: hands out tasks under leases, validates results,
 //! and, once every candidate of a generation has a result, tells CMA-ES their fitness in candidate
-//! order, records the generation and checkpoints. The gRPC layer only moves messages in and out.
+//! order, records the generation and checkpoints (or, for a batch, keeps the results). The gRPC
+//! layer only moves messages in and out.
 
 use super::checkpoint::{Checkpoint, CheckpointWriter};
 use super::config::{RunConfig, ServiceConfig};
-use super::generation::{CandidateResult, Generation, Lease, WorkerKey, episode_seeds};
+use super::generation::{CandidateResult, Generation, Lease, WorkerKey};
 use super::history::{self, GenerationRecord};
-use crate::cmaes::{CmaEs, Direction, Termination};
+use super::search::{BatchConfig, Search};
+use crate::cmaes::{CmaEs, Termination};
 use anyhow::{Context, Result};
-use proto::{StatusReply, Task, TaskResult};
+use proto::{EpisodeStats, StatusReply, Task, TaskResult, Welcome};
 use std::collections::{HashMap, HashSet};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 /// A connected worker and the task ids it holds.
 struct WorkerSlot {
@@ -49,9 +51,8 @@ pub struct Counters {
 }
 
 pub struct Run {
-    pub config: RunConfig,
+    search: Search,
     service: ServiceConfig,
-    es: CmaEs,
     generation: Option<Generation>,
     /// Task id -> (generation, candidate, worker), for the current generation only.
     tasks: HashMap<u64, (u64, usize, WorkerKey)>,
@@ -83,29 +84,47 @@ impl Run {
                     .with_context(|| format!("removing old history {}", path.display()))?;
             }
         }
-        Ok(Run::from_parts(config, service, es, Vec::new()))
+        let es = Box::new(es);
+        Ok(Run::from_parts(
+            Search::Evolve { config, es },
+            service,
+            Vec::new(),
+        ))
+    }
+
+    /// A batch: its tasks are evaluated once, then the run is finished (nothing is checkpointed).
+    pub fn batch(config: BatchConfig, service: ServiceConfig) -> Result<Run> {
+        config.validate()?;
+        let search = Search::Batch {
+            config,
+            results: None,
+        };
+        Ok(Run::from_parts(search, service, Vec::new()))
     }
 
     pub fn resume(checkpoint: Checkpoint, service: ServiceConfig) -> Result<Run> {
         if let Some(path) = &service.history {
             history::truncate_after(path, checkpoint.es.generation())?;
         }
+        let search = Search::Evolve {
+            config: checkpoint.run,
+            es: Box::new(checkpoint.es),
+        };
         Ok(Run::from_parts(
-            checkpoint.run,
+            search,
             service,
-            checkpoint.es,
             checkpoint.best_per_generation,
         ))
     }
 
-    fn from_parts(config: RunConfig, service: ServiceConfig, es: CmaEs, best: Vec<f64>) -> Run {
-        let evaluations_at_start = es.evaluations();
+    fn from_parts(search: Search, service: ServiceConfig, best: Vec<f64>) -> Run {
+        let evaluations_at_start = search.evaluations();
+        let evolving = matches!(search, Search::Evolve { .. });
         let mut run = Run {
-            writer: service.checkpoint.as_ref().map(|_| CheckpointWriter::new()),
-            config,
+            writer: (evolving && service.checkpoint.is_some()).then(CheckpointWriter::new),
             service,
-            finished: es.stopped().cloned(),
-            es,
+            finished: search.es().and_then(|es| es.stopped().cloned()),
+            search,
             generation: None,
             tasks: HashMap::new(),
             next_task_id: 1,
@@ -127,25 +146,44 @@ impl Run {
             self.generation = None;
             return;
         }
-        match self.es.ask() {
-            Ok(candidates) => {
-                let index = self.es.generation();
-                let seeds = episode_seeds(
-                    self.config.episode_seed,
-                    index,
-                    self.config.episodes_per_candidate,
-                );
-                self.generation = Some(Generation::new(index, candidates, seeds));
-            }
-            Err(e) => {
-                self.finished = Some(Termination::External(format!("ask failed: {e}")));
+        match self.search.next_generation() {
+            Ok(g) => self.generation = Some(g),
+            Err(t) => {
+                self.finished = Some(t);
                 self.generation = None;
             }
         }
     }
 
-    pub fn es(&self) -> &CmaEs {
-        &self.es
+    /// The optimiser (None for a batch).
+    pub fn es(&self) -> Option<&CmaEs> {
+        self.search.es()
+    }
+
+    /// Generations completed.
+    pub fn generations(&self) -> u64 {
+        self.search.generation()
+    }
+
+    /// A batch's results, every task's episodes in task order, once all are in.
+    pub fn batch_results(&self) -> Option<&[Vec<EpisodeStats>]> {
+        match &self.search {
+            Search::Batch { results, .. } => results.as_deref(),
+            Search::Evolve { .. } => None,
+        }
+    }
+
+    /// What a joining worker is told about the run.
+    pub fn welcome(&self, bundle_sha256: &str) -> Welcome {
+        Welcome {
+            protocol_version: proto::PROTOCOL_VERSION,
+            run_id: self.search.run_id().to_string(),
+            objective: self.search.objective().to_string(),
+            dimension: self.search.dimension() as u32,
+            episodes_per_candidate: self.search.episodes_per_candidate() as u32,
+            bundle_sha256: bundle_sha256.to_string(),
+            lease_seconds: self.service.lease.as_secs_f64(),
+        }
     }
     pub fn finished(&self) -> Option<&Termination> {
         self.finished.as_ref()
@@ -243,11 +281,11 @@ impl Run {
             self.counters.tasks_issued += 1;
             out.push(Task {
                 task_id,
-                run_id: self.config.run_id.clone(),
+                run_id: self.search.run_id().to_string(),
                 generation: generation.index,
                 candidate: candidate as u32,
                 parameters: generation.candidates[candidate].clone(),
-                episode_seeds: generation.seeds.clone(),
+                episode_seeds: generation.seeds[candidate].clone(),
             });
         }
         let unissued = generation
@@ -361,7 +399,7 @@ impl Run {
                 result.task_id, result.generation, result.candidate
             ));
         }
-        if let Err(reason) = validate_episodes(result, &generation.seeds) {
+        if let Err(reason) = validate_episodes(result, &generation.seeds[candidate]) {
             return Outcome::Rejected(reason);
         }
         if generation.results[candidate].is_some() {
@@ -392,22 +430,24 @@ impl Run {
     fn complete_generation(&mut self) -> Result<()> {
         let generation = self.generation.take().expect("checked by caller");
         let fitness = generation.fitness().expect("all results are in");
-        let told = self.es.tell(&fitness);
-        let maximize = self.config.cma.direction == Direction::Maximize;
+        let maximize = self.search.maximize();
         let (best, mean, median, worst) = history::summarise(&fitness, maximize);
+        let seconds = generation.started.elapsed().as_secs_f64();
+        self.finished = self.search.tell(generation, &fitness);
         self.best_per_generation.push(best);
+        let es = self.search.es();
         let record = GenerationRecord {
-            generation: self.es.generation(),
-            evaluations: self.es.evaluations(),
+            generation: self.search.generation(),
+            evaluations: self.search.evaluations(),
             population: fitness.len(),
             best,
             mean,
             median,
             worst,
-            best_ever: self.es.best().map_or(best, |b| b.1),
-            sigma: self.es.sigma(),
-            restarts: self.es.restarts(),
-            seconds: generation.started.elapsed().as_secs_f64(),
+            best_ever: es.and_then(|es| es.best()).map_or(best, |b| b.1),
+            sigma: es.map_or(0.0, |es| es.sigma()),
+            restarts: es.map_or(0, |es| es.restarts()),
+            seconds,
         };
         tracing::info!(
             generation = record.generation,
@@ -417,14 +457,19 @@ impl Run {
             seconds = record.seconds,
             "generation complete"
         );
-        match told {
-            Ok(Some(t)) => self.finished = Some(t),
-            Ok(None) => {}
-            Err(e) => self.finished = Some(Termination::External(format!("tell failed: {e}"))),
-        }
         if let Some(t) = &self.finished {
             tracing::info!(termination = %t, generations = record.generation, "run finished");
         }
+        if es.is_some() {
+            self.record(&record, maximize)?;
+        }
+        self.last = Some(record);
+        self.start_generation();
+        Ok(())
+    }
+
+    /// An evolution's generation goes to the checkpoint, the history and the plot.
+    fn record(&self, record: &GenerationRecord, maximize: bool) -> Result<()> {
         let due = record
             .generation
             .is_multiple_of(self.service.checkpoint_every.max(1));
@@ -436,7 +481,7 @@ impl Run {
             self.queue_checkpoint()?;
         }
         if let Some(path) = &self.service.history {
-            history::append(path, &record)?;
+            history::append(path, record)?;
         }
         if let Some(path) = &self.service.plot {
             let every = self.service.plot_every.max(1);
@@ -445,20 +490,20 @@ impl Run {
                 tracing::warn!(error = %e, "could not draw the fitness plot");
             }
         }
-        self.last = Some(record);
-        self.start_generation();
         Ok(())
     }
 
     /// Hands the current state to the checkpoint writer (written in the background).
     /// A partial generation need not be saved: after a resume it is redone identically.
     fn queue_checkpoint(&self) -> Result<()> {
-        let (Some(path), Some(writer)) = (&self.service.checkpoint, &self.writer) else {
+        let (Some(path), Some(writer), Search::Evolve { config, es }) =
+            (&self.service.checkpoint, &self.writer, &self.search)
+        else {
             return Ok(());
         };
         let cp = Checkpoint::new(
-            self.config.clone(),
-            self.es.clone(),
+            config.clone(),
+            (**es).clone(),
             self.best_per_generation.clone(),
         );
         writer.submit(path, cp)
@@ -484,22 +529,30 @@ impl Run {
     pub fn status(&self) -> StatusReply {
         let elapsed = self.started.elapsed().as_secs_f64().max(1e-9);
         let last = self.last.as_ref();
+        let es = self.search.es();
+        // A batch is one long generation: its progress is the tasks done so far.
+        let partial = match (&self.search, &self.generation) {
+            (Search::Batch { .. }, Some(g)) => (g.results.len() - g.remaining) as u64,
+            _ => 0,
+        };
+        let evaluations = self.search.evaluations() + partial;
         StatusReply {
-            run_id: self.config.run_id.clone(),
-            objective: self.config.objective.clone(),
-            dimension: self.config.dimension() as u32,
-            population: self.es.population_size() as u32,
-            generation: self.es.generation(),
+            run_id: self.search.run_id().to_string(),
+            objective: self.search.objective().to_string(),
+            dimension: self.search.dimension() as u32,
+            population: self.search.population() as u32,
+            generation: self.search.generation(),
             best_fitness: last.map_or(f64::NAN, |r| r.best),
             mean_fitness: last.map_or(f64::NAN, |r| r.mean),
             median_fitness: last.map_or(f64::NAN, |r| r.median),
-            best_ever_fitness: self.es.best().map_or(f64::NAN, |b| b.1),
-            sigma: self.es.sigma(),
+            best_ever_fitness: es
+                .and_then(|es| es.best())
+                .map_or(last.map_or(f64::NAN, |r| r.best), |b| b.1),
+            sigma: es.map_or(f64::NAN, |es| es.sigma()),
             workers_connected: self.workers.len() as u32,
-            evaluations_per_second: (self.es.evaluations() - self.evaluations_at_start) as f64
-                / elapsed,
+            evaluations_per_second: (evaluations - self.evaluations_at_start) as f64 / elapsed,
             tasks_in_flight: self.generation.as_ref().map_or(0, |g| g.in_flight()) as u32,
-            evaluations: self.es.evaluations(),
+            evaluations,
             results_rejected: self.counters.results_rejected,
             results_duplicate: self.counters.results_duplicate,
             tasks_reissued: self.counters.tasks_reissued,
@@ -508,12 +561,8 @@ impl Run {
                 .finished
                 .as_ref()
                 .map_or(String::new(), |t| t.name().to_string()),
-            restarts: self.es.restarts(),
+            restarts: es.map_or(0, |es| es.restarts()),
         }
-    }
-
-    pub fn lease(&self) -> Duration {
-        self.service.lease
     }
 }
 
@@ -585,5 +634,91 @@ mod tests {
         let (tasks, nudge) = r.next_tasks(a);
         assert_eq!((tasks.len(), nudge), (1, false));
         assert_eq!(r.next_tasks(b).0.len(), 0);
+    }
+
+    fn result_for(task: &Task, value: f64) -> TaskResult {
+        TaskResult {
+            task_id: task.task_id,
+            generation: task.generation,
+            candidate: task.candidate,
+            mean_return: value,
+            episodes: task
+                .episode_seeds
+                .iter()
+                .map(|&seed| EpisodeStats {
+                    seed,
+                    episode_return: value,
+                    steps: 1,
+                    ..Default::default()
+                })
+                .collect(),
+            wall_seconds: 0.0,
+        }
+    }
+
+    #[test]
+    fn a_batch_hands_out_each_tasks_own_episodes_and_keeps_results_in_task_order() {
+        use crate::service::search::{BATCH_COMPLETE, BatchTask};
+        let tasks = (0..3)
+            .map(|i| BatchTask {
+                parameters: vec![i as f64; 2],
+                episode_seeds: (0..=i).map(|k| 10 * i + k).collect(),
+            })
+            .collect();
+        let batch = BatchConfig {
+            run_id: "b".into(),
+            objective: "anything".into(),
+            tasks,
+        };
+        let mut r = Run::batch(batch, ServiceConfig::default()).unwrap();
+        assert_eq!(r.welcome("").episodes_per_candidate, 3);
+        let w = r.join("w", 3, 0).unwrap();
+        let (issued, _) = r.next_tasks(w);
+        assert_eq!(issued.len(), 3);
+        assert_eq!(issued[2].episode_seeds, vec![20, 21, 22]);
+        // Another task's seeds are not this task's episodes.
+        let mut wrong = result_for(&issued[1], 1.0);
+        wrong.episodes[0].seed = 0;
+        assert!(matches!(r.submit(w, &wrong).unwrap(), Outcome::Rejected(_)));
+        for t in issued.iter().rev() {
+            assert_eq!(
+                r.submit(w, &result_for(t, t.candidate as f64)).unwrap(),
+                Outcome::Accepted
+            );
+        }
+        // The rejected task went back to the pool and is handed out again.
+        let (again, _) = r.next_tasks(w);
+        assert!(again.is_empty(), "task 1 was accepted after its rejection");
+        assert_eq!(r.finished().map(|t| t.name()), Some(BATCH_COMPLETE));
+        let results = r.batch_results().unwrap();
+        let seeds: Vec<Vec<u64>> = results
+            .iter()
+            .map(|eps| eps.iter().map(|e| e.seed).collect())
+            .collect();
+        assert_eq!(seeds, vec![vec![0], vec![10, 11], vec![20, 21, 22]]);
+        assert_eq!(results[2][0].episode_return, 2.0);
+        assert_eq!(r.status().evaluations, 3);
+    }
+
+    #[test]
+    fn a_batch_without_tasks_or_with_uneven_vectors_is_refused() {
+        use crate::service::search::BatchTask;
+        let task = |n: usize| BatchTask {
+            parameters: vec![0.0; n],
+            episode_seeds: vec![1],
+        };
+        let batch = |tasks| BatchConfig {
+            run_id: "b".into(),
+            objective: "o".into(),
+            tasks,
+        };
+        let e = Run::batch(batch(vec![]), ServiceConfig::default())
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("no tasks"), "{e}");
+        let e = Run::batch(batch(vec![task(2), task(3)]), ServiceConfig::default())
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("task 1 has 3 parameters"), "{e}");
     }
 }

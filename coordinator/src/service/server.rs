@@ -6,14 +6,15 @@ use super::checkpoint::Checkpoint;
 use super::config::{RunConfig, ServiceConfig};
 use super::generation::WorkerKey;
 use super::run::{Outcome, Run};
+use super::search::BatchConfig;
 use crate::cmaes::{CmaEs, Termination};
 use anyhow::{Context, Result, anyhow};
 use proto::coordinator_message::Kind as Out;
 use proto::evolution_server::{Evolution, EvolutionServer};
 use proto::worker_message::Kind as In;
 use proto::{
-    BundleChunk, BundleRequest, CoordinatorMessage, Hello, Rejection, RunFinished, StatusReply,
-    StatusRequest, Welcome, WorkerMessage,
+    BundleChunk, BundleRequest, CoordinatorMessage, EpisodeStats, Hello, Rejection, RunFinished,
+    StatusReply, StatusRequest, WorkerMessage,
 };
 use std::net::SocketAddr;
 use std::path::Path;
@@ -132,16 +133,7 @@ impl Evolution for EvolutionService {
             let key = run
                 .join(&hello.worker_id, concurrency, prefetch)
                 .map_err(Status::resource_exhausted)?;
-            let welcome = Welcome {
-                protocol_version: proto::PROTOCOL_VERSION,
-                run_id: run.config.run_id.clone(),
-                objective: run.config.objective.clone(),
-                dimension: run.config.dimension() as u32,
-                episodes_per_candidate: run.config.episodes_per_candidate as u32,
-                bundle_sha256: hello.bundle_sha256.clone(),
-                lease_seconds: run.lease().as_secs_f64(),
-            };
-            (key, welcome)
+            (key, run.welcome(&hello.bundle_sha256))
         };
         tracing::info!(worker = %hello.worker_id, version = %hello.worker_version, concurrency, "worker joined");
         let (tx, rx) = mpsc::channel(concurrency + 8);
@@ -243,7 +235,7 @@ async fn serve_worker(
             }
         }
         if let Some(t) = finished {
-            let generations = shared.lock().es().generation();
+            let generations = shared.lock().generations();
             let _ = tx
                 .send(message(Out::Finished(RunFinished {
                     generations,
@@ -257,9 +249,9 @@ async fn serve_worker(
                 Ok(Some(WorkerMessage { kind: Some(In::Result(result)) })) => {
                     let (outcome, advanced) = {
                         let mut run = shared.lock();
-                        let before = run.es().generation();
+                        let before = run.generations();
                         let outcome = run.submit(key, &result);
-                        let advanced = run.es().generation() != before || run.finished().is_some();
+                        let advanced = run.generations() != before || run.finished().is_some();
                         (outcome, advanced)
                     };
                     match outcome {
@@ -342,6 +334,12 @@ impl Coordinator {
     /// Starts a fresh run and serves it.
     pub async fn start(run: RunConfig, config: ServiceConfig) -> Result<Coordinator> {
         let run = Run::new(run, config.clone())?;
+        Coordinator::serve(run, config).await
+    }
+
+    /// Serves a batch: its tasks are evaluated once; [`Coordinator::wait_batch`] returns them.
+    pub async fn start_batch(batch: BatchConfig, config: ServiceConfig) -> Result<Coordinator> {
+        let run = Run::batch(batch, config.clone())?;
         Coordinator::serve(run, config).await
     }
 
@@ -447,9 +445,9 @@ impl Coordinator {
         self.shared.lock().status()
     }
 
-    /// A copy of the optimiser's current state.
-    pub fn state(&self) -> CmaEs {
-        self.shared.lock().es().clone()
+    /// A copy of the optimiser's current state (None for a batch).
+    pub fn state(&self) -> Option<CmaEs> {
+        self.shared.lock().es().cloned()
     }
 
     /// Waits until the run finishes (a termination criterion, or an error).
@@ -465,7 +463,22 @@ impl Coordinator {
     /// Waits for the run to finish, then stops serving.
     pub async fn wait(self) -> Result<RunSummary> {
         self.finished().await;
-        self.close().await
+        summary(&*self.close().await?)
+    }
+
+    /// Waits for a batch to finish, then stops serving; every task's episodes, in task order.
+    pub async fn wait_batch(self) -> Result<Vec<Vec<EpisodeStats>>> {
+        self.finished().await;
+        let shared = self.close().await?;
+        let run = shared.lock();
+        match run.batch_results() {
+            Some(r) => Ok(r.to_vec()),
+            None if run.es().is_some() => Err(anyhow!("wait_batch called on an evolution run")),
+            None => Err(anyhow!(
+                "the batch ended before every task had a result ({})",
+                run.finished().map_or("stopped", |t| t.name())
+            )),
+        }
     }
 
     /// Stops now (as on SIGTERM): checkpoints the last completed generation, closes every
@@ -480,10 +493,11 @@ impl Coordinator {
             }
         }
         self.shared.bump();
-        self.close().await
+        summary(&*self.close().await?)
     }
 
-    async fn close(self) -> Result<RunSummary> {
+    /// Stops serving once every stream has been told the run is over; the run's final state.
+    async fn close(self) -> Result<Arc<Shared>> {
         self.health
             .set_not_serving::<EvolutionServer<EvolutionService>>()
             .await;
@@ -515,17 +529,25 @@ impl Coordinator {
             return Err(anyhow!(e));
         }
         served.context("server task")?.context("serving gRPC")?;
-        let run = self.shared.lock();
-        let es = run.es().clone();
-        Ok(RunSummary {
-            termination: run
-                .finished()
-                .cloned()
-                .unwrap_or_else(|| Termination::External("stopped".into())),
-            generations: es.generation(),
-            evaluations: es.evaluations(),
-            best: es.best().map(|(x, f)| (x.to_vec(), f)),
-            state: es,
-        })
+        Ok(self.shared)
     }
+}
+
+/// How an evolution ended.
+fn summary(shared: &Shared) -> Result<RunSummary> {
+    let run = shared.lock();
+    let es = run
+        .es()
+        .cloned()
+        .context("a batch has no evolution summary (use wait_batch)")?;
+    Ok(RunSummary {
+        termination: run
+            .finished()
+            .cloned()
+            .unwrap_or_else(|| Termination::External("stopped".into())),
+        generations: es.generation(),
+        evaluations: es.evaluations(),
+        best: es.best().map(|(x, f)| (x.to_vec(), f)),
+        state: es,
+    })
 }

@@ -65,8 +65,25 @@ enum Command {
         /// Conditions (default: all four).
         #[arg(long, value_delimiter = ',')]
         conditions: Vec<Condition>,
+        /// Episode-driving threads here (without --serve).
         #[arg(long, default_value_t = 2)]
         threads: usize,
+        /// Episodes driven together in lockstep; with --serve, the episodes of one task.
+        #[arg(long, default_value_t = 25, value_parser = clap::value_parser!(u32).range(1..))]
+        batch: u32,
+        /// Serve the episodes to driving workers on this address (e.g. 0.0.0.0:50052) instead
+        /// of driving them all here: `worker run --connect http://HOST:PORT` joins, fetching
+        /// the bundle; the report is the same as a local evaluation's.
+        #[arg(long)]
+        serve: Option<std::net::SocketAddr>,
+        /// With --serve: driving workers in this process, beside those that connect.
+        #[arg(long, default_value_t = 0)]
+        local_workers: usize,
+        /// With --serve: the variable holding the token workers must present.
+        #[arg(long, default_value = "COORDINATOR_TOKEN")]
+        token_env: String,
+        #[arg(long)]
+        token_file: Option<PathBuf>,
         #[arg(long, default_value = "report")]
         out: PathBuf,
     },
@@ -143,14 +160,19 @@ fn run(cli: Cli) -> Result<()> {
             })
         }
         Command::Evaluate {
-            bundle,
+            bundle: bundle_dir,
             controller,
             tasks,
             conditions,
             threads,
+            batch,
+            serve,
+            local_workers,
+            token_env,
+            token_file,
             out,
         } => {
-            let bundle = Arc::new(Bundle::load(&bundle)?);
+            let bundle = Arc::new(Bundle::load(&bundle_dir)?);
             let best: BestController = model::read_json(&controller)?;
             let params: Vec<f32> = best.parameters.iter().map(|&v| v as f32).collect();
             let conditions = if conditions.is_empty() {
@@ -161,12 +183,35 @@ fn run(cli: Cli) -> Result<()> {
             let opts = EvaluationOptions {
                 tasks,
                 conditions,
-                batch: 25,
+                batch: batch as usize,
                 threads,
             };
-            let eval = evaluate::evaluate(&bundle, &params, &opts, |d, n| {
-                eprintln!("evaluated {d}/{n} episodes")
-            })?;
+            let progress = |d, n| eprintln!("evaluated {d}/{n} episodes");
+            let eval = match serve {
+                None => evaluate::evaluate(&bundle, &params, &opts, progress)?,
+                Some(listen) => {
+                    let service = coordinator::ServiceConfig {
+                        listen,
+                        token: coordinator::service::auth::load_token(
+                            &token_env,
+                            token_file.as_deref(),
+                        )?,
+                        bundle: Some(bundle_dir.clone()),
+                        ..coordinator::ServiceConfig::default()
+                    };
+                    let rt = tokio::runtime::Builder::new_multi_thread()
+                        .enable_all()
+                        .build()?;
+                    rt.block_on(evaluate::distributed::evaluate_over_workers(
+                        &bundle,
+                        &params,
+                        &opts,
+                        service,
+                        local_workers,
+                        progress,
+                    ))?
+                }
+            };
             eval.write(&out)?;
             evaluate::write_gifs(&bundle, &params, &eval, &out)?;
             println!("{}", eval.markdown());

@@ -1,5 +1,8 @@
 //! The paper's evaluation: a controller on the CoRL2017 benchmark, with the paper's numbers
-//! side by side. Every figure in the tables is computed from the episodes driven here.
+//! side by side. Every figure in the tables is computed from the episodes as driven, here or by
+//! the workers of a coordinator ([`distributed`]).
+
+pub mod distributed;
 
 use crate::fitness::EpisodePlan;
 use crate::rollout::{self, Driven};
@@ -7,6 +10,7 @@ use anyhow::{Context, Result};
 use model::Bundle;
 use serde::{Deserialize, Serialize};
 use sim::benchmark::{self, BenchmarkEpisode, Condition, ConditionResult, Task};
+use sim::geom::Vec2;
 use sim::{EpisodeSummary, RewardConfig, picture};
 use std::fmt::Write as _;
 use std::path::Path;
@@ -48,7 +52,7 @@ pub struct EpisodeRecord {
     pub summary: EpisodeSummary,
     /// Where the car went, for the bird's-eye pictures (not written to JSON).
     #[serde(skip)]
-    pub trajectory: Vec<sim::geom::Vec2>,
+    pub trajectory: Vec<Vec2>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -57,22 +61,14 @@ pub struct Evaluation {
     pub episodes: Vec<EpisodeRecord>,
 }
 
-/// Drives every episode of every task x condition with one controller.
+/// Drives every episode of every task x condition with one controller, here.
 pub fn evaluate(
     bundle: &Arc<Bundle>,
     params: &[f32],
     opts: &EvaluationOptions,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Evaluation> {
-    let all: Vec<BenchmarkEpisode> = opts
-        .tasks
-        .iter()
-        .flat_map(|&t| {
-            opts.conditions
-                .iter()
-                .flat_map(move |&c| benchmark::episodes(t, c))
-        })
-        .collect();
+    let all = opts.episodes();
     let chunks: Vec<&[BenchmarkEpisode]> = all.chunks(opts.batch.max(1)).collect();
     let mut driven: Vec<Option<Vec<Driven>>> = vec![None; chunks.len()];
     let mut done = 0;
@@ -99,30 +95,29 @@ pub fn evaluate(
         }
         progress(done, all.len());
     }
-    let episodes: Vec<EpisodeRecord> = all
-        .iter()
-        .zip(driven.into_iter().flatten().flatten())
-        .map(|(e, d)| EpisodeRecord {
-            episode: *e,
-            summary: d.summary,
-            trajectory: d.trajectory,
-        })
-        .collect();
-    let mut results = Vec::new();
-    for &t in &opts.tasks {
-        for &c in &opts.conditions {
-            let eps: Vec<_> = episodes
-                .iter()
-                .filter(|r| r.episode.task == t && r.episode.condition == c)
-                .map(|r| (r.episode, r.summary.clone()))
-                .collect();
-            results.push(ConditionResult::from_episodes(t, c, &eps));
-        }
-    }
-    Ok(Evaluation { results, episodes })
+    let driven = driven
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|d| (d.summary, d.trajectory));
+    Ok(Evaluation::from_driven(opts, &all, driven))
 }
 
-fn plan(e: &BenchmarkEpisode) -> EpisodePlan {
+impl EvaluationOptions {
+    /// Every episode to drive, task by task and condition by condition.
+    pub fn episodes(&self) -> Vec<BenchmarkEpisode> {
+        self.tasks
+            .iter()
+            .flat_map(|&t| {
+                self.conditions
+                    .iter()
+                    .flat_map(move |&c| benchmark::episodes(t, c))
+            })
+            .collect()
+    }
+}
+
+pub(crate) fn plan(e: &BenchmarkEpisode) -> EpisodePlan {
     EpisodePlan {
         town: e.condition.town(),
         weather: e.weather,
@@ -142,6 +137,35 @@ fn drive_chunk(
 }
 
 impl Evaluation {
+    /// The tables, from each episode of `all` as driven (its summary and path, in that order).
+    pub fn from_driven(
+        opts: &EvaluationOptions,
+        all: &[BenchmarkEpisode],
+        driven: impl IntoIterator<Item = (EpisodeSummary, Vec<Vec2>)>,
+    ) -> Evaluation {
+        let episodes: Vec<EpisodeRecord> = all
+            .iter()
+            .zip(driven)
+            .map(|(e, (summary, trajectory))| EpisodeRecord {
+                episode: *e,
+                summary,
+                trajectory,
+            })
+            .collect();
+        let mut results = Vec::new();
+        for &t in &opts.tasks {
+            for &c in &opts.conditions {
+                let eps: Vec<_> = episodes
+                    .iter()
+                    .filter(|r| r.episode.task == t && r.episode.condition == c)
+                    .map(|r| (r.episode, r.summary.clone()))
+                    .collect();
+                results.push(ConditionResult::from_episodes(t, c, &eps));
+            }
+        }
+        Evaluation { results, episodes }
+    }
+
     /// The paper's table for the Straight task: its baselines and its result beside ours.
     pub fn paper_table(&self) -> String {
         let mut s = String::from(
