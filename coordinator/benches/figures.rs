@@ -162,13 +162,23 @@ fn run_config(generations: u64) -> RunConfig {
     }
 }
 
-/// Seconds to run `generations` through the service with `workers` in-process workers.
+/// How long a run through the service took.
+struct Served {
+    /// From the moment every worker is connected to the end.
+    seconds: f64,
+    /// From the end of generation 0 until the last generation is told (the streams' closing
+    /// not counted): generation 0 pays one-off costs (each connection's first messages, the
+    /// workers' evaluation threads starting) that a long run does not see again.
+    steady_seconds: f64,
+}
+
+/// Runs `generations` through the service with `workers` in-process workers.
 async fn through_service(
     generations: u64,
     workers: usize,
     concurrency: u32,
     delay: Duration,
-) -> f64 {
+) -> Served {
     let service = ServiceConfig {
         listen: "127.0.0.1:0".parse().unwrap(),
         max_message_bytes: 64 << 20,
@@ -191,13 +201,22 @@ async fn through_service(
         tokio::time::sleep(Duration::from_millis(1)).await;
     }
     let t = Instant::now();
+    while c.status().generation < 1 {
+        tokio::time::sleep(Duration::from_micros(200)).await;
+    }
+    let warm = Instant::now();
+    c.finished().await;
+    let steady_seconds = warm.elapsed().as_secs_f64();
     let summary = c.wait().await.unwrap();
-    let seconds = t.elapsed().as_secs_f64();
+    let served = Served {
+        seconds: t.elapsed().as_secs_f64(),
+        steady_seconds,
+    };
     assert_eq!(summary.generations, generations);
     for h in handles {
         h.await.unwrap().unwrap();
     }
-    seconds
+    served
 }
 
 /// CPU seconds (user + system) this process has used so far, from /proc (Linux only).
@@ -225,12 +244,16 @@ fn service(rt: &tokio::runtime::Runtime) {
         println!("coordinator_cpu_us_per_task_w8 {per_task:.0}");
     }
     for workers in [1usize, 2, 8, 64] {
-        let seconds = rt.block_on(through_service(generations, workers, 1, Duration::ZERO));
+        let seconds = rt
+            .block_on(through_service(generations, workers, 1, Duration::ZERO))
+            .seconds;
         let tasks = generations as f64 * 64.0;
         println!("coordinator_tasks_per_s_w{workers} {:.0}", tasks / seconds);
     }
     // The same with a deep pipeline per worker (8 tasks in flight each).
-    let seconds = rt.block_on(through_service(generations, 8, 8, Duration::ZERO));
+    let seconds = rt
+        .block_on(through_service(generations, 8, 8, Duration::ZERO))
+        .seconds;
     println!(
         "coordinator_tasks_per_s_w8_c8 {:.0}",
         generations as f64 * 64.0 / seconds
@@ -261,20 +284,30 @@ fn overhead(rt: &tokio::runtime::Runtime) {
     let (mut best_direct, mut best_served) = (f64::MAX, f64::MAX);
     for _ in 0..3 {
         best_direct = best_direct.min(direct());
-        best_served = best_served.min(rt.block_on(through_service(generations, 1, 1, delay)));
+        let served = rt.block_on(through_service(generations, 1, 1, delay));
+        best_served = best_served.min(served.seconds);
     }
     println!(
         "coordinator_overhead_pct_10ms {:.2}",
         (best_served - best_direct) / best_direct * 100.0
     );
-    // 64 evaluation slots, each 10 ms per task: how much of the time they spend evaluating.
+    // 64 evaluation slots: how much of the time they spend evaluating, from generation 1 on.
     // As 64 single-slot workers (64 streams), and as 8 workers of 8 slots (8 machines of 8
-    // cores). All of them share this machine's cores with the coordinator.
-    let generations = 20;
-    for (name, workers, slots) in [("w64", 64, 1), ("w8c8", 8, 8)] {
-        let served = rt.block_on(through_service(generations, workers, slots, delay));
-        let busy = generations as f64 * 0.010 / served * 100.0;
-        println!("coordinator_worker_busy_pct_{name}_10ms {busy:.1}");
+    // cores). All of them share this machine's cores with the coordinator, so the gap to 100%
+    // is the generation barrier (tell, ask, 64 tasks out) plus the simulated workers' own gRPC
+    // work. 100 ms tasks (a fraction of one driving episode) show how much of the gap is fixed.
+    for (ms, generations) in [(10u64, 41u64), (100, 11)] {
+        let delay = Duration::from_millis(ms);
+        let mut cases = vec![("w64", 64, 1)];
+        if ms == 10 {
+            cases.push(("w8c8", 8, 8));
+        }
+        for (name, workers, slots) in cases {
+            let served = rt.block_on(through_service(generations, workers, slots, delay));
+            let busy =
+                (generations - 1) as f64 * delay.as_secs_f64() / served.steady_seconds * 100.0;
+            println!("coordinator_worker_busy_pct_{name}_{ms}ms {busy:.1}");
+        }
     }
 }
 

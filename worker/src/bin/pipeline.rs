@@ -41,6 +41,10 @@ struct Cli {
     /// Epochs of V training (default: the preset's).
     #[arg(long, value_parser = at_least_one)]
     vae_epochs: Option<usize>,
+    /// Caps each training episode at this many steps (default: the preset's; the benchmark
+    /// never caps).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    max_steps: Option<u32>,
     /// The seed of every random draw of the run: data, training, evolution (default: the
     /// preset's).
     #[arg(long)]
@@ -95,6 +99,9 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.seed, cli.seed);
     set(&mut preset.sigma0, cli.sigma0);
     set(&mut preset.data_hours, cli.data_hours);
+    if cli.max_steps.is_some() {
+        preset.max_steps = cli.max_steps;
+    }
     preset.separable |= cli.separable;
     let dir = cli
         .dir
