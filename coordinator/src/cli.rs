@@ -141,6 +141,11 @@ pub struct ServeArgs {
     /// PNG of the best fitness per generation.
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    /// When the run finishes (not on SIGTERM), write the final CMA-ES mean and the best sample
+    /// here as JSON: {"parameters", "fitness", "best_sample", "generations"}, the file that
+    /// `worker evaluate --controller` reads.
+    #[arg(long)]
+    pub best: Option<PathBuf>,
     /// Serve Prometheus metrics at http://ADDR/metrics.
     #[arg(long)]
     pub metrics_listen: Option<SocketAddr>,
@@ -368,12 +373,15 @@ async fn serve(a: ServeArgs) -> Result<()> {
             Arc::new(BuiltinEvaluator::default()),
         )));
     }
-    let summary = tokio::select! {
-        _ = coordinator.finished() => coordinator.wait().await?,
-        reason = shutdown_signal() => coordinator.shutdown(reason).await?,
+    let (summary, finished) = tokio::select! {
+        _ = coordinator.finished() => (coordinator.wait().await?, true),
+        reason = shutdown_signal() => (coordinator.shutdown(reason).await?, false),
     };
     for l in locals {
         l.abort();
+    }
+    if let (Some(path), true) = (&a.best, finished) {
+        write_best(path, &summary)?;
     }
     let best = summary
         .best
@@ -384,6 +392,24 @@ async fn serve(a: ServeArgs) -> Result<()> {
         summary.termination, summary.generations, summary.evaluations
     );
     Ok(())
+}
+
+/// The run's outcome as a controller file: the final mean (what the distribution converged to)
+/// and the best single sample with its fitness.
+fn write_best(path: &std::path::Path, summary: &coordinator::RunSummary) -> Result<()> {
+    let (best_sample, fitness) = summary
+        .best
+        .clone()
+        .context("the run evaluated no candidate, so there is no best one to write")?;
+    let json = serde_json::json!({
+        "parameters": summary.state.mean(),
+        "fitness": fitness,
+        "best_sample": best_sample,
+        "generations": summary.generations,
+    });
+    let bytes = serde_json::to_vec_pretty(&json)?;
+    coordinator::service::checkpoint::write_atomic(path, &bytes)
+        .with_context(|| format!("writing --best {}", path.display()))
 }
 
 /// Resolves on SIGTERM or Ctrl-C, naming which.

@@ -85,8 +85,10 @@ fn sigterm_checkpoints_and_resume_finishes_the_run() {
         "--max-generations",
         "60",
     ];
+    let best = dir.join("best.json");
+    let best_s = best.to_str().unwrap();
     let mut args = run.to_vec();
-    args.extend_from_slice(&["--checkpoint", ckpt_s]);
+    args.extend_from_slice(&["--checkpoint", ckpt_s, "--best", best_s]);
     let (server, url) = serve(&args);
 
     // A separate worker process, slowed down so the run is still going when we stop it.
@@ -111,18 +113,34 @@ fn sigterm_checkpoints_and_resume_finishes_the_run() {
     let out = stdout_of(server);
     assert!(out.contains("finished: SIGTERM"), "{out}");
     assert!(Path::new(&ckpt).exists());
+    assert!(!best.exists(), "a stopped run has no final controller yet");
     let mut worker = worker;
     let _ = worker.kill();
     let _ = worker.wait();
 
     // The run's settings come from the checkpoint.
-    let args = ["--checkpoint", ckpt_s, "--resume", "--local-workers", "2"];
+    let args = [
+        "--checkpoint",
+        ckpt_s,
+        "--resume",
+        "--local-workers",
+        "2",
+        "--best",
+        best_s,
+    ];
     let (resumed, _) = serve(&args);
     let out = stdout_of(resumed);
     assert!(
         out.contains("finished: max_generations after 60 generations"),
         "{out}"
     );
+    let best: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&best).unwrap()).unwrap();
+    assert_eq!(best["generations"], 60);
+    assert_eq!(best["parameters"].as_array().unwrap().len(), 20);
+    assert_eq!(best["best_sample"].as_array().unwrap().len(), 20);
+    // Sphere from x0 = 1 in 20 dimensions starts at f = 20; 60 generations get well below.
+    assert!(best["fitness"].as_f64().unwrap() < 1.0, "{best}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

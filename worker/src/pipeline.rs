@@ -177,7 +177,7 @@ pub fn serve_command(dir: &Path, preset: &Preset) -> Result<String> {
     })?;
     let evo = dir.join("evolution-distributed");
     Ok(format!(
-        "coordinator serve --run-id {}-{} --objective '{}' --dimension {} --x0 0 --sigma0 {} --population {} --selection {}{} \\\n  --maximize --seed {} --episodes {} --episode-seed {} --max-generations {} \\\n  --bundle {} --checkpoint {} --history {} --plot {}",
+        "coordinator serve --run-id {}-{} --objective '{}' --dimension {} --x0 0 --sigma0 {} --population {} --selection {}{} \\\n  --maximize --seed {} --episodes {} --episode-seed {} --max-generations {} \\\n  --bundle {} --checkpoint {} --history {} --plot {} --best {}",
         preset.name,
         &bundle.hash()[..12],
         preset.driving().objective(),
@@ -198,6 +198,7 @@ pub fn serve_command(dir: &Path, preset: &Preset) -> Result<String> {
         evo.join("checkpoint.json").display(),
         evo.join("history.jsonl").display(),
         evo.join("fitness.png").display(),
+        evo.join("best.json").display(),
     ))
 }
 
@@ -441,6 +442,9 @@ pub struct BestController {
     pub fitness: f64,
     pub best_sample: Vec<f64>,
     pub generations: u64,
+    /// The model's hash; empty in a file written by `coordinator serve --best`, which knows
+    /// the bundle only by the SHA-256 of its files.
+    #[serde(default)]
     pub bundle_hash: String,
 }
 
