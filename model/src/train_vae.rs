@@ -26,6 +26,11 @@ pub struct VaeTrainOptions {
     pub val_fraction: f64,
     /// Shards held in memory at once; frames are shuffled across all of them.
     pub shuffle_shards: usize,
+    /// Colour jitter J: each training frame's red, green and blue are scaled by gains drawn
+    /// from [1 - J, 1], one per channel and frame, so that V learns lines and kerbs whatever
+    /// their tint (white lines can come out yellow, grey kerbs red). 0 trains on the frames as
+    /// recorded; held-out losses are always on the frames as recorded.
+    pub colour_jitter: f32,
 }
 
 impl Default for VaeTrainOptions {
@@ -39,6 +44,7 @@ impl Default for VaeTrainOptions {
             seed: 0,
             val_fraction: 0.1,
             shuffle_shards: 4,
+            colour_jitter: 0.0,
         }
     }
 }
@@ -177,6 +183,21 @@ pub fn check_frames(data: &Dataset, config: &VaeConfig) -> Result<()> {
 /// Trains V and writes `vae.json`, `vae.safetensors` and `train_state.json` into `out` after
 /// every epoch, with AdamW's state in `optimizer.safetensors`. With `resume`, continues from the
 /// checkpoint in `out`: weights, optimiser moments and epoch count.
+/// Copies of `frames` (interleaved RGB) with each frame's channels scaled by gains in
+/// [1 - amount, 1].
+fn jitter(frames: &[&[u8]], amount: f32, rng: &mut ChaCha8Rng) -> Vec<Vec<u8>> {
+    use rand::Rng;
+    frames
+        .iter()
+        .map(|f| {
+            let gain: [f32; 3] = std::array::from_fn(|_| 1.0 - amount * rng.random::<f32>());
+            f.chunks_exact(3)
+                .flat_map(|px| [0, 1, 2].map(|c| (px[c] as f32 * gain[c]).round() as u8))
+                .collect()
+        })
+        .collect()
+}
+
 pub fn train_vae(
     data: &Dataset,
     out: &Path,
@@ -211,8 +232,16 @@ pub fn train_vae(
     }
     let fb = config.frame_bytes();
     let train_rows: usize = train.iter().map(|&i| data.manifest.shards[i].rows).sum();
+    ensure!(
+        (0.0..1.0).contains(&opts.colour_jitter),
+        "colour jitter must be in [0, 1), got {}",
+        opts.colour_jitter
+    );
     for epoch in state.epochs_done..opts.epochs {
         let mut rng = ChaCha8Rng::seed_from_u64(opts.seed.wrapping_add(1 + epoch as u64));
+        // Its own stream, so that turning jitter on leaves the shuffle and z's noise as they were.
+        let mut jitter_rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x6a17_7e5d);
+        jitter_rng.set_stream(epoch as u64);
         let mut order = train.clone();
         order.shuffle(&mut rng);
         let pb = crate::progress::bar(
@@ -227,7 +256,13 @@ pub fn train_vae(
             let mut frames = frames_of(&buffers, fb);
             frames.shuffle(&mut rng);
             for batch in frames.chunks(opts.batch.max(1)) {
-                let l = trainer.step(batch, &mut rng)?;
+                let l = if opts.colour_jitter > 0.0 {
+                    let tinted = jitter(batch, opts.colour_jitter, &mut jitter_rng);
+                    let refs: Vec<&[u8]> = tinted.iter().map(Vec::as_slice).collect();
+                    trainer.step(&refs, &mut rng)?
+                } else {
+                    trainer.step(batch, &mut rng)?
+                };
                 loss_sum += l.total as f64;
                 batches += 1;
                 pb.inc(batch.len() as u64);
@@ -261,4 +296,29 @@ pub fn train_vae(
         crate::write_json(&state_path, &state)?;
     }
     Ok(state.history)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn jitter_scales_each_frames_channels_by_its_own_gains_within_the_range() {
+        let white = vec![200u8; 3 * 16];
+        let frames: Vec<&[u8]> = vec![&white, &white];
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let out = jitter(&frames, 0.8, &mut rng);
+        for f in &out {
+            // One gain per channel: every pixel of a frame is tinted alike.
+            assert!(f.chunks_exact(3).all(|px| px == &f[..3]));
+            assert!(
+                f[..3].iter().all(|&v| (40..=200).contains(&v)),
+                "{:?}",
+                &f[..3]
+            );
+        }
+        assert_ne!(out[0][..3], out[1][..3], "each frame draws its own gains");
+        let mut again = ChaCha8Rng::seed_from_u64(1);
+        assert_eq!(jitter(&frames, 0.8, &mut again), out, "seeded");
+    }
 }

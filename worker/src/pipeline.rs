@@ -50,6 +50,9 @@ pub struct Preset {
     pub data_hours: f64,
     pub vae_epochs: usize,
     pub vae_batch: usize,
+    /// V's colour jitter (`VaeTrainOptions::colour_jitter`).
+    #[serde(default)]
+    pub vae_colour_jitter: f32,
     pub memory_epochs: usize,
     pub memory_seq: usize,
     pub population: usize,
@@ -84,6 +87,7 @@ impl Preset {
             data_hours: 0.5,
             vae_epochs: 4,
             vae_batch: 32,
+            vae_colour_jitter: 0.0,
             memory_epochs: 10,
             memory_seq: 50,
             population: 16,
@@ -114,6 +118,7 @@ impl Preset {
             data_hours: 5.0,
             vae_epochs: 10,
             vae_batch: 32,
+            vae_colour_jitter: 0.0,
             memory_epochs: 20,
             memory_seq: 100,
             population: 64,
@@ -304,6 +309,7 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
             epochs: preset.vae_epochs,
             batch: preset.vae_batch,
             seed: preset.seed,
+            colour_jitter: preset.vae_colour_jitter,
             ..VaeTrainOptions::default()
         };
         let resume = run.path("vae").exists();

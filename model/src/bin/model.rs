@@ -87,6 +87,9 @@ enum Command {
         /// Shards held in memory at once and shuffled together.
         #[arg(long, default_value_t = 4)]
         shuffle_shards: usize,
+        /// Scale each training frame's channels by random gains in [1 - J, 1] (0: off).
+        #[arg(long, default_value_t = 0.0)]
+        colour_jitter: f32,
         /// Continue from the checkpoint in --out.
         #[arg(long)]
         resume: bool,
@@ -250,6 +253,7 @@ fn run(cli: Cli) -> Result<()> {
             seed,
             val_fraction,
             shuffle_shards,
+            colour_jitter,
             resume,
         } => {
             let data = Dataset::open(&data)?;
@@ -267,6 +271,7 @@ fn run(cli: Cli) -> Result<()> {
                 seed,
                 val_fraction,
                 shuffle_shards,
+                colour_jitter,
             };
             let h = train_vae(&data, &out, &config, &opts, resume)?;
             if let Some(last) = h.last() {

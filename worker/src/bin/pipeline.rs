@@ -38,6 +38,10 @@ struct Cli {
     /// Simulated hours of expert driving to collect (default: the preset's).
     #[arg(long, value_parser = positive)]
     data_hours: Option<f64>,
+    /// V's colour jitter J in [0, 1): training frames' channels scaled by random gains in
+    /// [1 - J, 1] (default: the preset's).
+    #[arg(long)]
+    vae_colour_jitter: Option<f32>,
     /// Epochs of V training (default: the preset's).
     #[arg(long, value_parser = at_least_one)]
     vae_epochs: Option<usize>,
@@ -96,6 +100,7 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.population, cli.population);
     set(&mut preset.episodes_per_candidate, cli.episodes);
     set(&mut preset.vae_epochs, cli.vae_epochs);
+    set(&mut preset.vae_colour_jitter, cli.vae_colour_jitter);
     set(&mut preset.seed, cli.seed);
     set(&mut preset.sigma0, cli.sigma0);
     set(&mut preset.data_hours, cli.data_hours);
