@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The docker-compose demo: build the images, prepare a small bundle in the run volume if there
 # is none, bring up one coordinator and N driving workers, run a short evolution to the end,
-# print the results table and the wall time of each stage, and tear the stack down.
+# print its table, evaluate the evolved controller on CoRL2017 spread over N eval-workers and
+# print the paper's table, then the wall time of each stage, and tear the stack down.
 #
 #   bash deploy/demo.sh                 full multi-stage image build (deploy/Dockerfile)
 #   bash deploy/demo.sh --host          images from this machine's release binaries (fast)
@@ -11,7 +12,8 @@
 #     bash deploy/demo.sh --no-build      images already built (any tag)
 #
 # Environment: WORKERS (2), GENERATIONS (3), POPULATION (8), EPISODES (2), GRPC_PORT (50051),
-# METRICS_PORT (9100), TIMEOUT (seconds for the evolution, 900).
+# METRICS_PORT (9100), TIMEOUT (seconds for the evolution, and again for the evaluation, 900),
+# EVAL_CONDITIONS (all four), EVAL_BATCH (episodes per evaluation task, 10).
 set -euo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
 build_mode=full
@@ -51,8 +53,8 @@ stage() { # stage NAME COMMAND...: runs it and records its wall time
 
 teardown() {
   echo "== teardown"
-  if [ "$clean" = 1 ]; then compose down -v --remove-orphans >/dev/null 2>&1 || true
-  else compose down --remove-orphans >/dev/null 2>&1 || true; fi
+  if [ "$clean" = 1 ]; then compose --profile evaluate down -v --remove-orphans >/dev/null 2>&1 || true
+  else compose --profile evaluate down --remove-orphans >/dev/null 2>&1 || true; fi
 }
 trap teardown EXIT
 
@@ -115,11 +117,26 @@ results() {
   echo
 }
 
+evaluation() {
+  compose --profile evaluate up -d --scale "eval-worker=$WORKERS" evaluator eval-worker >/dev/null 2>&1 \
+    || compose --profile evaluate up -d --scale "eval-worker=$WORKERS" evaluator eval-worker
+  local cid; cid=$(compose --profile evaluate ps -q evaluator)
+  echo "  evaluator $(echo "$cid" | cut -c1-12), $WORKERS eval-workers"
+  local code
+  code=$(timeout "$TIMEOUT" docker wait "$cid") || { echo "demo: the evaluation did not end within $TIMEOUT s" >&2; compose --profile evaluate logs --tail 30 >&2; exit 1; }
+  [ "$code" = 0 ] || { echo "demo: the evaluator exited with $code" >&2; compose --profile evaluate logs --tail 30 >&2; exit 1; }
+  echo
+  echo "CoRL2017 Straight, the evolved controller (the evolution's final mean), driven by the eval-workers:"
+  echo
+  in_volume sed -n '/^## Success rate/,/^## Per task/p' /data/report/results.md | sed '1d;$d'
+}
+
 t_all=$(date +%s.%N)
 stage images images
 stage bundle bundle
 stage evolution evolution
 stage results results
+stage evaluation evaluation
 teardown
 trap - EXIT
 echo

@@ -32,6 +32,7 @@ services:
       - --checkpoint=/data/evolution/checkpoint
       - --history=/data/evolution/history.jsonl
       - --plot=/data/evolution/fitness.png
+      - --best=/data/evolution/best.json
       - --lease-seconds=${LEASE_SECONDS:-120}
     volumes:
       - rundir:/data
@@ -55,6 +56,37 @@ services:
         condition: service_healthy
     networks: [ evolution ]
     # Exit 0 = the run finished; a failure (e.g. the coordinator restarting) starts it again.
+    restart: on-failure
+    cpus: 1.0
+
+  # The CoRL2017 evaluation of the evolved controller, spread over eval-workers (profile
+  # `evaluate`; deploy/demo.sh starts it once the evolution has ended):
+  #   docker compose -p driving -f deploy/docker-compose.yml --profile evaluate up -d --scale eval-worker=4
+  evaluator:
+    image: ${WORKER_IMAGE:-driving-worker:latest}
+    profiles: [ "evaluate" ]
+    env_file: [ "${TOKEN_ENV_FILE:-token.env}" ]
+    command:
+      - evaluate
+      - --bundle=/data/bundle
+      - --controller=/data/evolution/best.json
+      - --serve=0.0.0.0:50052
+      - --batch=${EVAL_BATCH:-10}
+      - --conditions=${EVAL_CONDITIONS:-training,new-weather,new-town,new-town-weather}
+      - --out=/data/report
+    volumes:
+      - rundir:/data
+    networks: [ evolution ]
+    restart: "no"
+
+  eval-worker:
+    image: ${WORKER_IMAGE:-driving-worker:latest}
+    profiles: [ "evaluate" ]
+    env_file: [ "${TOKEN_ENV_FILE:-token.env}" ]
+    # Retries with backoff until the evaluator listens; exits 0 when the batch is done.
+    command: [ "run", "--connect", "http://evaluator:50052", "--bundle-cache", "/home/app/bundle", "--threads", "1" ]
+    depends_on: [ evaluator ]
+    networks: [ evolution ]
     restart: on-failure
     cpus: 1.0
 
