@@ -32,17 +32,17 @@ impl Episodes {
     }
 }
 
-/// `n` driving workers in this process for the coordinator at `url`, holding `bundle` (whose
-/// files hash to `bundle_sha256`); they end when its run does.
+/// `n` driving workers in this process for the coordinator `connect` names, holding `bundle`
+/// (whose files hash to `bundle_sha256`); they end when its run does.
 pub fn spawn_local_workers(
-    url: &str,
+    connect: &ConnectOptions,
     bundle_sha256: &str,
     bundle: &Arc<Bundle>,
     n: usize,
 ) -> Vec<JoinHandle<Result<WorkerReport>>> {
     (0..n)
         .map(|i| {
-            let mut w = WorkerOptions::new(ConnectOptions::new(url), format!("local-{i}"));
+            let mut w = WorkerOptions::new(connect.clone(), format!("local-{i}"));
             w.bundle_sha256 = bundle_sha256.to_string();
             tokio::spawn(run_worker(
                 w,

@@ -23,6 +23,7 @@ use crate::evaluate::{self, EvaluationOptions};
 use crate::evaluator::spawn_local_workers;
 use crate::fitness::DrivingConfig;
 use anyhow::{Context, Result, bail, ensure};
+use coordinator::client::ConnectOptions;
 use coordinator::{
     Coordinator, Direction, Options, RunConfig, Selection, ServiceConfig, StopCriteria,
 };
@@ -507,7 +508,8 @@ fn evolve(
         } else {
             Coordinator::start(run, service.clone()).await?
         };
-        let workers = spawn_local_workers(&coord.url(), &bundle_sha, &bundle, preset.workers.max(1));
+        let connect = ConnectOptions::new(coord.url());
+        let workers = spawn_local_workers(&connect, &bundle_sha, &bundle, preset.workers.max(1));
         let mut last = 0;
         loop {
             tokio::select! {

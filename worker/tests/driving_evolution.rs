@@ -277,9 +277,11 @@ async fn evaluation_spread_over_workers_matches_the_local_one() {
         threads: 2,
     };
     let here = evaluate::evaluate(&bundle, &params, &opts, |_, _| {}).unwrap();
+    // With a token, which the workers in this process must carry too.
     let service = ServiceConfig {
         listen: "127.0.0.1:0".parse().unwrap(),
         bundle: Some(bundle_dir.clone()),
+        token: Some("evaluation-secret".into()),
         ..ServiceConfig::default()
     };
     let mut seen = Vec::new();
@@ -304,5 +306,41 @@ async fn evaluation_spread_over_workers_matches_the_local_one() {
     };
     assert_eq!(paths(&spread), paths(&here));
     assert!(here.episodes.iter().any(|r| r.trajectory.len() > 10));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_spread_evaluation_whose_local_workers_fail_says_why_instead_of_waiting() {
+    let dir = temp("spread-fails");
+    let bundle_dir = dir.join("bundle");
+    let bundle = tiny_bundle(&bundle_dir, 2);
+    // A controller for another bundle: the workers refuse the run's dimension.
+    let params = vec![0.0f32; bundle.controller_params() + 1];
+    let opts = EvaluationOptions {
+        tasks: vec![Task::Straight],
+        conditions: vec![Condition::NewWeather],
+        batch: 5,
+        threads: 1,
+    };
+    let service = ServiceConfig {
+        listen: "127.0.0.1:0".parse().unwrap(),
+        bundle: Some(bundle_dir.clone()),
+        ..ServiceConfig::default()
+    };
+    let e = evaluate::distributed::evaluate_over_workers(
+        &bundle,
+        &params,
+        &opts,
+        service,
+        1,
+        |_, _| {},
+    )
+    .await
+    .unwrap_err();
+    let msg = format!("{e:#}");
+    assert!(
+        msg.contains("local evaluation worker") && msg.contains("controllers of"),
+        "{msg}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

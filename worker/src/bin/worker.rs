@@ -84,6 +84,11 @@ enum Command {
         token_env: String,
         #[arg(long)]
         token_file: Option<PathBuf>,
+        /// With --serve: serve https with this certificate (PEM); workers pass --tls-ca.
+        #[arg(long, requires = "tls_key")]
+        tls_cert: Option<PathBuf>,
+        #[arg(long, requires = "tls_cert")]
+        tls_key: Option<PathBuf>,
         #[arg(long, default_value = "report")]
         out: PathBuf,
     },
@@ -170,6 +175,8 @@ fn run(cli: Cli) -> Result<()> {
             local_workers,
             token_env,
             token_file,
+            tls_cert,
+            tls_key,
             out,
         } => {
             let bundle = Arc::new(Bundle::load(&bundle_dir)?);
@@ -197,6 +204,9 @@ fn run(cli: Cli) -> Result<()> {
                             token_file.as_deref(),
                         )?,
                         bundle: Some(bundle_dir.clone()),
+                        tls: tls_cert.zip(tls_key).map(|(cert_pem, key_pem)| {
+                            coordinator::service::ServerTls { cert_pem, key_pem }
+                        }),
                         ..coordinator::ServiceConfig::default()
                     };
                     let rt = tokio::runtime::Builder::new_multi_thread()

@@ -10,6 +10,7 @@
 use super::{Evaluation, EvaluationOptions};
 use crate::evaluator::spawn_local_workers;
 use anyhow::{Context, Result, bail, ensure};
+use coordinator::client::{ClientTls, ConnectOptions};
 use coordinator::service::{BatchConfig, BatchTask};
 use coordinator::{Coordinator, ServiceConfig};
 use model::Bundle;
@@ -114,9 +115,19 @@ pub async fn evaluate_over_workers(
     let batch = batch(&run_id, params, opts);
     let tasks = batch.tasks.len();
     let all = opts.episodes();
+    let mut connect = ConnectOptions::new("");
+    connect.token = service.token.clone();
+    // As `coordinator serve --local-workers` does: the workers in this process trust the
+    // served certificate itself (right for a self-signed one).
+    connect.tls = service.tls.as_ref().map(|t| ClientTls {
+        ca_pem: t.cert_pem.clone(),
+        domain: None,
+    });
     let coord = Coordinator::start_batch(batch, service).await?;
+    connect.url = coord.url();
     tracing::info!(url = %coord.url(), tasks, episodes = all.len(), "serving the benchmark to workers");
-    let workers = spawn_local_workers(&coord.url(), &sha, bundle, local_workers);
+    let workers = spawn_local_workers(&connect, &sha, bundle, local_workers);
+    let mut workers: Vec<_> = workers.into_iter().map(Some).collect();
     let mut shown = 0;
     loop {
         tokio::select! {
@@ -127,11 +138,22 @@ pub async fn evaluate_over_workers(
                     shown = done;
                     progress((done * opts.batch.max(1)).min(all.len()), all.len());
                 }
+                // A local worker that stopped before the batch ended stopped on an error (a
+                // refusal, a failing evaluator): say so instead of waiting for others.
+                for slot in &mut workers {
+                    if slot.as_ref().is_some_and(|h| h.is_finished())
+                        && let Some(h) = slot.take()
+                        && let Err(e) = h.await.context("local worker")?
+                    {
+                        let _ = coord.shutdown("a local worker failed").await;
+                        return Err(e.context("a local evaluation worker stopped"));
+                    }
+                }
             }
         }
     }
     let results = coord.wait_batch().await;
-    for w in workers {
+    for w in workers.into_iter().flatten() {
         w.abort();
     }
     let mut driven = Vec::with_capacity(all.len());
