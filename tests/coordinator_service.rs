@@ -78,24 +78,7 @@ impl RawWorker {
 
 /// A correct result for `task` of the sphere objective.
 fn sphere_result(task: &Task) -> TaskResult {
-    let f = Objective::Sphere.evaluate(&task.parameters);
-    TaskResult {
-        task_id: task.task_id,
-        generation: task.generation,
-        candidate: task.candidate,
-        mean_return: f,
-        episodes: task
-            .episode_seeds
-            .iter()
-            .map(|&seed| EpisodeStats {
-                seed,
-                episode_return: f,
-                steps: 1,
-                ..Default::default()
-            })
-            .collect(),
-        wall_seconds: 0.0,
-    }
+    client::constant_result(task, Objective::Sphere.evaluate(&task.parameters))
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

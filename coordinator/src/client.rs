@@ -503,16 +503,36 @@ impl Evaluator for BuiltinEvaluator {
         if !self.delay.is_zero() {
             std::thread::sleep(self.delay);
         }
-        let f = objective.evaluate(&task.parameters);
-        Ok(task
-            .episode_seeds
-            .iter()
-            .map(|&seed| EpisodeStats {
-                seed,
-                episode_return: f,
-                steps: 1,
-                ..Default::default()
-            })
-            .collect())
+        Ok(constant_episodes(
+            task,
+            objective.evaluate(&task.parameters),
+        ))
+    }
+}
+
+/// One episode per seed of `task`, each of one step returning `value`: the episodes of a
+/// built-in objective, whose fitness does not depend on the seed.
+pub fn constant_episodes(task: &Task, value: f64) -> Vec<EpisodeStats> {
+    task.episode_seeds
+        .iter()
+        .map(|&seed| EpisodeStats {
+            seed,
+            episode_return: value,
+            steps: 1,
+            ..Default::default()
+        })
+        .collect()
+}
+
+/// A well-formed result for `task` whose every episode returns `value` (what a correct
+/// built-in worker sends; tests build good and bad results from it).
+pub fn constant_result(task: &Task, value: f64) -> TaskResult {
+    TaskResult {
+        task_id: task.task_id,
+        generation: task.generation,
+        candidate: task.candidate,
+        mean_return: value,
+        episodes: constant_episodes(task, value),
+        wall_seconds: 0.0,
     }
 }

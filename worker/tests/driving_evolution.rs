@@ -260,30 +260,37 @@ fn evaluation_tables_are_computed_from_the_episodes() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn evaluation_spread_over_workers_matches_the_local_one() {
-    let dir = temp("spread");
+/// A spread evaluation's parts: a tiny bundle, Straight in the new weathers (50 episodes) in
+/// tasks of 5, and a service on a free port serving that bundle.
+fn spread_case(name: &str) -> (PathBuf, Arc<Bundle>, EvaluationOptions, ServiceConfig) {
+    let dir = temp(name);
     let bundle_dir = dir.join("bundle");
     let bundle = tiny_bundle(&bundle_dir, 2);
-    // A controller that reads the latent and the LSTM state, so batching across episodes counts.
-    let n = bundle.controller_params();
-    let mut params: Vec<f32> = (0..n).map(|i| 0.3 * (i as f32 * 0.37).sin()).collect();
-    params[n - 2] = 0.5;
-    params[n - 1] = -3.0;
     let opts = EvaluationOptions {
         tasks: vec![Task::Straight],
         conditions: vec![Condition::NewWeather],
         batch: 5,
         threads: 2,
     };
-    let here = evaluate::evaluate(&bundle, &params, &opts, |_, _| {}).unwrap();
-    // With a token, which the workers in this process must carry too.
     let service = ServiceConfig {
         listen: "127.0.0.1:0".parse().unwrap(),
-        bundle: Some(bundle_dir.clone()),
-        token: Some("evaluation-secret".into()),
+        bundle: Some(bundle_dir),
         ..ServiceConfig::default()
     };
+    (dir, bundle, opts, service)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn evaluation_spread_over_workers_matches_the_local_one() {
+    let (dir, bundle, opts, mut service) = spread_case("spread");
+    // A controller that reads the latent and the LSTM state, so batching across episodes counts.
+    let n = bundle.controller_params();
+    let mut params: Vec<f32> = (0..n).map(|i| 0.3 * (i as f32 * 0.37).sin()).collect();
+    params[n - 2] = 0.5;
+    params[n - 1] = -3.0;
+    let here = evaluate::evaluate(&bundle, &params, &opts, |_, _| {}).unwrap();
+    // With a token, which the workers in this process must carry too.
+    service.token = Some("evaluation-secret".into());
     let mut seen = Vec::new();
     let spread = evaluate::distributed::evaluate_over_workers(
         &bundle,
@@ -311,22 +318,9 @@ async fn evaluation_spread_over_workers_matches_the_local_one() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_spread_evaluation_whose_local_workers_fail_says_why_instead_of_waiting() {
-    let dir = temp("spread-fails");
-    let bundle_dir = dir.join("bundle");
-    let bundle = tiny_bundle(&bundle_dir, 2);
+    let (dir, bundle, opts, service) = spread_case("spread-fails");
     // A controller for another bundle: the workers refuse the run's dimension.
     let params = vec![0.0f32; bundle.controller_params() + 1];
-    let opts = EvaluationOptions {
-        tasks: vec![Task::Straight],
-        conditions: vec![Condition::NewWeather],
-        batch: 5,
-        threads: 1,
-    };
-    let service = ServiceConfig {
-        listen: "127.0.0.1:0".parse().unwrap(),
-        bundle: Some(bundle_dir.clone()),
-        ..ServiceConfig::default()
-    };
     let e = evaluate::distributed::evaluate_over_workers(
         &bundle,
         &params,

@@ -636,26 +636,6 @@ mod tests {
         assert_eq!(r.next_tasks(b).0.len(), 0);
     }
 
-    fn result_for(task: &Task, value: f64) -> TaskResult {
-        TaskResult {
-            task_id: task.task_id,
-            generation: task.generation,
-            candidate: task.candidate,
-            mean_return: value,
-            episodes: task
-                .episode_seeds
-                .iter()
-                .map(|&seed| EpisodeStats {
-                    seed,
-                    episode_return: value,
-                    steps: 1,
-                    ..Default::default()
-                })
-                .collect(),
-            wall_seconds: 0.0,
-        }
-    }
-
     #[test]
     fn a_batch_hands_out_each_tasks_own_episodes_and_keeps_results_in_task_order() {
         use crate::service::search::{BATCH_COMPLETE, BatchTask};
@@ -677,12 +657,13 @@ mod tests {
         assert_eq!(issued.len(), 3);
         assert_eq!(issued[2].episode_seeds, vec![20, 21, 22]);
         // Another task's seeds are not this task's episodes.
-        let mut wrong = result_for(&issued[1], 1.0);
+        let mut wrong = crate::client::constant_result(&issued[1], 1.0);
         wrong.episodes[0].seed = 0;
         assert!(matches!(r.submit(w, &wrong).unwrap(), Outcome::Rejected(_)));
         for t in issued.iter().rev() {
             assert_eq!(
-                r.submit(w, &result_for(t, t.candidate as f64)).unwrap(),
+                r.submit(w, &crate::client::constant_result(t, t.candidate as f64))
+                    .unwrap(),
                 Outcome::Accepted
             );
         }
