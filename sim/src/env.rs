@@ -13,7 +13,7 @@ use crate::infraction::{OFFROAD_THRESHOLD, OTHERLANE_THRESHOLD, count_infraction
 use crate::measure::{Collision, CollisionKind, Measurements, footprint_fractions};
 use crate::render::{ActorBox, Renderer};
 use crate::reward::RewardConfig;
-use crate::town::{Route, Town, TownId};
+use crate::town::{Polyline, Route, Town, TownId};
 use crate::traffic::{Traffic, TrafficConfig};
 use crate::vehicle::{Action, DT, Vehicle, VehicleParams};
 use crate::weather::{Look, Weather};
@@ -119,10 +119,32 @@ impl EpisodeSummary {
     }
 }
 
+/// The planner's distance to the goal (see [`Measurements::distance_to_goal_km`]). Past the
+/// goal, by `x` metres along the route's last direction, it is the loop round the block less
+/// `x`: overshooting the goal costs in the reward what reaching it earned, as in CARLA, where
+/// the planner then routes the car round the block.
+fn distance_to_goal_m(path: &Polyline, s: f32, p: Vec2, goal: Vec2, loop_m: Option<f32>) -> f32 {
+    let rest = path.length() - s;
+    if p.distance(goal) < SUCCESS_RADIUS_M {
+        return 0.0;
+    }
+    if rest > 1e-3 {
+        return rest.max(0.0);
+    }
+    let past = (p - goal).dot(path.tangent_at(path.length()));
+    match (past > 0.0, loop_m) {
+        (false, _) => 0.0,
+        (true, Some(round)) => (round - past).max(0.0),
+        (true, None) => past,
+    }
+}
+
 struct Episode {
     spec: EpisodeSpec,
     route: Route,
     goal: Vec2,
+    /// The way round the block from the goal back to it, m (`None`: no lane leads back).
+    goal_loop_m: Option<f32>,
     time_limit_s: f32,
     vehicle: Vehicle,
     m: Measurements,
@@ -188,6 +210,7 @@ impl Env {
         let start = self.town.spawn_point(spec.start)?.pose;
         let goal = self.town.spawn_point(spec.goal)?.pose.position;
         let route_km = route.length_m() / 1000.0;
+        let goal_loop_m = self.town.loop_length(spec.goal)?;
         let vehicle = Vehicle::new(start, self.cfg.vehicle);
         let traffic = Traffic::spawn(&self.town, spec.traffic, start.position, seed);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x57ee_c0de);
@@ -196,6 +219,7 @@ impl Env {
             spec,
             time_limit_s: route_km / 10.0 * 3600.0 + 10.0,
             goal,
+            goal_loop_m,
             vehicle,
             m: Measurements::default(),
             s_hint: 0.0,
@@ -252,7 +276,9 @@ impl Env {
         }
         m.pose = v.pose;
         m.speed_kmh = v.speed * 3.6;
-        m.distance_to_goal_km = (path.length() - pr.s).max(0.0) / 1000.0;
+        m.route_progress_m = pr.s;
+        m.distance_to_goal_km =
+            distance_to_goal_m(path, pr.s, v.pose.position, ep.goal, ep.goal_loop_m) / 1000.0;
         m.goal_distance_m = v.pose.position.distance(ep.goal);
         m.offroad = offroad;
         m.otherlane = otherlane;
@@ -375,5 +401,26 @@ impl Env {
             collisions_vehicles: ep.collisions[CollisionKind::Vehicle as usize],
             collisions_pedestrians: ep.collisions[CollisionKind::Pedestrian as usize],
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_distance_to_the_goal_is_the_route_ahead_then_the_way_round() {
+        let path = Polyline::new(vec![Vec2::new(0.0, 0.0), Vec2::new(50.0, 0.0)]);
+        let goal = Vec2::new(50.0, 0.0);
+        let d = |s, x, y, round| distance_to_goal_m(&path, s, Vec2::new(x, y), goal, round);
+        assert_eq!(d(10.0, 10.0, 0.5, Some(300.0)), 40.0);
+        // Within the success radius the goal is reached, even just past it.
+        assert_eq!(d(50.0, 51.0, 0.5, Some(300.0)), 0.0);
+        // Level with the goal but 3 m off: not past it yet.
+        assert_eq!(d(50.0, 50.0, 3.0, Some(300.0)), 0.0);
+        // Past it, 3 m off: round the block, less what it drove on.
+        assert_eq!(d(50.0, 54.0, 3.0, Some(300.0)), 296.0);
+        // With no way back, the distance grows as the car drives away.
+        assert_eq!(d(50.0, 54.0, 3.0, None), 4.0);
     }
 }

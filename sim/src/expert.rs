@@ -76,7 +76,7 @@ impl Expert {
             };
         };
         let path = &route.path;
-        let s = (path.length() - m.distance_to_goal_km * 1000.0).max(0.0);
+        let s = m.route_progress_m;
         let speed = v.speed;
         let lookahead = 3.5 + 0.45 * speed;
         let target = path.point_at(s + lookahead);

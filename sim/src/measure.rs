@@ -31,8 +31,12 @@ pub struct Measurements {
     pub time_s: f32,
     pub pose: Pose,
     pub speed_kmh: f32,
-    /// Distance to the goal along the planned route, km.
+    /// Distance to the goal as a route planner gives it from where the car is, in its direction
+    /// of travel, km: the rest of the planned route, and once the car has passed the goal the
+    /// way round the block back to it (as CARLA's planner measures it).
     pub distance_to_goal_km: f32,
+    /// Arc length of the car's projection on the planned route, m (the route's length at most).
+    pub route_progress_m: f32,
     /// Straight-line distance to the goal, m (success is below 2 m).
     pub goal_distance_m: f32,
     /// Fraction of the footprint on sidewalk or off the road, 0..1.

@@ -173,6 +173,51 @@ fn the_return_telescopes_to_eq1_over_the_episode() {
 }
 
 #[test]
+fn passing_the_goal_costs_what_reaching_it_earned() {
+    // A car that drifts left and passes its goal 25 m ahead more than 2 m off: the planner's
+    // distance then jumps to the way round the block, and the reward with it.
+    let mut env = Env::new(EnvConfig {
+        camera: None,
+        steering_pull: 0.0,
+        steering_play: 0.0,
+        ..EnvConfig::default()
+    })
+    .unwrap();
+    let town = env.town().clone();
+    let sps = town.spawn_points();
+    let start = (0..sps.len() - 1)
+        .find(|&i| sps[i].lane == sps[i + 1].lane)
+        .unwrap();
+    let spec = EpisodeSpec {
+        start,
+        goal: start + 1,
+        traffic: Default::default(),
+    };
+    env.reset(spec, 0).unwrap();
+    let round_m = town.loop_length(start + 1).unwrap().expect("a way back");
+    assert!(round_m > 100.0, "{round_m}");
+    let (mut nearest, mut jump) = (f32::INFINITY, None);
+    for _ in 0..200 {
+        let r = env.step(Action::new(-0.04, 0.4)).unwrap();
+        let m = r.measurements;
+        nearest = nearest.min(m.goal_distance_m);
+        if m.distance_to_goal_km * 1000.0 > 25.0 {
+            jump = Some((m.distance_to_goal_km * 1000.0, r.reward));
+            break;
+        }
+        assert!(r.outcome.is_none(), "{:?} at {m:?}", r.outcome);
+    }
+    let (d, reward) = jump.expect("the distance jumps once the car has passed the goal");
+    assert!(
+        nearest > 2.0,
+        "passed within {nearest} m, which is a success"
+    );
+    assert!(d > round_m - 10.0 && d <= round_m, "{d} vs {round_m}");
+    assert!(reward < -0.9 * (round_m - 10.0), "{reward}");
+    assert!(!env.summary().unwrap().success);
+}
+
+#[test]
 fn driving_into_a_building_is_a_collision_that_ends_the_episode_by_default() {
     for end_on_collision in [true, false] {
         let mut env = Env::new(EnvConfig {

@@ -99,6 +99,15 @@ impl Town {
         search.dist[b.lane] + b.s
     }
 
+    /// Length (m) of the shortest way from spawn point `goal`, driving on, back to it: the
+    /// block a car must go round once it has passed its goal. `None` when no lane leads back.
+    pub fn loop_length(&self, goal: usize) -> Result<Option<f32>, SimError> {
+        self.spawn_point(goal)?;
+        let search = self.search(goal);
+        let len = self.route_length(&search, goal, goal);
+        Ok(len.is_finite().then_some(len))
+    }
+
     /// The shortest route from spawn point `start` to spawn point `goal`.
     pub fn plan(&self, start: usize, goal: usize) -> Result<Route, SimError> {
         self.spawn_point(start)?;
