@@ -123,6 +123,7 @@ pub(crate) fn plan(e: &BenchmarkEpisode) -> EpisodePlan {
         weather: e.weather,
         spec: e.spec,
         seed: e.seed,
+        tint: crate::fitness::UNTINTED,
     }
 }
 
