@@ -22,12 +22,6 @@ pub struct DrivingConfig {
     /// Caps an episode's length in steps (None: the CoRL2017 time-out alone). A cap keeps
     /// generations short in quick runs; the benchmark never caps.
     pub max_steps: Option<u32>,
-    /// Colour jitter T of the frames the controller sees: each training episode's camera
-    /// frames have their red, green and blue scaled by gains drawn from [1 - T, 1 + T], one
-    /// per channel and episode, so that evolution favours controllers that steer by the
-    /// road's shape rather than by its exact colours. 0 (the default) leaves frames as
-    /// rendered; the benchmark never tints.
-    pub tint: f32,
     pub reward: RewardConfig,
 }
 
@@ -38,7 +32,6 @@ impl Default for DrivingConfig {
             weathers: Weather::TRAIN.to_vec(),
             task: Task::Straight,
             max_steps: None,
-            tint: 0.0,
             reward: RewardConfig::default(),
         }
     }
@@ -51,16 +44,6 @@ pub struct EpisodePlan {
     pub weather: Weather,
     pub spec: EpisodeSpec,
     pub seed: u64,
-    /// Gains on the camera's red, green and blue, in 128ths ([`UNTINTED`]: none).
-    #[serde(default = "untinted")]
-    pub tint: [u8; 3],
-}
-
-/// The gains of frames as rendered.
-pub const UNTINTED: [u8; 3] = [128; 3];
-
-fn untinted() -> [u8; 3] {
-    UNTINTED
 }
 
 impl DrivingConfig {
@@ -76,9 +59,6 @@ impl DrivingConfig {
         );
         if let Some(m) = self.max_steps {
             s += &format!(",max_steps={m}");
-        }
-        if self.tint > 0.0 {
-            s += &format!(",tint={}", self.tint);
         }
         s
     }
@@ -108,16 +88,8 @@ impl DrivingConfig {
                         )
                     })?)
                 }
-                "tint" => {
-                    cfg.tint = match value.parse::<f32>() {
-                        Ok(t) if (0.0..1.0).contains(&t) => t,
-                        _ => bail!(
-                            "objective '{objective}': tint '{value}' is not a number in [0, 1)"
-                        ),
-                    }
-                }
                 _ => bail!(
-                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, tint)"
+                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps)"
                 ),
             }
         }
@@ -133,16 +105,6 @@ impl DrivingConfig {
         let poses = benchmark::poses(self.town, self.task);
         let (start, goal) = poses[rng.random_range(0..poses.len())];
         let weather = self.weathers[rng.random_range(0..self.weathers.len())];
-        // Its own stream, so that the tint leaves the pose and weather a seed names as they were.
-        let mut tint_rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7147_0c01);
-        let tint = if self.tint > 0.0 {
-            std::array::from_fn(|_| {
-                let gain = 1.0 + self.tint * tint_rng.random_range(-1.0f32..=1.0);
-                (gain * 128.0).round().clamp(0.0, 255.0) as u8
-            })
-        } else {
-            UNTINTED
-        };
         EpisodePlan {
             town: self.town,
             weather,
@@ -152,7 +114,6 @@ impl DrivingConfig {
                 traffic: self.task.traffic(self.town),
             },
             seed,
-            tint,
         }
     }
 }
@@ -202,34 +163,5 @@ mod tests {
         let starts: std::collections::HashSet<_> = plans.iter().map(|p| p.spec.start).collect();
         let weathers: std::collections::HashSet<_> = plans.iter().map(|p| p.weather).collect();
         assert!(starts.len() > 10 && weathers.len() == 4);
-    }
-
-    #[test]
-    fn a_tint_changes_only_the_gains_and_stays_in_its_range() {
-        let plain = DrivingConfig::default();
-        let tinted = DrivingConfig {
-            tint: 0.4,
-            ..DrivingConfig::default()
-        };
-        let s = tinted.objective();
-        assert!(s.ends_with(",tint=0.4"), "{s}");
-        assert_eq!(DrivingConfig::from_objective(&s).unwrap(), tinted);
-        for bad in ["1.5", "-0.1", "pink"] {
-            let e = DrivingConfig::from_objective(&format!("driving:tint={bad}")).unwrap_err();
-            assert!(e.to_string().contains("not a number in [0, 1)"), "{e}");
-        }
-        let mut gains = std::collections::HashSet::new();
-        for seed in 0..64 {
-            let (a, b) = (plain.episode(seed), tinted.episode(seed));
-            assert_eq!(a.tint, UNTINTED);
-            assert_eq!((a.spec, a.weather), (b.spec, b.weather));
-            assert!(
-                b.tint.iter().all(|&g| (76..=180).contains(&g)),
-                "{:?}",
-                b.tint
-            );
-            gains.extend(b.tint);
-        }
-        assert!(gains.len() > 40, "gains drawn from the whole range");
     }
 }

@@ -69,10 +69,6 @@ pub struct Preset {
     #[serde(default)]
     pub separable: bool,
     pub max_steps: Option<u32>,
-    /// Colour jitter of the frames the controller sees in training episodes
-    /// (`DrivingConfig::tint`).
-    #[serde(default)]
-    pub tint: f32,
     /// Local workers during evolution (one thread each).
     pub workers: usize,
     pub eval_tasks: Vec<Task>,
@@ -105,7 +101,6 @@ impl Preset {
             // and seeds: Straight success 82/31/82/22% against 75/9/64/2% with the full one.
             separable: true,
             max_steps: Some(300),
-            tint: 0.0,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
@@ -134,7 +129,6 @@ impl Preset {
             paper_selection: true,
             separable: false,
             max_steps: None,
-            tint: 0.0,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
@@ -172,7 +166,6 @@ impl Preset {
     pub fn driving(&self) -> DrivingConfig {
         DrivingConfig {
             max_steps: self.max_steps,
-            tint: self.tint,
             ..DrivingConfig::default()
         }
     }

@@ -1,7 +1,7 @@
 //! Rollouts: frozen V + M with one controller per episode, driving several episodes of the
 //! simulator in lockstep so that each step makes one batched V call for all of them.
 
-use crate::fitness::{EpisodePlan, UNTINTED};
+use crate::fitness::EpisodePlan;
 use anyhow::{Context, Result};
 use model::{BatchedPolicy, Bundle};
 use sim::{CameraConfig, Env, EnvConfig, EpisodeSummary, Frame, RewardConfig};
@@ -55,22 +55,9 @@ pub fn drive(
     let running = |env: &Env| {
         !env.done() && max_steps.is_none_or(|m| env.measurements().is_some_and(|x| x.step < m))
     };
-    // What the controller sees of a tinted episode (the recorded frames stay as rendered).
-    let mut tinted: Vec<Option<Frame>> = plans
-        .iter()
-        .map(|p| (p.tint != UNTINTED).then(|| Frame::new(side, side)))
-        .collect();
     loop {
-        for ((t, env), plan) in tinted.iter_mut().zip(&envs).zip(plans) {
-            if let Some(t) = t.as_mut().filter(|_| running(env)) {
-                tint(&env.frame().rgb, plan.tint, &mut t.rgb);
-            }
-        }
-        let live: Vec<Option<&Frame>> = envs
-            .iter()
-            .zip(&tinted)
-            .map(|(e, t)| running(e).then(|| t.as_ref().unwrap_or(e.frame())))
-            .collect();
+        let live: Vec<Option<&Frame>> =
+            envs.iter().map(|e| running(e).then(|| e.frame())).collect();
         if live.iter().all(Option::is_none) {
             break;
         }
@@ -97,23 +84,4 @@ pub fn drive(
             frames,
         })
         .collect())
-}
-
-/// `rgb` with its channels scaled by `gains` (in 128ths), saturating, into `out`.
-fn tint(rgb: &[u8], gains: [u8; 3], out: &mut [u8]) {
-    for (px, o) in rgb.chunks_exact(3).zip(out.chunks_exact_mut(3)) {
-        for c in 0..3 {
-            o[c] = (px[c] as u32 * gains[c] as u32 / 128).min(255) as u8;
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn a_tint_scales_each_channel_and_saturates() {
-        let mut out = [0u8; 6];
-        super::tint(&[100, 100, 100, 200, 10, 255], [64, 128, 192], &mut out);
-        assert_eq!(out, [50, 100, 150, 100, 10, 255]);
-    }
 }

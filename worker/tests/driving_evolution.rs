@@ -260,50 +260,6 @@ fn evaluation_tables_are_computed_from_the_episodes() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-#[test]
-fn a_tinted_training_episode_shows_the_controller_tinted_frames() {
-    let dir = temp("tint");
-    let bundle = tiny_bundle(&dir.join("bundle"), 3);
-    // Steering that follows z, so what the controller sees decides where the car goes.
-    let mut params = vec![0.0f32; bundle.controller_params()];
-    for (i, p) in params.iter_mut().take(8).enumerate() {
-        *p = if i % 2 == 0 { 2.0 } else { -2.0 };
-    }
-    let n = params.len();
-    params[n - 2] = 1.0;
-    let drive = |tint: f32| {
-        let cfg = DrivingConfig {
-            max_steps: Some(60),
-            tint,
-            ..DrivingConfig::default()
-        };
-        let plan = cfg.episode(11);
-        let driven = worker::rollout::drive(
-            &bundle,
-            &[&params],
-            &[plan],
-            cfg.reward,
-            cfg.max_steps,
-            &[0],
-        )
-        .unwrap()
-        .remove(0);
-        (plan, driven)
-    };
-    let (plain, a) = drive(0.0);
-    let (tinted, b) = drive(0.5);
-    assert_eq!((plain.spec, plain.weather), (tinted.spec, tinted.weather));
-    assert_ne!(tinted.tint, worker::fitness::UNTINTED);
-    assert_ne!(
-        a.trajectory, b.trajectory,
-        "the tint must reach the controller"
-    );
-    // What is recorded is the camera as rendered, whatever the controller saw.
-    assert_eq!(a.frames[0], b.frames[0]);
-    assert_eq!(drive(0.5).1.trajectory, b.trajectory, "seeded");
-    let _ = std::fs::remove_dir_all(&dir);
-}
-
 /// A spread evaluation's parts: a tiny bundle, Straight in the new weathers (50 episodes) in
 /// tasks of 5, and a service on a free port serving that bundle.
 fn spread_case(name: &str) -> (PathBuf, Arc<Bundle>, EvaluationOptions, ServiceConfig) {

@@ -49,11 +49,6 @@ struct Cli {
     /// never caps).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     max_steps: Option<u32>,
-    /// Colour jitter T in [0, 1) of what the controller sees while it evolves: each training
-    /// episode's frames have their channels scaled by gains in [1 - T, 1 + T] (default: the
-    /// preset's).
-    #[arg(long, value_parser = fraction)]
-    tint: Option<f32>,
     /// The seed of every random draw of the run: data, training, evolution (default: the
     /// preset's).
     #[arg(long)]
@@ -84,13 +79,6 @@ fn positive(s: &str) -> Result<f64, String> {
     }
 }
 
-fn fraction(s: &str) -> Result<f32, String> {
-    match s.parse::<f32>() {
-        Ok(v) if (0.0..1.0).contains(&v) => Ok(v),
-        _ => Err(format!("'{s}' is not a number in [0, 1)")),
-    }
-}
-
 fn at_least_one(s: &str) -> Result<usize, String> {
     match s.parse::<usize>() {
         Ok(v) if v >= 1 => Ok(v),
@@ -116,7 +104,6 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.seed, cli.seed);
     set(&mut preset.sigma0, cli.sigma0);
     set(&mut preset.data_hours, cli.data_hours);
-    set(&mut preset.tint, cli.tint);
     if cli.max_steps.is_some() {
         preset.max_steps = cli.max_steps;
     }

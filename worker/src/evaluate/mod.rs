@@ -123,7 +123,6 @@ pub(crate) fn plan(e: &BenchmarkEpisode) -> EpisodePlan {
         weather: e.weather,
         spec: e.spec,
         seed: e.seed,
-        tint: crate::fitness::UNTINTED,
     }
 }
 
