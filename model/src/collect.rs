@@ -1,6 +1,7 @@
 //! Data collection (paper Algorithm 1, step 1): the simulator's expert driver, with its noise
 //! injection, drives random routes in the training town under the training weathers. Every
-//! step records the camera frame, the action applied after it, the measurements and the episode.
+//! step records the camera frame, the action applied after it, the measurements, the episode
+//! and the frame's semantic segmentation (a target V can be trained to draw).
 
 use std::path::Path;
 
@@ -68,6 +69,7 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
         town: opts.town,
         weather: opts.weathers[0],
         camera: Some(camera),
+        segmentation: true,
         ..Default::default()
     })
     .context("starting the simulator")?;
@@ -141,6 +143,11 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
                 Value::F32(&meas),
                 Value::U32(&[episode]),
                 Value::U8(&[weather.id()]),
+                Value::U8(
+                    &env.segmentation()
+                        .context("no segmentation camera")?
+                        .classes,
+                ),
             ])?;
             pb.inc(1);
             env.step(action).context("stepping the simulator")?;

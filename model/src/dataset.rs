@@ -92,6 +92,7 @@ pub fn frame_arrays(side: usize) -> Vec<ArraySpec> {
         ArraySpec::new("measurements", Dtype::F32, &[MEASUREMENTS.len()]),
         ArraySpec::new("episode", Dtype::U32, &[]),
         ArraySpec::new("weather", Dtype::U8, &[]),
+        ArraySpec::new("segmentation", Dtype::U8, &[side, side]),
     ]
 }
 

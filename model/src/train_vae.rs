@@ -14,6 +14,30 @@ use crate::config::VaeConfig;
 use crate::dataset::{Dataset, KIND_FRAMES, split_shards};
 use crate::vae::{Vae, VaeLoss, frames_to_tensor};
 
+/// What V's decoder learns to draw from z.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum VaeTarget {
+    /// The frame itself: the paper's VAE.
+    #[default]
+    Frame,
+    /// The frame's semantic segmentation (road, lane marking, sidewalk, ...), in the
+    /// simulator's class colours: the encoder still sees only the camera frame, but z must
+    /// keep where the road, its markings and its edges are, and may forget their colours.
+    Segmentation,
+}
+
+impl std::str::FromStr for VaeTarget {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "frame" => Ok(VaeTarget::Frame),
+            "segmentation" => Ok(VaeTarget::Segmentation),
+            _ => anyhow::bail!("unknown V target '{s}': expected frame or segmentation"),
+        }
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct VaeTrainOptions {
     pub epochs: usize,
@@ -31,6 +55,8 @@ pub struct VaeTrainOptions {
     /// their tint (white lines can come out yellow, grey kerbs red). 0 trains on the frames as
     /// recorded; held-out losses are always on the frames as recorded.
     pub colour_jitter: f32,
+    /// What the decoder is scored against (the frame, or its segmentation).
+    pub target: VaeTarget,
 }
 
 impl Default for VaeTrainOptions {
@@ -45,6 +71,7 @@ impl Default for VaeTrainOptions {
             val_fraction: 0.1,
             shuffle_shards: 4,
             colour_jitter: 0.0,
+            target: VaeTarget::Frame,
         }
     }
 }
@@ -68,27 +95,51 @@ impl VaeTrainer {
 
     /// One AdamW step on a batch of frames; returns the loss before the step.
     pub fn step(&mut self, frames: &[&[u8]], rng: &mut ChaCha8Rng) -> Result<VaeLoss> {
-        let x = frames_to_tensor(frames, self.vae.config.image_size)?;
-        let (loss, report) = self.vae.loss(&x, self.kl_tolerance, Some(rng))?;
+        self.step_to(frames, frames, rng)
+    }
+
+    /// [`VaeTrainer::step`] with the decoder scored against `targets` (one per frame, same size).
+    pub fn step_to(
+        &mut self,
+        frames: &[&[u8]],
+        targets: &[&[u8]],
+        rng: &mut ChaCha8Rng,
+    ) -> Result<VaeLoss> {
+        let size = self.vae.config.image_size;
+        let x = frames_to_tensor(frames, size)?;
+        let y = frames_to_tensor(targets, size)?;
+        let (loss, report) = self.vae.loss_to(&x, &y, self.kl_tolerance, Some(rng))?;
         self.opt.backward_step(&loss)?;
         Ok(report)
     }
 
     /// The loss with z = mu (no sampling), averaged over frames, in batches.
     pub fn evaluate(&self, frames: &[&[u8]], batch: usize) -> Result<VaeLoss> {
-        evaluate(&self.vae, frames, batch, self.kl_tolerance)
+        evaluate(&self.vae, frames, frames, batch, self.kl_tolerance)
     }
 }
 
-pub fn evaluate(vae: &Vae, frames: &[&[u8]], batch: usize, kl_tolerance: f32) -> Result<VaeLoss> {
+/// The loss with z = mu of `frames` against `targets` (the frames themselves for the paper's V).
+pub fn evaluate(
+    vae: &Vae,
+    frames: &[&[u8]],
+    targets: &[&[u8]],
+    batch: usize,
+    kl_tolerance: f32,
+) -> Result<VaeLoss> {
     let mut sum = VaeLoss {
         reconstruction: 0.0,
         kl: 0.0,
         total: 0.0,
     };
-    for chunk in frames.chunks(batch.max(1)) {
-        let x = frames_to_tensor(chunk, vae.config.image_size)?;
-        let (_, l) = vae.loss(&x, kl_tolerance, None)?;
+    let size = vae.config.image_size;
+    for (chunk, target) in frames
+        .chunks(batch.max(1))
+        .zip(targets.chunks(batch.max(1)))
+    {
+        let x = frames_to_tensor(chunk, size)?;
+        let y = frames_to_tensor(target, size)?;
+        let (_, l) = vae.loss_to(&x, &y, kl_tolerance, None)?;
         let w = chunk.len() as f32 / frames.len() as f32;
         sum.reconstruction += l.reconstruction * w;
         sum.kl += l.kl * w;
@@ -103,6 +154,7 @@ pub fn evaluate_shards(
     vae: &Vae,
     data: &Dataset,
     shards: &[usize],
+    target: VaeTarget,
     batch: usize,
     kl_tolerance: f32,
 ) -> Result<VaeLoss> {
@@ -113,9 +165,13 @@ pub fn evaluate_shards(
         total: 0.0,
     };
     for &i in shards {
-        let buffers = load_frames(data, &[i])?;
-        let frames = frames_of(&buffers, vae.config.frame_bytes());
-        let l = evaluate(vae, &frames, batch, kl_tolerance)?;
+        let (buffers, targets) = load_frames(data, &[i], target)?;
+        let fb = vae.config.frame_bytes();
+        let frames = frames_of(&buffers, fb);
+        let targets = targets
+            .as_deref()
+            .map_or_else(|| frames.clone(), |t| frames_of(t, fb));
+        let l = evaluate(vae, &frames, &targets, batch, kl_tolerance)?;
         let w = frames.len() as f32 / total.max(1) as f32;
         sum.reconstruction += l.reconstruction * w;
         sum.kl += l.kl * w;
@@ -144,11 +200,31 @@ pub struct TrainState<E> {
 pub const TRAIN_STATE: &str = "train_state.json";
 pub const OPTIMIZER_STATE: &str = "optimizer.safetensors";
 
-/// The frame buffers of some shards, to draw frames from.
-fn load_frames(data: &Dataset, shards: &[usize]) -> Result<Vec<Vec<u8>>> {
-    shards
+/// The frame buffers of some shards, to draw frames from, and with the segmentation target
+/// the buffers of what V is to draw for them (the segmentation in class colours).
+type Buffers = (Vec<Vec<u8>>, Option<Vec<Vec<u8>>>);
+
+fn load_frames(data: &Dataset, shards: &[usize], target: VaeTarget) -> Result<Buffers> {
+    let mut frames = Vec::with_capacity(shards.len());
+    let mut targets = Vec::new();
+    for &i in shards {
+        let shard = data.read_shard(i)?;
+        frames.push(shard.u8("frames")?.to_vec());
+        if target == VaeTarget::Segmentation {
+            targets.push(segmentation_colours(shard.u8("segmentation")?));
+        }
+    }
+    Ok((
+        frames,
+        (target == VaeTarget::Segmentation).then_some(targets),
+    ))
+}
+
+/// Class ids to the simulator's class colours, 3 bytes a pixel.
+fn segmentation_colours(classes: &[u8]) -> Vec<u8> {
+    classes
         .iter()
-        .map(|&i| Ok(data.read_shard(i)?.u8("frames")?.to_vec()))
+        .flat_map(|&c| sim::SegClass::ALL[(c as usize).min(7)].palette())
         .collect()
 }
 
@@ -237,6 +313,21 @@ pub fn train_vae(
         "colour jitter must be in [0, 1), got {}",
         opts.colour_jitter
     );
+    if opts.target == VaeTarget::Segmentation {
+        let s = config.image_size;
+        let spec = data.array("segmentation").with_context(|| {
+            format!(
+                "{} has no `segmentation` array, which V's segmentation target needs (collect it again with this version)",
+                data.dir.display()
+            )
+        })?;
+        ensure!(
+            spec.row_shape == [s, s],
+            "{} holds segmentations of shape {:?}, the VAE takes [{s}, {s}]",
+            data.dir.display(),
+            spec.row_shape
+        );
+    }
     for epoch in state.epochs_done..opts.epochs {
         let mut rng = ChaCha8Rng::seed_from_u64(opts.seed.wrapping_add(1 + epoch as u64));
         // Its own stream, so that turning jitter on leaves the shuffle and z's noise as they were.
@@ -252,16 +343,28 @@ pub fn train_vae(
         let start = std::time::Instant::now();
         let (mut loss_sum, mut batches) = (0.0f64, 0usize);
         for group in order.chunks(opts.shuffle_shards.max(1)) {
-            let buffers = load_frames(data, group)?;
-            let mut frames = frames_of(&buffers, fb);
-            frames.shuffle(&mut rng);
-            for batch in frames.chunks(opts.batch.max(1)) {
+            let (buffers, targets) = load_frames(data, group, opts.target)?;
+            let frames = frames_of(&buffers, fb);
+            let targets = targets
+                .as_deref()
+                .map_or_else(|| frames.clone(), |t| frames_of(t, fb));
+            // Shuffled as pairs: the same permutation the frames alone would get.
+            let mut pairs: Vec<(&[u8], &[u8])> = frames.into_iter().zip(targets).collect();
+            pairs.shuffle(&mut rng);
+            for batch in pairs.chunks(opts.batch.max(1)) {
+                let (inputs, targets): (Vec<&[u8]>, Vec<&[u8]>) = batch.iter().copied().unzip();
                 let l = if opts.colour_jitter > 0.0 {
-                    let tinted = jitter(batch, opts.colour_jitter, &mut jitter_rng);
+                    let tinted = jitter(&inputs, opts.colour_jitter, &mut jitter_rng);
                     let refs: Vec<&[u8]> = tinted.iter().map(Vec::as_slice).collect();
-                    trainer.step(&refs, &mut rng)?
+                    // The target is what the frame shows, whatever its tint.
+                    let targets = if opts.target == VaeTarget::Frame {
+                        &refs
+                    } else {
+                        &targets
+                    };
+                    trainer.step_to(&refs, targets, &mut rng)?
                 } else {
-                    trainer.step(batch, &mut rng)?
+                    trainer.step_to(&inputs, &targets, &mut rng)?
                 };
                 loss_sum += l.total as f64;
                 batches += 1;
@@ -271,7 +374,14 @@ pub fn train_vae(
         }
         pb.finish_and_clear();
         let secs = start.elapsed().as_secs_f32();
-        let v = evaluate_shards(&trainer.vae, data, &val, opts.batch, opts.kl_tolerance)?;
+        let v = evaluate_shards(
+            &trainer.vae,
+            data,
+            &val,
+            opts.target,
+            opts.batch,
+            opts.kl_tolerance,
+        )?;
         let record = VaeEpoch {
             epoch: epoch + 1,
             train_loss: (loss_sum / batches.max(1) as f64) as f32,

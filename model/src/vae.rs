@@ -192,6 +192,18 @@ impl Vae {
         kl_tolerance: f32,
         rng: Option<&mut ChaCha8Rng>,
     ) -> Result<(Tensor, VaeLoss)> {
+        self.loss_to(x, x, kl_tolerance, rng)
+    }
+
+    /// [`Vae::loss`] with the decoder scored against `target` instead of the input itself
+    /// (same shape; e.g. the frame's segmentation in colours).
+    pub fn loss_to(
+        &self,
+        x: &Tensor,
+        target: &Tensor,
+        kl_tolerance: f32,
+        rng: Option<&mut ChaCha8Rng>,
+    ) -> Result<(Tensor, VaeLoss)> {
         let batch = x.dim(0)?;
         let (mu, logvar) = self.encode(x)?;
         let z = match rng {
@@ -205,7 +217,7 @@ impl Vae {
             None => mu.clone(),
         };
         let recon = self.decode(&z)?;
-        let rec = (recon - x)?
+        let rec = (recon - target)?
             .sqr()?
             .sum_all()?
             .affine(1.0 / batch as f64, 0.0)?;

@@ -112,6 +112,7 @@ fn pipeline_from_frames_to_bundle() {
             Value::F32(&[0.0; 5]),
             Value::U32(&[(i / 12) as u32]),
             Value::U8(&[1]),
+            Value::U8(&synthetic_segmentation(f)),
         ])
         .unwrap();
     }

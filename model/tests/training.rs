@@ -8,7 +8,7 @@ use model::dataset::{
 };
 use model::fast::FastEncoder;
 use model::train_memory::{MemoryTrainOptions, train_memory};
-use model::train_vae::{VaeTrainOptions, VaeTrainer, train_vae};
+use model::train_vae::{VaeTarget, VaeTrainOptions, VaeTrainer, evaluate_shards, train_vae};
 use model::{MemoryConfig, Vae};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -34,6 +34,7 @@ fn frame_dataset(name: &str, n: usize, shard_rows: usize) -> (TempDir, Vec<Vec<u
             Value::F32(&m),
             Value::U32(&[(i / 10) as u32]),
             Value::U8(&[1]),
+            Value::U8(&synthetic_segmentation(f)),
         ])
         .unwrap();
     }
@@ -127,6 +128,73 @@ fn vae_training_lowers_held_out_loss() {
         before.reconstruction,
         after.reconstruction
     );
+}
+
+#[test]
+fn a_vae_learns_to_draw_the_segmentation_of_what_it_sees() {
+    let (dir, _) = frame_dataset("vae-seg", 120, 40);
+    let data = Dataset::open(&dir).unwrap();
+    let out = tempdir("vae-seg-out");
+    let opts = VaeTrainOptions {
+        epochs: 6,
+        batch: 8,
+        lr: 3e-3,
+        val_fraction: 0.34,
+        kl_tolerance: 0.0,
+        target: VaeTarget::Segmentation,
+        ..Default::default()
+    };
+    let h = train_vae(&data, &out, &tiny_vae(), &opts, false).unwrap();
+    let val = [2usize];
+    let untrained = Vae::new(&tiny_vae(), opts.seed).unwrap();
+    let score = |vae: &Vae, target| evaluate_shards(vae, &data, &val, target, 8, 0.0).unwrap();
+    let (before, after) = (
+        score(&untrained, VaeTarget::Segmentation),
+        score(&Vae::load(&out).unwrap(), VaeTarget::Segmentation),
+    );
+    assert_eq!(h.last().unwrap().val_loss, after.total);
+    assert!(
+        after.reconstruction < 0.5 * before.reconstruction,
+        "segmentation loss {} -> {}",
+        before.reconstruction,
+        after.reconstruction
+    );
+    // It drew the classes, not the frames: against the frames it does worse.
+    let as_frames = score(&Vae::load(&out).unwrap(), VaeTarget::Frame);
+    assert!(
+        as_frames.reconstruction > 2.0 * after.reconstruction,
+        "{as_frames:?} vs {after:?}"
+    );
+
+    // A data set without segmentations is refused with the reason.
+    let bare = tempdir("vae-seg-bare");
+    let arrays: Vec<_> = frame_arrays(64)
+        .into_iter()
+        .filter(|a| a.name != "segmentation")
+        .collect();
+    let mut w =
+        DatasetWriter::create(&bare, KIND_FRAMES, arrays, 10, serde_json::Value::Null).unwrap();
+    for f in synthetic_frames(20, 64, 3) {
+        w.push(&[
+            Value::U8(&f),
+            Value::F32(&[0.0, 0.5]),
+            Value::F32(&[0.0; 5]),
+            Value::U32(&[0]),
+            Value::U8(&[1]),
+        ])
+        .unwrap();
+    }
+    w.finish().unwrap();
+    let e = train_vae(
+        &Dataset::open(&bare).unwrap(),
+        &tempdir("vae-seg-bare-out"),
+        &tiny_vae(),
+        &opts,
+        false,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("no `segmentation` array"), "{e}");
 }
 
 #[test]

@@ -30,7 +30,7 @@ use coordinator::{
 use model::collect::{CollectOptions, collect, frames_for_hours};
 use model::dataset::Dataset;
 use model::train_memory::{MemoryTrainOptions, train_memory};
-use model::train_vae::{VaeTrainOptions, train_vae};
+use model::train_vae::{VaeTarget, VaeTrainOptions, train_vae};
 use model::{Bundle, Memory, MemoryConfig, Vae, VaeConfig};
 use serde::{Deserialize, Serialize};
 use sim::benchmark::{Condition, Task};
@@ -54,6 +54,9 @@ pub struct Preset {
     /// V's colour jitter (`VaeTrainOptions::colour_jitter`).
     #[serde(default)]
     pub vae_colour_jitter: f32,
+    /// What V's decoder draws (`VaeTrainOptions::target`): the frame, or its segmentation.
+    #[serde(default)]
+    pub vae_target: VaeTarget,
     pub memory_epochs: usize,
     pub memory_seq: usize,
     pub population: usize,
@@ -89,6 +92,7 @@ impl Preset {
             vae_epochs: 4,
             vae_batch: 32,
             vae_colour_jitter: 0.0,
+            vae_target: VaeTarget::Frame,
             memory_epochs: 10,
             memory_seq: 50,
             population: 16,
@@ -120,6 +124,7 @@ impl Preset {
             vae_epochs: 10,
             vae_batch: 32,
             vae_colour_jitter: 0.0,
+            vae_target: VaeTarget::Frame,
             memory_epochs: 20,
             memory_seq: 100,
             population: 64,
@@ -311,6 +316,7 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
             batch: preset.vae_batch,
             seed: preset.seed,
             colour_jitter: preset.vae_colour_jitter,
+            target: preset.vae_target,
             ..VaeTrainOptions::default()
         };
         let resume = run.path("vae").exists();

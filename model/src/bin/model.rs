@@ -90,6 +90,10 @@ enum Command {
         /// Scale each training frame's channels by random gains in [1 - J, 1] (0: off).
         #[arg(long, default_value_t = 0.0)]
         colour_jitter: f32,
+        /// What the decoder learns to draw: `frame` (the paper's VAE) or `segmentation` (the
+        /// frame's classes in colours; the data set must hold segmentations).
+        #[arg(long, default_value = "frame")]
+        target: model::train_vae::VaeTarget,
         /// Continue from the checkpoint in --out.
         #[arg(long)]
         resume: bool,
@@ -254,6 +258,7 @@ fn run(cli: Cli) -> Result<()> {
             val_fraction,
             shuffle_shards,
             colour_jitter,
+            target,
             resume,
         } => {
             let data = Dataset::open(&data)?;
@@ -272,6 +277,7 @@ fn run(cli: Cli) -> Result<()> {
                 val_fraction,
                 shuffle_shards,
                 colour_jitter,
+                target,
             };
             let h = train_vae(&data, &out, &config, &opts, resume)?;
             if let Some(last) = h.last() {

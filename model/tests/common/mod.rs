@@ -81,6 +81,18 @@ pub fn synthetic_frame(rng: &mut ChaCha8Rng, side: usize) -> Vec<u8> {
     f
 }
 
+/// A segmentation of a synthetic frame: its square is class 4, the sky 6, the rest road (0).
+pub fn synthetic_segmentation(frame: &[u8]) -> Vec<u8> {
+    frame
+        .chunks_exact(3)
+        .map(|p| match p {
+            [90, 140, 220] => 6,
+            [70, 70, 70] => 0,
+            _ => 4,
+        })
+        .collect()
+}
+
 pub fn synthetic_frames(n: usize, side: usize, seed: u64) -> Vec<Vec<u8>> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..n).map(|_| synthetic_frame(&mut rng, side)).collect()

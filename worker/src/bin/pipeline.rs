@@ -42,6 +42,10 @@ struct Cli {
     /// [1 - J, 1] (default: the preset's).
     #[arg(long)]
     vae_colour_jitter: Option<f32>,
+    /// What V's decoder learns to draw: `frame` (the paper's VAE) or `segmentation` (the
+    /// frame's classes; the encoder still sees only the camera) (default: the preset's).
+    #[arg(long)]
+    vae_target: Option<model::train_vae::VaeTarget>,
     /// Epochs of V training (default: the preset's).
     #[arg(long, value_parser = at_least_one)]
     vae_epochs: Option<usize>,
@@ -101,6 +105,7 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.episodes_per_candidate, cli.episodes);
     set(&mut preset.vae_epochs, cli.vae_epochs);
     set(&mut preset.vae_colour_jitter, cli.vae_colour_jitter);
+    set(&mut preset.vae_target, cli.vae_target);
     set(&mut preset.seed, cli.seed);
     set(&mut preset.sigma0, cli.sigma0);
     set(&mut preset.data_hours, cli.data_hours);
