@@ -51,9 +51,10 @@ pub struct VaeTrainOptions {
     /// Shards held in memory at once; frames are shuffled across all of them.
     pub shuffle_shards: usize,
     /// Colour jitter J: each training frame's red, green and blue are scaled by gains drawn
-    /// from [1 - J, 1], one per channel and frame, so that V learns lines and kerbs whatever
-    /// their tint (white lines can come out yellow, grey kerbs red). 0 trains on the frames as
-    /// recorded; held-out losses are always on the frames as recorded.
+    /// from [1 - J, 1 + J], one per channel and frame, so that V learns lines, kerbs and the
+    /// road whatever their tint and brightness (white lines can come out yellow, grey kerbs
+    /// red, asphalt lighter). 0 trains on the frames as recorded; held-out losses are always
+    /// on the frames as recorded.
     pub colour_jitter: f32,
     /// What the decoder is scored against (the frame, or its segmentation).
     pub target: VaeTarget,
@@ -260,15 +261,16 @@ pub fn check_frames(data: &Dataset, config: &VaeConfig) -> Result<()> {
 /// every epoch, with AdamW's state in `optimizer.safetensors`. With `resume`, continues from the
 /// checkpoint in `out`: weights, optimiser moments and epoch count.
 /// Copies of `frames` (interleaved RGB) with each frame's channels scaled by gains in
-/// [1 - amount, 1].
+/// [1 - amount, 1 + amount], saturating.
 fn jitter(frames: &[&[u8]], amount: f32, rng: &mut ChaCha8Rng) -> Vec<Vec<u8>> {
     use rand::Rng;
     frames
         .iter()
         .map(|f| {
-            let gain: [f32; 3] = std::array::from_fn(|_| 1.0 - amount * rng.random::<f32>());
+            let gain: [f32; 3] =
+                std::array::from_fn(|_| 1.0 + amount * rng.random_range(-1.0f32..=1.0));
             f.chunks_exact(3)
-                .flat_map(|px| [0, 1, 2].map(|c| (px[c] as f32 * gain[c]).round() as u8))
+                .flat_map(|px| [0, 1, 2].map(|c| (px[c] as f32 * gain[c]).round().min(255.0) as u8))
                 .collect()
         })
         .collect()
@@ -421,13 +423,13 @@ mod tests {
         for f in &out {
             // One gain per channel: every pixel of a frame is tinted alike.
             assert!(f.chunks_exact(3).all(|px| px == &f[..3]));
-            assert!(
-                f[..3].iter().all(|&v| (40..=200).contains(&v)),
-                "{:?}",
-                &f[..3]
-            );
+            assert!(f[..3].iter().all(|&v| v >= 40), "{:?}", &f[..3]);
         }
         assert_ne!(out[0][..3], out[1][..3], "each frame draws its own gains");
+        let (dark, bright) = out.iter().flat_map(|f| &f[..3]).fold((0, 0), |(d, b), &v| {
+            (d + (v < 200) as usize, b + (v > 200) as usize)
+        });
+        assert!(dark > 0 && bright > 0, "gains below and above 1");
         let mut again = ChaCha8Rng::seed_from_u64(1);
         assert_eq!(jitter(&frames, 0.8, &mut again), out, "seeded");
     }
