@@ -92,7 +92,9 @@ impl Preset {
             vae_epochs: 4,
             vae_batch: 32,
             vae_colour_jitter: 0.0,
-            vae_target: VaeTarget::Frame,
+            // V draws the segmentation of what it sees: over seeds 1-5, Straight success rose
+            // from 73/23/74/3 % (drawing the frame) to the figures in the README.
+            vae_target: VaeTarget::Segmentation,
             memory_epochs: 10,
             memory_seq: 50,
             population: 16,
