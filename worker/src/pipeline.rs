@@ -91,9 +91,10 @@ impl Preset {
             data_hours: 0.5,
             vae_epochs: 4,
             vae_batch: 32,
-            vae_colour_jitter: 0.0,
-            // V draws the segmentation of what it sees: over seeds 1-5, Straight success rose
-            // from 73/23/74/3 % (drawing the frame) to the figures in the README.
+            // V draws the segmentation of what it sees, from frames whose channels are
+            // scaled by gains in [0.5, 1.5]. Straight success over seeds 1-3: 84/39/80/44 %,
+            // against 91/36/85/17 % without the jitter and 76/25/81/5 % drawing the frame.
+            vae_colour_jitter: 0.5,
             vae_target: VaeTarget::Segmentation,
             memory_epochs: 10,
             memory_seq: 50,
