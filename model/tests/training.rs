@@ -17,10 +17,20 @@ use rand_chacha::ChaCha8Rng;
 fn frame_dataset(name: &str, n: usize, shard_rows: usize) -> (TempDir, Vec<Vec<u8>>) {
     let dir = tempdir(name);
     let frames = synthetic_frames(n, 64, 7);
+    write_frames(&dir, &frames, shard_rows, true);
+    (dir, frames)
+}
+
+/// Writes `frames` as a frame data set, with or without their segmentations.
+fn write_frames(dir: &std::path::Path, frames: &[Vec<u8>], shard_rows: usize, segmentation: bool) {
+    let arrays = frame_arrays(64)
+        .into_iter()
+        .filter(|a| segmentation || a.name != "segmentation")
+        .collect();
     let mut w = DatasetWriter::create(
-        &dir,
+        dir,
         KIND_FRAMES,
-        frame_arrays(64),
+        arrays,
         shard_rows,
         serde_json::json!({"image_size": 64}),
     )
@@ -28,19 +38,20 @@ fn frame_dataset(name: &str, n: usize, shard_rows: usize) -> (TempDir, Vec<Vec<u
     for (i, f) in frames.iter().enumerate() {
         let a = [(i as f32 * 0.1).sin(), 0.5];
         let m = [20.0, 1.0, 0.0, 0.0, 0.0];
-        w.push(&[
+        let (seg, episode) = (synthetic_segmentation(f), [(i / 10) as u32]);
+        let mut row = vec![
             Value::U8(f),
             Value::F32(&a),
             Value::F32(&m),
-            Value::U32(&[(i / 10) as u32]),
+            Value::U32(&episode),
             Value::U8(&[1]),
-            Value::U8(&synthetic_segmentation(f)),
-        ])
-        .unwrap();
+        ];
+        if segmentation {
+            row.push(Value::U8(&seg));
+        }
+        w.push(&row).unwrap();
     }
-    let manifest = w.finish().unwrap();
-    assert_eq!(manifest.rows(), n);
-    (dir, frames)
+    assert_eq!(w.finish().unwrap().rows(), frames.len());
 }
 
 #[test]
@@ -168,23 +179,7 @@ fn a_vae_learns_to_draw_the_segmentation_of_what_it_sees() {
 
     // A data set without segmentations is refused with the reason.
     let bare = tempdir("vae-seg-bare");
-    let arrays: Vec<_> = frame_arrays(64)
-        .into_iter()
-        .filter(|a| a.name != "segmentation")
-        .collect();
-    let mut w =
-        DatasetWriter::create(&bare, KIND_FRAMES, arrays, 10, serde_json::Value::Null).unwrap();
-    for f in synthetic_frames(20, 64, 3) {
-        w.push(&[
-            Value::U8(&f),
-            Value::F32(&[0.0, 0.5]),
-            Value::F32(&[0.0; 5]),
-            Value::U32(&[0]),
-            Value::U8(&[1]),
-        ])
-        .unwrap();
-    }
-    w.finish().unwrap();
+    write_frames(&bare, &synthetic_frames(20, 64, 3), 10, false);
     let e = train_vae(
         &Dataset::open(&bare).unwrap(),
         &tempdir("vae-seg-bare-out"),
