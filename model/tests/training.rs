@@ -21,6 +21,13 @@ fn frame_dataset(name: &str, n: usize, shard_rows: usize) -> (TempDir, Vec<Vec<u
     (dir, frames)
 }
 
+/// A frame data set from [`frame_dataset`], opened, and an empty folder for V's checkpoints.
+fn vae_case(name: &str, n: usize, shard_rows: usize) -> (TempDir, Dataset, TempDir) {
+    let (dir, _) = frame_dataset(name, n, shard_rows);
+    let data = Dataset::open(&dir).unwrap();
+    (dir, data, tempdir(&format!("{name}-out")))
+}
+
 /// Writes `frames` as a frame data set, with or without their segmentations.
 fn write_frames(dir: &std::path::Path, frames: &[Vec<u8>], shard_rows: usize, segmentation: bool) {
     let arrays = frame_arrays(64)
@@ -143,9 +150,7 @@ fn vae_training_lowers_held_out_loss() {
 
 #[test]
 fn a_vae_learns_to_draw_the_segmentation_of_what_it_sees() {
-    let (dir, _) = frame_dataset("vae-seg", 120, 40);
-    let data = Dataset::open(&dir).unwrap();
-    let out = tempdir("vae-seg-out");
+    let (_dir, data, out) = vae_case("vae-seg", 120, 40);
     let opts = VaeTrainOptions {
         epochs: 6,
         batch: 8,
@@ -194,9 +199,7 @@ fn a_vae_learns_to_draw_the_segmentation_of_what_it_sees() {
 
 #[test]
 fn train_vae_checkpoints_and_resumes() {
-    let (dir, _) = frame_dataset("vae-data", 40, 10);
-    let data = Dataset::open(&dir).unwrap();
-    let out = tempdir("vae-out");
+    let (_dir, data, out) = vae_case("vae-data", 40, 10);
     let opts = VaeTrainOptions {
         epochs: 1,
         batch: 8,
