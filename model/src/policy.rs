@@ -1,12 +1,17 @@
 //! The driving policy: frozen V + M and one controller C, stepped frame by frame.
 //!
-//! Per step t: `z_t = mean of V(frame_t)`, `a_t = C(z_t, h_{t-1})`, then M advances its state on
-//! `[z_t, a_t]` to give `h_t` for the next step. z is the encoder's mean (not a sample) so that
-//! an episode is a pure function of the controller and the simulator's seed.
+//! Per step t: `z_t` from V(frame_t), `a_t = C(z_t, h_{t-1})`, then M advances its state on
+//! `[z_t, a_t]` to give `h_t` for the next step. z is the encoder's mean, or, with
+//! [`BatchedPolicy::sampling_z`], a draw from V's posterior `N(mu, sigma)` as in the paper's
+//! eq. 2, with noise seeded per episode: either way an episode is a pure function of the
+//! controller and its seeds.
 
 use std::sync::Arc;
 
 use anyhow::{Result, bail, ensure};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
 
 use crate::bundle::Bundle;
 use crate::controller::{Action, Controller};
@@ -78,6 +83,8 @@ pub struct BatchedPolicy {
     bundle: Arc<Bundle>,
     controllers: Vec<Controller>,
     states: Vec<LstmState>,
+    /// One noise stream per episode when z is drawn from V's posterior; `None`: z is its mean.
+    draws: Option<Vec<ChaCha8Rng>>,
 }
 
 impl BatchedPolicy {
@@ -96,7 +103,27 @@ impl BatchedPolicy {
             bundle,
             controllers,
             states,
+            draws: None,
         })
+    }
+
+    /// Draws each step's z from V's posterior, `mu + sigma * eps` (the paper's eq. 2), instead
+    /// of taking its mean; episode i's noise comes from `seeds[i]`. A regulariser while C
+    /// evolves: a controller that only works on the exact means does not survive the draws.
+    pub fn sampling_z(mut self, seeds: &[u64]) -> Result<Self> {
+        ensure!(
+            seeds.len() == self.len(),
+            "{} noise seeds given for {} episodes",
+            seeds.len(),
+            self.len()
+        );
+        self.draws = Some(
+            seeds
+                .iter()
+                .map(|&s| ChaCha8Rng::seed_from_u64(s))
+                .collect(),
+        );
+        Ok(self)
     }
 
     pub fn len(&self) -> usize {
@@ -107,7 +134,7 @@ impl BatchedPolicy {
         self.controllers.is_empty()
     }
 
-    /// Starts episode `i` again (zero LSTM state).
+    /// Starts episode `i` again (zero LSTM state; its noise stream, if any, runs on).
     pub fn reset(&mut self, i: usize) {
         self.states[i] = LstmState::zeros(self.bundle.manifest.memory.hidden);
     }
@@ -120,7 +147,22 @@ impl BatchedPolicy {
         }
         let live: Vec<usize> = (0..frames.len()).filter(|&i| frames[i].is_some()).collect();
         let batch: Vec<&[u8]> = live.iter().filter_map(|&i| frames[i]).collect();
-        let z = self.bundle.encoder.encode_mean(&batch)?;
+        let z = match &mut self.draws {
+            None => self.bundle.encoder.encode_mean(&batch)?,
+            Some(draws) => {
+                let both = self.bundle.encoder.encode(&batch)?;
+                let l = self.bundle.manifest.memory.latent;
+                let mut z = Vec::with_capacity(live.len() * l);
+                for (&i, row) in live.iter().zip(both.chunks_exact(2 * l)) {
+                    let (mu, logvar) = row.split_at(l);
+                    z.extend(mu.iter().zip(logvar).map(|(&m, &lv)| {
+                        let eps: f32 = StandardNormal.sample(&mut draws[i]);
+                        m + (0.5 * lv).exp() * eps
+                    }));
+                }
+                z
+            }
+        };
         let mut out = vec![None; frames.len()];
         for (j, &i) in live.iter().enumerate() {
             let a = advance(

@@ -257,9 +257,6 @@ pub fn check_frames(data: &Dataset, config: &VaeConfig) -> Result<()> {
     Ok(())
 }
 
-/// Trains V and writes `vae.json`, `vae.safetensors` and `train_state.json` into `out` after
-/// every epoch, with AdamW's state in `optimizer.safetensors`. With `resume`, continues from the
-/// checkpoint in `out`: weights, optimiser moments and epoch count.
 /// Copies of `frames` (interleaved RGB) with each frame's channels scaled by gains in
 /// [1 - amount, 1 + amount], saturating.
 fn jitter(frames: &[&[u8]], amount: f32, rng: &mut ChaCha8Rng) -> Vec<Vec<u8>> {
@@ -276,6 +273,9 @@ fn jitter(frames: &[&[u8]], amount: f32, rng: &mut ChaCha8Rng) -> Vec<Vec<u8>> {
         .collect()
 }
 
+/// Trains V and writes `vae.json`, `vae.safetensors` and `train_state.json` into `out` after
+/// every epoch, with AdamW's state in `optimizer.safetensors`. With `resume`, continues from the
+/// checkpoint in `out`: weights, optimiser moments and epoch count.
 pub fn train_vae(
     data: &Dataset,
     out: &Path,

@@ -103,6 +103,49 @@ fn tiny_bundle(name: &str, seed: u64) -> (TempDir, String) {
 }
 
 #[test]
+fn sampled_z_is_seeded_per_episode_and_spread_by_vs_posterior() {
+    let (dir, _) = tiny_bundle("sampled", 12);
+    let bundle = Arc::new(Bundle::load(&dir).unwrap());
+    let params = random_params(bundle.controller_params(), 1.0, 7);
+    let refs = [params.as_slice(); 3];
+    let drive = |seeds: Option<&[u64]>| {
+        let mut p = BatchedPolicy::new(bundle.clone(), &refs).unwrap();
+        if let Some(s) = seeds {
+            p = p.sampling_z(s).unwrap();
+        }
+        (0..4)
+            .map(|t| {
+                let frame = random_frames(1, 64, 50 + t).remove(0);
+                p.step(&[Some(frame.as_slice()); 3]).unwrap()
+            })
+            .collect::<Vec<_>>()
+    };
+    let mean = drive(None);
+    let sampled = drive(Some(&[1, 1, 2]));
+    assert_eq!(
+        sampled,
+        drive(Some(&[1, 1, 2])),
+        "the same seeds draw the same z"
+    );
+    let per_episode = |run: &[Vec<Option<model::Action>>], i: usize| -> Vec<_> {
+        run.iter().map(|step| step[i]).collect()
+    };
+    // Same controller and frames: the mean gives one action sequence for all three episodes;
+    // the draws differ by seed, not by the episode's slot.
+    assert_eq!(per_episode(&mean, 0), per_episode(&mean, 2));
+    assert_eq!(per_episode(&sampled, 0), per_episode(&sampled, 1));
+    assert_ne!(per_episode(&sampled, 0), per_episode(&sampled, 2));
+    assert_ne!(per_episode(&sampled, 0), per_episode(&mean, 0));
+    let e = BatchedPolicy::new(bundle.clone(), &refs)
+        .unwrap()
+        .sampling_z(&[1])
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("1 noise seeds given for 3 episodes"), "{e}");
+}
+
+#[test]
 fn batched_policy_equals_single_policies() {
     let (dir, _) = tiny_bundle("batched", 10);
     let bundle = Arc::new(Bundle::load(&dir).unwrap());

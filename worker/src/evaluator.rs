@@ -5,12 +5,11 @@
 
 use crate::evaluate::distributed::{BENCHMARK_OBJECTIVE, EpisodeDetail, episode_from_seed};
 use crate::fitness::DrivingConfig;
-use crate::rollout;
+use crate::rollout::{self, DriveOptions};
 use anyhow::{Result, bail, ensure};
 use coordinator::client::{ConnectOptions, Evaluator, WorkerOptions, WorkerReport, run_worker};
 use model::Bundle;
 use proto::{EpisodeStats, Task, Welcome};
-use sim::RewardConfig;
 use std::collections::HashMap;
 use std::sync::Arc;
 use tokio::task::JoinHandle;
@@ -82,10 +81,10 @@ impl Evaluator for DrivingEvaluator {
         }
         let params: Vec<f32> = task.parameters.iter().map(|&v| v as f32).collect();
         let episodes = Episodes::of(&run.objective)?;
-        let (plans, reward, max_steps) = match &episodes {
+        let (plans, opts) = match &episodes {
             Episodes::Training(cfg) => {
                 let plans: Vec<_> = task.episode_seeds.iter().map(|&s| cfg.episode(s)).collect();
-                (plans, cfg.reward, cfg.max_steps)
+                (plans, cfg.drive_options())
             }
             // The benchmark as the paper runs it: eq. 1's reward, no cap but the time-out.
             Episodes::Benchmark => {
@@ -94,11 +93,11 @@ impl Evaluator for DrivingEvaluator {
                     .iter()
                     .map(|&s| episode_from_seed(s).map(|e| crate::evaluate::plan(&e)))
                     .collect::<Result<Vec<_>>>()?;
-                (plans, RewardConfig::default(), None)
+                (plans, DriveOptions::benchmark())
             }
         };
         let per_episode: Vec<&[f32]> = plans.iter().map(|_| params.as_slice()).collect();
-        let driven = rollout::drive(&self.bundle, &per_episode, &plans, reward, max_steps, &[])?;
+        let driven = rollout::drive(&self.bundle, &per_episode, &plans, opts, &[])?;
         let seeds = &task.episode_seeds;
         Ok(driven
             .into_iter()

@@ -6,6 +6,7 @@
 //! it. The coordinator knows none of this: it passes the run's objective string to the workers,
 //! and [`DrivingConfig::objective`] / [`DrivingConfig::from_objective`] write and read it.
 
+use crate::rollout::DriveOptions;
 use anyhow::{Result, bail};
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -22,6 +23,8 @@ pub struct DrivingConfig {
     /// Caps an episode's length in steps (None: the CoRL2017 time-out alone). A cap keeps
     /// generations short in quick runs; the benchmark never caps.
     pub max_steps: Option<u32>,
+    /// C sees z drawn from V's posterior (the paper's eq. 2) instead of its mean.
+    pub sample_z: bool,
     pub reward: RewardConfig,
 }
 
@@ -32,6 +35,7 @@ impl Default for DrivingConfig {
             weathers: Weather::TRAIN.to_vec(),
             task: Task::Straight,
             max_steps: None,
+            sample_z: false,
             reward: RewardConfig::default(),
         }
     }
@@ -48,7 +52,7 @@ pub struct EpisodePlan {
 
 impl DrivingConfig {
     /// The objective string a coordinator passes to driving workers, e.g.
-    /// `driving:town=Town01,task=straight,weathers=1+3+6+8,max_steps=300`.
+    /// `driving:town=Town01,task=straight,weathers=1+3+6+8,max_steps=300,z=sample`.
     pub fn objective(&self) -> String {
         let weathers: Vec<String> = self.weathers.iter().map(|w| w.id().to_string()).collect();
         let mut s = format!(
@@ -59,6 +63,9 @@ impl DrivingConfig {
         );
         if let Some(m) = self.max_steps {
             s += &format!(",max_steps={m}");
+        }
+        if self.sample_z {
+            s += ",z=sample";
         }
         s
     }
@@ -88,8 +95,17 @@ impl DrivingConfig {
                         )
                     })?)
                 }
+                "z" => {
+                    cfg.sample_z = match value {
+                        "sample" => true,
+                        "mean" => false,
+                        _ => bail!(
+                            "objective '{objective}': z '{value}' is neither 'mean' nor 'sample'"
+                        ),
+                    }
+                }
                 _ => bail!(
-                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps)"
+                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z)"
                 ),
             }
         }
@@ -97,6 +113,15 @@ impl DrivingConfig {
             bail!("objective '{objective}' names no weather");
         }
         Ok(cfg)
+    }
+
+    /// How its episodes are driven.
+    pub fn drive_options(&self) -> DriveOptions {
+        DriveOptions {
+            reward: self.reward,
+            max_steps: self.max_steps,
+            sample_z: self.sample_z,
+        }
     }
 
     /// The training episode that `seed` names.
@@ -134,6 +159,16 @@ mod tests {
             "driving:town=Town01,task=straight,weathers=1+3+6+8,max_steps=300"
         );
         assert_eq!(DrivingConfig::from_objective(&s).unwrap(), cfg);
+        let sampling = DrivingConfig {
+            sample_z: true,
+            ..cfg.clone()
+        };
+        assert_eq!(
+            DrivingConfig::from_objective(&sampling.objective()).unwrap(),
+            sampling
+        );
+        let e = DrivingConfig::from_objective("driving:z=median").unwrap_err();
+        assert!(e.to_string().contains("'median'"), "{e}");
         assert!(
             DrivingConfig::from_objective("sphere")
                 .unwrap_err()

@@ -72,6 +72,9 @@ pub struct Preset {
     #[serde(default)]
     pub separable: bool,
     pub max_steps: Option<u32>,
+    /// C sees z drawn from V's posterior while it evolves (`DrivingConfig::sample_z`).
+    #[serde(default)]
+    pub sample_z: bool,
     /// Local workers during evolution (one thread each).
     pub workers: usize,
     pub eval_tasks: Vec<Task>,
@@ -108,6 +111,7 @@ impl Preset {
             // and seeds: Straight success 82/31/82/22% against 75/9/64/2% with the full one.
             separable: true,
             max_steps: Some(300),
+            sample_z: false,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
@@ -137,6 +141,7 @@ impl Preset {
             paper_selection: true,
             separable: false,
             max_steps: None,
+            sample_z: false,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
@@ -174,6 +179,7 @@ impl Preset {
     pub fn driving(&self) -> DrivingConfig {
         DrivingConfig {
             max_steps: self.max_steps,
+            sample_z: self.sample_z,
             ..DrivingConfig::default()
         }
     }

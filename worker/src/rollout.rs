@@ -16,14 +16,38 @@ pub struct Driven {
     pub frames: Vec<Frame>,
 }
 
+/// How the episodes of a [`drive`] are run.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DriveOptions {
+    pub reward: RewardConfig,
+    /// Caps every episode (None: the benchmark's time-out alone).
+    pub max_steps: Option<u32>,
+    /// z drawn from V's posterior ([`BatchedPolicy::sampling_z`]) instead of its mean, each
+    /// episode's noise seeded by its plan's seed.
+    pub sample_z: bool,
+}
+
+impl DriveOptions {
+    /// The benchmark as the paper runs it: eq. 1's reward, no cap but the time-out, z's mean.
+    pub fn benchmark() -> DriveOptions {
+        DriveOptions {
+            reward: RewardConfig::default(),
+            max_steps: None,
+            sample_z: false,
+        }
+    }
+}
+
+/// Keeps the noise of z apart from the simulator's own draws on the same episode seed.
+const Z_NOISE_STREAM: u64 = 0x7a5e_ed00_0000_0001;
+
 /// Drives `plans[i]` with controller `params[i]`, all in lockstep. `record` lists the episodes
-/// whose frames are kept (for GIFs); `max_steps` caps every episode.
+/// whose frames are kept (for GIFs).
 pub fn drive(
     bundle: &Arc<Bundle>,
     params: &[&[f32]],
     plans: &[EpisodePlan],
-    reward: RewardConfig,
-    max_steps: Option<u32>,
+    opts: DriveOptions,
     record: &[usize],
 ) -> Result<Vec<Driven>> {
     anyhow::ensure!(
@@ -34,13 +58,18 @@ pub fn drive(
     );
     let side = bundle.image_size();
     let mut policy = BatchedPolicy::new(bundle.clone(), params)?;
+    if opts.sample_z {
+        let seeds: Vec<u64> = plans.iter().map(|p| p.seed ^ Z_NOISE_STREAM).collect();
+        policy = policy.sampling_z(&seeds)?;
+    }
+    let max_steps = opts.max_steps;
     let mut envs = Vec::with_capacity(plans.len());
     for p in plans {
         let cfg = EnvConfig {
             town: p.town,
             weather: p.weather,
             camera: Some(CameraConfig::sized(side, side)),
-            reward,
+            reward: opts.reward,
             ..EnvConfig::default()
         };
         let mut env = Env::new(cfg)?;

@@ -205,6 +205,45 @@ fn one_process_and_separate_worker_processes_end_in_the_same_state() {
 }
 
 #[test]
+fn training_episodes_with_sampled_z_are_named_by_their_seeds() {
+    let dir = temp("sampled");
+    let bundle = tiny_bundle(&dir.join("bundle"), 2);
+    // A controller that steers by what it sees: the noise on z has to move the wheel.
+    let params: Vec<f32> = (0..bundle.controller_params())
+        .map(|i| ((i * 37 % 11) as f32 - 5.0) * 0.2)
+        .collect();
+    let cfg = DrivingConfig {
+        max_steps: Some(80),
+        sample_z: true,
+        ..DrivingConfig::default()
+    };
+    let plans: Vec<_> = (0..3).map(|s| cfg.episode(s)).collect();
+    let refs = vec![params.as_slice(); plans.len()];
+    let drive = |opts| {
+        let driven = worker::rollout::drive(&bundle, &refs, &plans, opts, &[]).unwrap();
+        driven.into_iter().map(|d| d.trajectory).collect::<Vec<_>>()
+    };
+    let sampled = drive(cfg.drive_options());
+    assert_eq!(
+        sampled,
+        drive(cfg.drive_options()),
+        "same seeds, same episodes"
+    );
+    let mean = drive(
+        DrivingConfig {
+            sample_z: false,
+            ..cfg.clone()
+        }
+        .drive_options(),
+    );
+    assert!(
+        sampled.iter().zip(&mean).all(|(s, m)| s != m),
+        "the draws of z changed no episode"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn evaluation_tables_are_computed_from_the_episodes() {
     // A scripted controller: W = 0 and a bias for gentle throttle, straight wheels. Its action
     // is the same every step, so the benchmark's outcomes can be driven independently.

@@ -87,7 +87,7 @@ enum Command {
         /// Shards held in memory at once and shuffled together.
         #[arg(long, default_value_t = 4)]
         shuffle_shards: usize,
-        /// Scale each training frame's channels by random gains in [1 - J, 1] (0: off).
+        /// Scale each training frame's channels by random gains in [1 - J, 1 + J] (0: off).
         #[arg(long, default_value_t = 0.0)]
         colour_jitter: f32,
         /// What the decoder learns to draw: `frame` (the paper's VAE) or `segmentation` (the

@@ -39,7 +39,7 @@ struct Cli {
     #[arg(long, value_parser = positive)]
     data_hours: Option<f64>,
     /// V's colour jitter J in [0, 1): training frames' channels scaled by random gains in
-    /// [1 - J, 1] (default: the preset's).
+    /// [1 - J, 1 + J] (default: the preset's).
     #[arg(long)]
     vae_colour_jitter: Option<f32>,
     /// What V's decoder learns to draw: `frame` (the paper's VAE) or `segmentation` (the
@@ -53,6 +53,10 @@ struct Cli {
     /// never caps).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     max_steps: Option<u32>,
+    /// What C sees while it evolves: z's `mean`, or a `sample` from V's posterior (the paper's
+    /// eq. 2); the benchmark always gives it the mean (default: the preset's).
+    #[arg(long, value_parser = z_draw)]
+    z: Option<bool>,
     /// The seed of every random draw of the run: data, training, evolution (default: the
     /// preset's).
     #[arg(long)]
@@ -90,6 +94,15 @@ fn at_least_one(s: &str) -> Result<usize, String> {
     }
 }
 
+/// `sample` -> true, `mean` -> false.
+fn z_draw(s: &str) -> Result<bool, String> {
+    match s {
+        "sample" => Ok(true),
+        "mean" => Ok(false),
+        _ => Err(format!("'{s}' is neither 'mean' nor 'sample'")),
+    }
+}
+
 /// A flag that was given replaces the preset's value.
 fn set<T>(field: &mut T, flag: Option<T>) {
     if let Some(v) = flag {
@@ -109,6 +122,7 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.seed, cli.seed);
     set(&mut preset.sigma0, cli.sigma0);
     set(&mut preset.data_hours, cli.data_hours);
+    set(&mut preset.sample_z, cli.z);
     if cli.max_steps.is_some() {
         preset.max_steps = cli.max_steps;
     }

@@ -5,13 +5,13 @@
 pub mod distributed;
 
 use crate::fitness::EpisodePlan;
-use crate::rollout::{self, Driven};
+use crate::rollout::{self, DriveOptions, Driven};
 use anyhow::{Context, Result};
 use model::Bundle;
 use serde::{Deserialize, Serialize};
 use sim::benchmark::{self, BenchmarkEpisode, Condition, ConditionResult, Task};
 use sim::geom::Vec2;
-use sim::{EpisodeSummary, RewardConfig, picture};
+use sim::{EpisodeSummary, picture};
 use std::fmt::Write as _;
 use std::path::Path;
 use std::sync::Arc;
@@ -133,7 +133,7 @@ fn drive_chunk(
 ) -> Result<Vec<Driven>> {
     let plans: Vec<EpisodePlan> = eps.iter().map(plan).collect();
     let per: Vec<&[f32]> = plans.iter().map(|_| params).collect();
-    rollout::drive(bundle, &per, &plans, RewardConfig::default(), None, &[])
+    rollout::drive(bundle, &per, &plans, DriveOptions::benchmark(), &[])
 }
 
 impl Evaluation {
@@ -275,8 +275,7 @@ pub fn write_gifs(
             bundle,
             &[params],
             &[plan(&first)],
-            RewardConfig::default(),
-            None,
+            DriveOptions::benchmark(),
             &[0],
         )?;
         let name = format!("episode_{}_{}.gif", r.task.name(), r.condition.name());
