@@ -82,8 +82,8 @@ pub struct Preset {
 }
 
 impl Preset {
-    /// About 10 minutes on 2 quiet cores (20 on a busy machine): 64x64 frames, a narrow V, small
-    /// M, a short evolution.
+    /// About 6 minutes on 2 quiet cores (twice that on a busy machine): 64x64 frames, a narrow
+    /// V, small M, a short evolution.
     pub fn quick() -> Preset {
         Preset {
             name: "quick".into(),
