@@ -130,8 +130,11 @@ impl Preset {
             data_hours: 5.0,
             vae_epochs: 10,
             vae_batch: 32,
-            vae_colour_jitter: 0.0,
-            vae_target: VaeTarget::Frame,
+            // As in the quick preset. At these sizes, scaled to 15 minutes of data, 3 V epochs
+            // and 40 generations, Straight success was 78/54/40/34 % against 38/4/32/2 % with
+            // the paper's V drawing the frame (`--vae-target frame --vae-colour-jitter 0`).
+            vae_colour_jitter: 0.5,
+            vae_target: VaeTarget::Segmentation,
             memory_epochs: 20,
             memory_seq: 100,
             population: 64,
