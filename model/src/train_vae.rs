@@ -25,6 +25,21 @@ pub enum VaeTarget {
     /// simulator's class colours: the encoder still sees only the camera frame, but z must
     /// keep where the road, its markings and its edges are, and may forget their colours.
     Segmentation,
+    /// The segmentation with buildings, sky and everything else off the road and pavement drawn
+    /// as one background: z need keep nothing of the skyline, which differs most between towns.
+    Road,
+}
+
+impl VaeTarget {
+    /// The colour V is to draw for a pixel of segmentation class `class`.
+    fn class_colour(self, class: u8) -> [u8; 3] {
+        use sim::SegClass;
+        let class = SegClass::ALL[(class as usize).min(7)];
+        match (self, class) {
+            (VaeTarget::Road, SegClass::Building | SegClass::Sky) => SegClass::Other.palette(),
+            _ => class.palette(),
+        }
+    }
 }
 
 impl std::str::FromStr for VaeTarget {
@@ -33,7 +48,8 @@ impl std::str::FromStr for VaeTarget {
         match s {
             "frame" => Ok(VaeTarget::Frame),
             "segmentation" => Ok(VaeTarget::Segmentation),
-            _ => anyhow::bail!("unknown V target '{s}': expected frame or segmentation"),
+            "road" => Ok(VaeTarget::Road),
+            _ => anyhow::bail!("unknown V target '{s}': expected frame, segmentation or road"),
         }
     }
 }
@@ -211,21 +227,18 @@ fn load_frames(data: &Dataset, shards: &[usize], target: VaeTarget) -> Result<Bu
     for &i in shards {
         let shard = data.read_shard(i)?;
         frames.push(shard.u8("frames")?.to_vec());
-        if target == VaeTarget::Segmentation {
-            targets.push(segmentation_colours(shard.u8("segmentation")?));
+        if target != VaeTarget::Frame {
+            targets.push(segmentation_colours(shard.u8("segmentation")?, target));
         }
     }
-    Ok((
-        frames,
-        (target == VaeTarget::Segmentation).then_some(targets),
-    ))
+    Ok((frames, (target != VaeTarget::Frame).then_some(targets)))
 }
 
-/// Class ids to the simulator's class colours, 3 bytes a pixel.
-fn segmentation_colours(classes: &[u8]) -> Vec<u8> {
+/// Class ids to the colours V is to draw, 3 bytes a pixel.
+fn segmentation_colours(classes: &[u8], target: VaeTarget) -> Vec<u8> {
     classes
         .iter()
-        .flat_map(|&c| sim::SegClass::ALL[(c as usize).min(7)].palette())
+        .flat_map(|&c| target.class_colour(c))
         .collect()
 }
 
@@ -315,7 +328,7 @@ pub fn train_vae(
         "colour jitter must be in [0, 1), got {}",
         opts.colour_jitter
     );
-    if opts.target == VaeTarget::Segmentation {
+    if opts.target != VaeTarget::Frame {
         let s = config.image_size;
         let spec = data.array("segmentation").with_context(|| {
             format!(
@@ -413,6 +426,39 @@ pub fn train_vae(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_road_target_draws_everything_off_the_street_as_one_background() {
+        use sim::SegClass;
+        let colours = |target: VaeTarget| -> Vec<[u8; 3]> {
+            SegClass::ALL
+                .iter()
+                .map(|&c| target.class_colour(c as u8))
+                .collect()
+        };
+        let seg = colours(VaeTarget::Segmentation);
+        let road = colours(VaeTarget::Road);
+        let distinct = |c: &[[u8; 3]]| c.iter().collect::<std::collections::HashSet<_>>().len();
+        assert_eq!(distinct(&seg), 8);
+        assert_eq!(distinct(&road), 6);
+        let background = SegClass::Other.palette();
+        for c in [SegClass::Building, SegClass::Sky, SegClass::Other] {
+            assert_eq!(road[c as usize], background, "{c:?}");
+        }
+        for c in [
+            SegClass::Road,
+            SegClass::LaneMarking,
+            SegClass::Sidewalk,
+            SegClass::Vehicle,
+            SegClass::Pedestrian,
+        ] {
+            assert_eq!(road[c as usize], seg[c as usize], "{c:?}");
+        }
+        assert_eq!(
+            segmentation_colours(&[0, 3], VaeTarget::Road),
+            [SegClass::Road.palette(), background].concat()
+        );
+    }
 
     #[test]
     fn jitter_scales_each_frames_channels_by_its_own_gains_within_the_range() {

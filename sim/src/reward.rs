@@ -3,6 +3,11 @@
 //!       [- 2e-5 (c_t - c_{t-1})]
 //! with d the distance to the goal along the route (km), v the speed (km/h), s and o the
 //! off-road and opposite-lane fractions and c the accumulated collision intensity.
+//!
+//! Eq. 1's off-road and opposite-lane terms are differences, so over an episode they sum to the
+//! fractions at its end minus those at its start: a car that wanders over the curb and back pays
+//! nothing. The optional lane term `- k |l_t| dt`, with l the distance from the route's
+//! centreline (m), charges for every second spent away from it.
 
 use crate::measure::Measurements;
 use serde::{Deserialize, Serialize};
@@ -15,6 +20,10 @@ pub struct RewardConfig {
     pub otherlane: f32,
     /// The optional collision term; 0 (off) by default, 2e-5 in the CARLA paper.
     pub collision: f32,
+    /// The optional lane term, per metre from the centreline per second; 0 (off) by default,
+    /// as in eq. 1.
+    #[serde(default)]
+    pub lane: f32,
 }
 
 impl Default for RewardConfig {
@@ -25,6 +34,7 @@ impl Default for RewardConfig {
             offroad: 2.0,
             otherlane: 2.0,
             collision: 0.0,
+            lane: 0.0,
         }
     }
 }
@@ -37,6 +47,7 @@ impl RewardConfig {
             - self.offroad * (cur.offroad - prev.offroad)
             - self.otherlane * (cur.otherlane - prev.otherlane)
             - self.collision * (cur.collision_total() - prev.collision_total())
+            - self.lane * cur.lane_offset_m.abs() * (cur.time_s - prev.time_s)
     }
 }
 
@@ -70,5 +81,22 @@ mod tests {
             ..b
         };
         assert!((with_c.reward(&b, &c) + 0.02).abs() < 1e-5);
+    }
+
+    #[test]
+    fn the_lane_term_charges_for_time_off_the_centreline() {
+        let at = |time_s: f32, lane_offset_m: f32| Measurements {
+            time_s,
+            lane_offset_m,
+            distance_to_goal_km: 0.1,
+            ..Default::default()
+        };
+        let eq1 = RewardConfig::default();
+        assert_eq!(eq1.reward(&at(1.0, 0.0), &at(1.1, -0.5)), 0.0);
+        let lane = RewardConfig { lane: 2.0, ..eq1 };
+        // Half a metre to the right for a tenth of a second: 2 x 0.5 x 0.1.
+        assert!((lane.reward(&at(1.0, 0.0), &at(1.1, -0.5)) + 0.1).abs() < 1e-6);
+        // Unlike eq. 1's off-road term, coming back does not refund it.
+        assert!(lane.reward(&at(1.1, -0.5), &at(1.2, 0.0)).abs() < 1e-6);
     }
 }

@@ -67,10 +67,14 @@ impl DrivingConfig {
         if self.sample_z {
             s += ",z=sample";
         }
+        if self.reward.lane != 0.0 {
+            s += &format!(",lane={}", self.reward.lane);
+        }
         s
     }
 
-    /// Reads an objective string written by [`DrivingConfig::objective`]; the reward is eq. 1's.
+    /// Reads an objective string written by [`DrivingConfig::objective`]; the reward is eq. 1's,
+    /// with the lane term of [`RewardConfig::lane`] where the string has `lane=K`.
     pub fn from_objective(objective: &str) -> Result<DrivingConfig> {
         let Some(rest) = objective.strip_prefix("driving:") else {
             bail!(
@@ -104,8 +108,16 @@ impl DrivingConfig {
                         ),
                     }
                 }
+                "lane" => {
+                    cfg.reward.lane = match value.parse::<f32>() {
+                        Ok(k) if k.is_finite() && k >= 0.0 => k,
+                        _ => bail!(
+                            "objective '{objective}': lane '{value}' is not a non-negative number"
+                        ),
+                    }
+                }
                 _ => bail!(
-                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z)"
+                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane)"
                 ),
             }
         }
@@ -167,6 +179,20 @@ mod tests {
             DrivingConfig::from_objective(&sampling.objective()).unwrap(),
             sampling
         );
+        let centred = DrivingConfig {
+            reward: RewardConfig {
+                lane: 2.5,
+                ..RewardConfig::default()
+            },
+            ..cfg.clone()
+        };
+        assert!(centred.objective().ends_with(",lane=2.5"));
+        assert_eq!(
+            DrivingConfig::from_objective(&centred.objective()).unwrap(),
+            centred
+        );
+        let e = DrivingConfig::from_objective("driving:lane=-1").unwrap_err();
+        assert!(e.to_string().contains("'-1'"), "{e}");
         let e = DrivingConfig::from_objective("driving:z=median").unwrap_err();
         assert!(e.to_string().contains("'median'"), "{e}");
         assert!(

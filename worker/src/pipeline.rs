@@ -75,6 +75,9 @@ pub struct Preset {
     /// C sees z drawn from V's posterior while it evolves (`DrivingConfig::sample_z`).
     #[serde(default)]
     pub sample_z: bool,
+    /// The fitness's lane term (`RewardConfig::lane`): 0 is eq. 1 alone.
+    #[serde(default)]
+    pub lane_penalty: f32,
     /// Local workers during evolution (one thread each).
     pub workers: usize,
     pub eval_tasks: Vec<Task>,
@@ -115,6 +118,7 @@ impl Preset {
             separable: true,
             max_steps: Some(300),
             sample_z: false,
+            lane_penalty: 0.0,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
@@ -148,6 +152,7 @@ impl Preset {
             separable: false,
             max_steps: None,
             sample_z: false,
+            lane_penalty: 0.0,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
@@ -186,6 +191,10 @@ impl Preset {
         DrivingConfig {
             max_steps: self.max_steps,
             sample_z: self.sample_z,
+            reward: sim::RewardConfig {
+                lane: self.lane_penalty,
+                ..sim::RewardConfig::default()
+            },
             ..DrivingConfig::default()
         }
     }

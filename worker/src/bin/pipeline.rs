@@ -42,8 +42,9 @@ struct Cli {
     /// [1 - J, 1 + J] (default: the preset's).
     #[arg(long)]
     vae_colour_jitter: Option<f32>,
-    /// What V's decoder learns to draw: `frame` (the paper's VAE) or `segmentation` (the
-    /// frame's classes; the encoder still sees only the camera) (default: the preset's).
+    /// What V's decoder learns to draw: `frame` (the paper's VAE), `segmentation` (the
+    /// frame's classes; the encoder still sees only the camera) or `road` (the segmentation
+    /// with buildings and sky drawn as background) (default: the preset's).
     #[arg(long)]
     vae_target: Option<model::train_vae::VaeTarget>,
     /// Epochs of V training (default: the preset's).
@@ -57,6 +58,10 @@ struct Cli {
     /// eq. 2); the benchmark always gives it the mean (default: the preset's).
     #[arg(long, value_parser = z_draw)]
     z: Option<bool>,
+    /// The fitness's lane term: each second at l metres from the route's centreline costs
+    /// K x l, on top of eq. 1 (default: the preset's; 0 is eq. 1 alone).
+    #[arg(long, value_name = "K", value_parser = non_negative)]
+    lane_penalty: Option<f32>,
     /// The seed of every random draw of the run: data, training, evolution (default: the
     /// preset's).
     #[arg(long)]
@@ -84,6 +89,13 @@ fn positive(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
         Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
         _ => Err(format!("'{s}' is not a positive number")),
+    }
+}
+
+fn non_negative(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
+        _ => Err(format!("'{s}' is not a non-negative number")),
     }
 }
 
@@ -123,6 +135,7 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.sigma0, cli.sigma0);
     set(&mut preset.data_hours, cli.data_hours);
     set(&mut preset.sample_z, cli.z);
+    set(&mut preset.lane_penalty, cli.lane_penalty);
     if cli.max_steps.is_some() {
         preset.max_steps = cli.max_steps;
     }
