@@ -97,11 +97,13 @@ impl Preset {
             data_hours: 0.5,
             vae_epochs: 4,
             vae_batch: 32,
-            // V draws the segmentation of what it sees, from frames whose channels are
-            // scaled by gains in [0.5, 1.5]. Straight success over seeds 1-3: 84/39/80/44 %,
-            // against 91/36/85/17 % without the jitter and 76/25/81/5 % drawing the frame.
+            // V draws the segmentation of what it sees, with buildings and sky as background,
+            // from frames whose channels are scaled by gains in [0.5, 1.5]. Straight success
+            // over seeds 1-5: 95.6/55.6/94.4/56.8 %, against 90.4/54.6/89.2/53.6 % with the whole
+            // segmentation; over seeds 1-3 (lambda 16) the jitter lifted new town & weather
+            // from 17 to 44 % and drawing the frame instead gave 76/25/81/5 %.
             vae_colour_jitter: 0.5,
-            vae_target: VaeTarget::Segmentation,
+            vae_target: VaeTarget::Road,
             memory_epochs: 10,
             memory_seq: 50,
             // The fitness is noisy (one generation's mean return swings by tens of points
@@ -138,10 +140,11 @@ impl Preset {
             vae_epochs: 10,
             vae_batch: 32,
             // As in the quick preset. At these sizes, scaled to 15 minutes of data, 3 V epochs
-            // and 40 generations, Straight success was 78/54/40/34 % against 38/4/32/2 % with
-            // the paper's V drawing the frame (`--vae-target frame --vae-colour-jitter 0`).
+            // and 40 generations (lambda 16), Straight success was 78/54/40/34 % with the whole
+            // segmentation against 38/4/32/2 % with the paper's V drawing the frame
+            // (`--vae-target frame --vae-colour-jitter 0`).
             vae_colour_jitter: 0.5,
-            vae_target: VaeTarget::Segmentation,
+            vae_target: VaeTarget::Road,
             memory_epochs: 20,
             memory_seq: 100,
             population: 64,

@@ -90,8 +90,9 @@ enum Command {
         /// Scale each training frame's channels by random gains in [1 - J, 1 + J] (0: off).
         #[arg(long, default_value_t = 0.0)]
         colour_jitter: f32,
-        /// What the decoder learns to draw: `frame` (the paper's VAE) or `segmentation` (the
-        /// frame's classes in colours; the data set must hold segmentations).
+        /// What the decoder learns to draw: `frame` (the paper's VAE), `segmentation` (the
+        /// frame's classes in colours; the data set must hold segmentations) or `road` (the
+        /// segmentation with buildings and sky drawn as background).
         #[arg(long, default_value = "frame")]
         target: model::train_vae::VaeTarget,
         /// Continue from the checkpoint in --out.
