@@ -139,12 +139,13 @@ impl Preset {
             data_hours: 5.0,
             vae_epochs: 10,
             vae_batch: 32,
-            // As in the quick preset. At these sizes, scaled to 15 minutes of data, 3 V epochs
-            // and 40 generations (lambda 16), Straight success was 78/54/40/34 % with the whole
-            // segmentation against 38/4/32/2 % with the paper's V drawing the frame
-            // (`--vae-target frame --vae-colour-jitter 0`).
+            // The whole segmentation, not the quick preset's road one: at these sizes, scaled
+            // to 15 minutes of data, 3 V epochs and 40 generations of lambda 32, Straight
+            // success was 81/53/64/18 % with it against 73/24/74/22 % with the road target
+            // (one run each), and with lambda 16 78/54/40/34 % against 38/4/32/2 % with the
+            // paper's V drawing the frame (`--vae-target frame --vae-colour-jitter 0`).
             vae_colour_jitter: 0.5,
-            vae_target: VaeTarget::Road,
+            vae_target: VaeTarget::Segmentation,
             memory_epochs: 20,
             memory_seq: 100,
             population: 64,
