@@ -24,6 +24,8 @@ pub struct CollectOptions {
     pub shard_rows: usize,
     pub traffic: TrafficConfig,
     pub noise: NoiseConfig,
+    /// The camera's height jitter per episode ([`EnvConfig::camera_height_jitter`]; 0: off).
+    pub camera_height_jitter: f32,
     pub seed: u64,
 }
 
@@ -42,6 +44,7 @@ impl Default for CollectOptions {
                 pedestrians: 50,
             },
             noise: NoiseConfig::DATA,
+            camera_height_jitter: 0.0,
             seed: 0,
         }
     }
@@ -70,6 +73,7 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
         weather: opts.weathers[0],
         camera: Some(camera),
         segmentation: true,
+        camera_height_jitter: opts.camera_height_jitter,
         ..Default::default()
     })
     .context("starting the simulator")?;
@@ -81,6 +85,7 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
         "measurements": MEASUREMENTS,
         "actions": ["steer", "throttle_brake"],
         "noise": opts.noise,
+        "camera_height_jitter": opts.camera_height_jitter,
         "traffic": { "vehicles": opts.traffic.vehicles, "pedestrians": opts.traffic.pedestrians },
         "seed": opts.seed,
     });

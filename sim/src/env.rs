@@ -42,6 +42,13 @@ pub struct EnvConfig {
     /// and a controller must look at the road to stay in its lane; 0 turns either off.
     pub steering_pull: f32,
     pub steering_play: f32,
+    /// Camera mount jitter: each episode the camera sits at its configured height times a
+    /// factor drawn from the episode's seed in [1 - J, 1 + J] (0: always the configured
+    /// height). Seen from a camera k times higher, the ground looks as it would with every
+    /// width on it divided by k, so this shows narrower and wider lanes and pavements than the
+    /// town has. Real fleets mount cameras at different heights, too.
+    #[serde(default)]
+    pub camera_height_jitter: f32,
 }
 
 impl Default for EnvConfig {
@@ -56,6 +63,7 @@ impl Default for EnvConfig {
             vehicle: VehicleParams::default(),
             steering_pull: 0.03,
             steering_play: 0.02,
+            camera_height_jitter: 0.0,
         }
     }
 }
@@ -176,6 +184,9 @@ pub struct Env {
 
 impl Env {
     pub fn new(cfg: EnvConfig) -> Result<Env, SimError> {
+        if !(0.0..1.0).contains(&cfg.camera_height_jitter) {
+            return Err(SimError::BadCameraJitter(cfg.camera_height_jitter));
+        }
         let renderer = cfg.camera.as_ref().map(Renderer::new).transpose()?;
         let (w, h) = cfg.camera.as_ref().map_or((0, 0), |c| (c.width, c.height));
         Ok(Env {
@@ -213,6 +224,7 @@ impl Env {
         let goal_loop_m = self.town.loop_length(spec.goal)?;
         let vehicle = Vehicle::new(start, self.cfg.vehicle);
         let traffic = Traffic::spawn(&self.town, spec.traffic, start.position, seed);
+        self.mount_camera(seed)?;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x57ee_c0de);
         let pull = self.cfg.steering_pull * rng.random_range(-1.0f32..=1.0);
         let mut ep = Episode {
@@ -242,6 +254,33 @@ impl Env {
         self.ep = Some(ep);
         self.render();
         Ok(&self.frame)
+    }
+
+    /// Puts the camera at this episode's height ([`EnvConfig::camera_height_jitter`]), drawn
+    /// from a stream of its own so that the jitter leaves every other draw of the seed as it was.
+    fn mount_camera(&mut self, seed: u64) -> Result<(), SimError> {
+        let (Some(base), Some(renderer)) = (self.cfg.camera.as_ref(), self.renderer.as_ref())
+        else {
+            return Ok(());
+        };
+        let j = self.cfg.camera_height_jitter;
+        if j == 0.0 {
+            return Ok(());
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xca3e_4a11_0000_0000);
+        let height_m = base.height_m * (1.0 + j * rng.random_range(-1.0f32..=1.0));
+        if renderer.config().height_m != height_m {
+            self.renderer = Some(Renderer::new(&CameraConfig {
+                height_m,
+                ..base.clone()
+            })?);
+        }
+        Ok(())
+    }
+
+    /// The camera as mounted for the current episode.
+    pub fn camera(&self) -> Option<&CameraConfig> {
+        self.renderer.as_ref().map(Renderer::config)
     }
 
     fn measure(&mut self, ep: &mut Episode, prev: Option<&Measurements>) -> Measurements {

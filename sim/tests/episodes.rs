@@ -290,6 +290,47 @@ fn bad_input_gives_clear_errors() {
     );
 }
 
+#[test]
+fn camera_height_jitter_moves_the_camera_and_nothing_else() {
+    let jittered = |j: f32| {
+        Env::new(EnvConfig {
+            camera_height_jitter: j,
+            ..camera(32)
+        })
+        .unwrap()
+    };
+    let (mut fixed, mut moved) = (jittered(0.0), jittered(0.2));
+    let mut heights = Vec::new();
+    for seed in 0..6 {
+        let ep = spec(Task::Straight, TownId::Town01, seed as usize);
+        fixed.reset(ep, seed).unwrap();
+        moved.reset(ep, seed).unwrap();
+        assert_eq!(fixed.camera().unwrap().height_m, 1.4);
+        let h = moved.camera().unwrap().height_m;
+        assert!((1.12..=1.68).contains(&h), "seed {seed}: camera at {h} m");
+        heights.push(h);
+        for _ in 0..20 {
+            let a = fixed.step(Action::new(0.1, 0.6)).unwrap().measurements;
+            let b = moved.step(Action::new(0.1, 0.6)).unwrap().measurements;
+            assert_eq!(a.pose, b.pose, "seed {seed}: the jitter moved the car");
+        }
+        assert_ne!(fixed.frame().rgb, moved.frame().rgb, "seed {seed}");
+    }
+    heights.dedup();
+    assert_eq!(heights.len(), 6, "each seed its own height: {heights:?}");
+    moved
+        .reset(spec(Task::Straight, TownId::Town01, 0), 0)
+        .unwrap();
+    assert_eq!(moved.camera().unwrap().height_m, heights[0]);
+    let err = Env::new(EnvConfig {
+        camera_height_jitter: 1.0,
+        ..camera(32)
+    })
+    .err()
+    .unwrap();
+    assert!(err.to_string().contains("got 1"), "{err}");
+}
+
 /// Mean absolute difference per channel (0..255) between two frames.
 fn distance(a: &[u8], b: &[u8]) -> f64 {
     a.iter()

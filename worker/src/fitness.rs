@@ -26,6 +26,9 @@ pub struct DrivingConfig {
     /// C sees z drawn from V's posterior (the paper's eq. 2) instead of its mean.
     pub sample_z: bool,
     pub reward: RewardConfig,
+    /// The camera's height jitter per episode ([`sim::EnvConfig::camera_height_jitter`]).
+    #[serde(default)]
+    pub camera_height_jitter: f32,
 }
 
 impl Default for DrivingConfig {
@@ -37,6 +40,7 @@ impl Default for DrivingConfig {
             max_steps: None,
             sample_z: false,
             reward: RewardConfig::default(),
+            camera_height_jitter: 0.0,
         }
     }
 }
@@ -70,11 +74,15 @@ impl DrivingConfig {
         if self.reward.lane != 0.0 {
             s += &format!(",lane={}", self.reward.lane);
         }
+        if self.camera_height_jitter != 0.0 {
+            s += &format!(",camera_height={}", self.camera_height_jitter);
+        }
         s
     }
 
     /// Reads an objective string written by [`DrivingConfig::objective`]; the reward is eq. 1's,
-    /// with the lane term of [`RewardConfig::lane`] where the string has `lane=K`.
+    /// with the lane term of [`RewardConfig::lane`] where the string has `lane=K`, and the camera
+    /// height jitter J where it has `camera_height=J`.
     pub fn from_objective(objective: &str) -> Result<DrivingConfig> {
         let Some(rest) = objective.strip_prefix("driving:") else {
             bail!(
@@ -116,8 +124,16 @@ impl DrivingConfig {
                         ),
                     }
                 }
+                "camera_height" => {
+                    cfg.camera_height_jitter = match value.parse::<f32>() {
+                        Ok(j) if (0.0..1.0).contains(&j) => j,
+                        _ => bail!(
+                            "objective '{objective}': camera_height '{value}' is not a number in [0, 1)"
+                        ),
+                    }
+                }
                 _ => bail!(
-                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane)"
+                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane, camera_height)"
                 ),
             }
         }
@@ -133,6 +149,7 @@ impl DrivingConfig {
             reward: self.reward,
             max_steps: self.max_steps,
             sample_z: self.sample_z,
+            camera_height_jitter: self.camera_height_jitter,
         }
     }
 
@@ -191,6 +208,17 @@ mod tests {
             DrivingConfig::from_objective(&centred.objective()).unwrap(),
             centred
         );
+        let mounted = DrivingConfig {
+            camera_height_jitter: 0.15,
+            ..cfg.clone()
+        };
+        assert!(mounted.objective().ends_with(",camera_height=0.15"));
+        assert_eq!(
+            DrivingConfig::from_objective(&mounted.objective()).unwrap(),
+            mounted
+        );
+        let e = DrivingConfig::from_objective("driving:camera_height=1.5").unwrap_err();
+        assert!(e.to_string().contains("'1.5'"), "{e}");
         let e = DrivingConfig::from_objective("driving:lane=-1").unwrap_err();
         assert!(e.to_string().contains("'-1'"), "{e}");
         let e = DrivingConfig::from_objective("driving:z=median").unwrap_err();

@@ -78,6 +78,10 @@ pub struct Preset {
     /// The fitness's lane term (`RewardConfig::lane`): 0 is eq. 1 alone.
     #[serde(default)]
     pub lane_penalty: f32,
+    /// The camera's height jitter per episode in the training data and the evolution
+    /// (`sim::EnvConfig::camera_height_jitter`); the benchmark keeps the camera where it is.
+    #[serde(default)]
+    pub camera_height_jitter: f32,
     /// Local workers during evolution (one thread each).
     pub workers: usize,
     pub eval_tasks: Vec<Task>,
@@ -121,6 +125,7 @@ impl Preset {
             max_steps: Some(300),
             sample_z: false,
             lane_penalty: 0.0,
+            camera_height_jitter: 0.0,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
@@ -157,6 +162,7 @@ impl Preset {
             max_steps: None,
             sample_z: false,
             lane_penalty: 0.0,
+            camera_height_jitter: 0.0,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
@@ -199,6 +205,7 @@ impl Preset {
                 lane: self.lane_penalty,
                 ..sim::RewardConfig::default()
             },
+            camera_height_jitter: self.camera_height_jitter,
             ..DrivingConfig::default()
         }
     }
@@ -321,6 +328,7 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
             image_size: preset.image_size,
             // At least ten shards, so that a validation split and shuffling across shards work.
             shard_rows: (frames / 10).clamp(50, 1000),
+            camera_height_jitter: preset.camera_height_jitter,
             seed: preset.seed,
             ..CollectOptions::default()
         };

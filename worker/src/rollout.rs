@@ -25,6 +25,8 @@ pub struct DriveOptions {
     /// z drawn from V's posterior ([`BatchedPolicy::sampling_z`]) instead of its mean, each
     /// episode's noise seeded by its plan's seed.
     pub sample_z: bool,
+    /// The camera's height jitter per episode ([`EnvConfig::camera_height_jitter`]; 0: off).
+    pub camera_height_jitter: f32,
 }
 
 impl DriveOptions {
@@ -34,6 +36,7 @@ impl DriveOptions {
             reward: RewardConfig::default(),
             max_steps: None,
             sample_z: false,
+            camera_height_jitter: 0.0,
         }
     }
 }
@@ -70,6 +73,7 @@ pub fn drive(
             weather: p.weather,
             camera: Some(CameraConfig::sized(side, side)),
             reward: opts.reward,
+            camera_height_jitter: opts.camera_height_jitter,
             ..EnvConfig::default()
         };
         let mut env = Env::new(cfg)?;

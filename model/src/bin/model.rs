@@ -49,6 +49,9 @@ enum Command {
         /// Turn the expert's noise injection off.
         #[arg(long)]
         no_noise: bool,
+        /// Each episode puts the camera at its height times a factor in [1 - J, 1 + J].
+        #[arg(long, value_name = "J", default_value_t = 0.0)]
+        camera_height_jitter: f32,
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -91,8 +94,9 @@ enum Command {
         #[arg(long, default_value_t = 0.0)]
         colour_jitter: f32,
         /// What the decoder learns to draw: `frame` (the paper's VAE), `segmentation` (the
-        /// frame's classes in colours; the data set must hold segmentations) or `road` (the
-        /// segmentation with buildings and sky drawn as background).
+        /// frame's classes in colours; the data set must hold segmentations), `road` (the
+        /// segmentation with buildings and sky drawn as background) or `surface` (the road
+        /// segmentation with lane markings drawn as road).
         #[arg(long, default_value = "frame")]
         target: model::train_vae::VaeTarget,
         /// Continue from the checkpoint in --out.
@@ -208,6 +212,7 @@ fn run(cli: Cli) -> Result<()> {
             shard_rows,
             no_traffic,
             no_noise,
+            camera_height_jitter,
             seed,
         } => {
             use model::collect::{CollectOptions, collect, frames_for_hours};
@@ -219,6 +224,7 @@ fn run(cli: Cli) -> Result<()> {
                 frames: frames.unwrap_or_else(|| frames_for_hours(hours)),
                 image_size,
                 shard_rows,
+                camera_height_jitter,
                 seed,
                 ..CollectOptions::default()
             };

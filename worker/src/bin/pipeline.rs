@@ -43,8 +43,9 @@ struct Cli {
     #[arg(long)]
     vae_colour_jitter: Option<f32>,
     /// What V's decoder learns to draw: `frame` (the paper's VAE), `segmentation` (the
-    /// frame's classes; the encoder still sees only the camera) or `road` (the segmentation
-    /// with buildings and sky drawn as background) (default: the preset's).
+    /// frame's classes; the encoder still sees only the camera), `road` (the segmentation
+    /// with buildings and sky drawn as background) or `surface` (the road segmentation with
+    /// lane markings drawn as road) (default: the preset's).
     #[arg(long)]
     vae_target: Option<model::train_vae::VaeTarget>,
     /// Epochs of V training (default: the preset's).
@@ -62,6 +63,11 @@ struct Cli {
     /// K x l, on top of eq. 1 (default: the preset's; 0 is eq. 1 alone).
     #[arg(long, value_name = "K", value_parser = non_negative)]
     lane_penalty: Option<f32>,
+    /// Each episode of the training data and the evolution puts the camera at its height
+    /// times a factor in [1 - J, 1 + J], so that lanes and pavements look narrower and wider
+    /// than Town01's; the benchmark keeps the camera where it is (default: the preset's; 0: off).
+    #[arg(long, value_name = "J", value_parser = fraction)]
+    camera_height_jitter: Option<f32>,
     /// The seed of every random draw of the run: data, training, evolution (default: the
     /// preset's).
     #[arg(long)]
@@ -96,6 +102,13 @@ fn non_negative(s: &str) -> Result<f32, String> {
     match s.parse::<f32>() {
         Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
         _ => Err(format!("'{s}' is not a non-negative number")),
+    }
+}
+
+fn fraction(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if (0.0..1.0).contains(&v) => Ok(v),
+        _ => Err(format!("'{s}' is not a number in [0, 1)")),
     }
 }
 
@@ -136,6 +149,7 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.data_hours, cli.data_hours);
     set(&mut preset.sample_z, cli.z);
     set(&mut preset.lane_penalty, cli.lane_penalty);
+    set(&mut preset.camera_height_jitter, cli.camera_height_jitter);
     if cli.max_steps.is_some() {
         preset.max_steps = cli.max_steps;
     }
