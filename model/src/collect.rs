@@ -26,6 +26,8 @@ pub struct CollectOptions {
     pub noise: NoiseConfig,
     /// The camera's height jitter per episode ([`EnvConfig::camera_height_jitter`]; 0: off).
     pub camera_height_jitter: f32,
+    /// Each episode's material colour gains ([`EnvConfig::material_jitter`]; 0: off).
+    pub material_jitter: f32,
     pub seed: u64,
 }
 
@@ -45,6 +47,7 @@ impl Default for CollectOptions {
             },
             noise: NoiseConfig::DATA,
             camera_height_jitter: 0.0,
+            material_jitter: 0.0,
             seed: 0,
         }
     }
@@ -74,6 +77,7 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
         camera: Some(camera),
         segmentation: true,
         camera_height_jitter: opts.camera_height_jitter,
+        material_jitter: opts.material_jitter,
         ..Default::default()
     })
     .context("starting the simulator")?;
@@ -86,6 +90,7 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
         "actions": ["steer", "throttle_brake"],
         "noise": opts.noise,
         "camera_height_jitter": opts.camera_height_jitter,
+        "material_jitter": opts.material_jitter,
         "traffic": { "vehicles": opts.traffic.vehicles, "pedestrians": opts.traffic.pedestrians },
         "seed": opts.seed,
     });

@@ -18,6 +18,7 @@ pub mod params;
 pub mod picture;
 pub mod policy;
 pub mod progress;
+pub mod score;
 pub mod train_memory;
 pub mod train_vae;
 pub mod vae;

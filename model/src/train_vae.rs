@@ -37,7 +37,7 @@ pub enum VaeTarget {
 
 impl VaeTarget {
     /// The colour V is to draw for a pixel of segmentation class `class`.
-    fn class_colour(self, class: u8) -> [u8; 3] {
+    pub fn class_colour(self, class: u8) -> [u8; 3] {
         use sim::SegClass;
         let class = SegClass::ALL[(class as usize).min(7)];
         match (self, class) {
@@ -261,6 +261,24 @@ fn frames_of(buffers: &[Vec<u8>], frame_bytes: usize) -> Vec<&[u8]> {
 }
 
 /// Checks that a data set holds frames of this VAE's size.
+/// Checks that `data` holds segmentations of V's frame size (the segmentation targets need them).
+pub fn check_segmentation(data: &Dataset, config: &VaeConfig) -> Result<()> {
+    let s = config.image_size;
+    let spec = data.array("segmentation").with_context(|| {
+        format!(
+            "{} has no `segmentation` array, which V's segmentation targets need (collect it again with this version)",
+            data.dir.display()
+        )
+    })?;
+    ensure!(
+        spec.row_shape == [s, s],
+        "{} holds segmentations of shape {:?}, the VAE takes [{s}, {s}]",
+        data.dir.display(),
+        spec.row_shape
+    );
+    Ok(())
+}
+
 pub fn check_frames(data: &Dataset, config: &VaeConfig) -> Result<()> {
     ensure!(
         data.manifest.kind == KIND_FRAMES,
@@ -340,19 +358,7 @@ pub fn train_vae(
         opts.colour_jitter
     );
     if opts.target != VaeTarget::Frame {
-        let s = config.image_size;
-        let spec = data.array("segmentation").with_context(|| {
-            format!(
-                "{} has no `segmentation` array, which V's segmentation target needs (collect it again with this version)",
-                data.dir.display()
-            )
-        })?;
-        ensure!(
-            spec.row_shape == [s, s],
-            "{} holds segmentations of shape {:?}, the VAE takes [{s}, {s}]",
-            data.dir.display(),
-            spec.row_shape
-        );
+        check_segmentation(data, config)?;
     }
     for epoch in state.epochs_done..opts.epochs {
         let mut rng = ChaCha8Rng::seed_from_u64(opts.seed.wrapping_add(1 + epoch as u64));

@@ -49,6 +49,13 @@ pub struct EnvConfig {
     /// town has. Real fleets mount cameras at different heights, too.
     #[serde(default)]
     pub camera_height_jitter: f32,
+    /// Material jitter: each episode every surface (asphalt, pavement, kerb, verge, markings,
+    /// walls) is drawn with its red, green and blue scaled by gains drawn from the episode's
+    /// seed in [1 - J, 1 + J], each surface its own (0: the town's own colours). Unlike a tint
+    /// of the whole frame, this changes the contrast between materials, so a V trained on it
+    /// cannot tell road from pavement by their colours alone. The segmentation is unchanged.
+    #[serde(default)]
+    pub material_jitter: f32,
 }
 
 impl Default for EnvConfig {
@@ -64,6 +71,7 @@ impl Default for EnvConfig {
             steering_pull: 0.03,
             steering_play: 0.02,
             camera_height_jitter: 0.0,
+            material_jitter: 0.0,
         }
     }
 }
@@ -185,7 +193,16 @@ pub struct Env {
 impl Env {
     pub fn new(cfg: EnvConfig) -> Result<Env, SimError> {
         if !(0.0..1.0).contains(&cfg.camera_height_jitter) {
-            return Err(SimError::BadCameraJitter(cfg.camera_height_jitter));
+            return Err(SimError::BadJitter {
+                what: "camera height",
+                value: cfg.camera_height_jitter,
+            });
+        }
+        if !(0.0..1.0).contains(&cfg.material_jitter) {
+            return Err(SimError::BadJitter {
+                what: "material",
+                value: cfg.material_jitter,
+            });
         }
         let renderer = cfg.camera.as_ref().map(Renderer::new).transpose()?;
         let (w, h) = cfg.camera.as_ref().map_or((0, 0), |c| (c.width, c.height));
@@ -225,6 +242,7 @@ impl Env {
         let vehicle = Vehicle::new(start, self.cfg.vehicle);
         let traffic = Traffic::spawn(&self.town, spec.traffic, start.position, seed);
         self.mount_camera(seed)?;
+        self.dress_town(seed);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x57ee_c0de);
         let pull = self.cfg.steering_pull * rng.random_range(-1.0f32..=1.0);
         let mut ep = Episode {
@@ -276,6 +294,25 @@ impl Env {
             })?);
         }
         Ok(())
+    }
+
+    /// Draws this episode's material gains ([`EnvConfig::material_jitter`]), from a stream of
+    /// its own.
+    fn dress_town(&mut self, seed: u64) {
+        let (Some(renderer), j) = (self.renderer.as_mut(), self.cfg.material_jitter) else {
+            return;
+        };
+        if j == 0.0 {
+            return;
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7e47_a1e5_0000_0000);
+        let mut gains = crate::render::NO_MATERIAL_GAINS;
+        for g in gains.iter_mut().flatten() {
+            *g = 1.0 + j * rng.random_range(-1.0f32..=1.0);
+        }
+        // Lanes and junctions are one asphalt.
+        gains[crate::town::Surface::Junction as usize] = gains[crate::town::Surface::Lane as usize];
+        renderer.set_material_gains(gains);
     }
 
     /// The camera as mounted for the current episode.

@@ -28,8 +28,8 @@ pub enum SimError {
     NonFiniteAction { field: &'static str, value: f32 },
     #[error("invalid camera size {width}x{height}: both sides must be between 8 and 4096 pixels")]
     BadCameraSize { width: usize, height: usize },
-    #[error("camera height jitter must be in [0, 1), got {0}")]
-    BadCameraJitter(f32),
+    #[error("{what} jitter must be in [0, 1), got {value}")]
+    BadJitter { what: &'static str, value: f32 },
     #[error("step() called before reset() or after the episode ended")]
     EpisodeNotRunning,
     #[error("unknown {kind} '{value}': expected one of {expected}")]

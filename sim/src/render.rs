@@ -48,7 +48,16 @@ pub struct Renderer {
     ground_fog: Vec<f32>,
     ground_fog_density: f32,
     near: Vec<u32>,
+    /// Each surface's colour gains (red, green, blue), by surface code: all 1 draws the town
+    /// as it is. [`Renderer::set_material_gains`].
+    material_gains: MaterialGains,
 }
+
+/// Colour gains per [`Surface`] code and channel (buildings: their walls).
+pub type MaterialGains = [[f32; 3]; 8];
+
+/// The gains that leave every colour as the town has it.
+pub const NO_MATERIAL_GAINS: MaterialGains = [[1.0; 3]; 8];
 
 fn unit(c: [u8; 3]) -> [f32; 3] {
     c.map(|v| v as f32 / 255.0)
@@ -178,10 +187,11 @@ fn wrap(v: f32, m: f32) -> f32 {
 struct Palette {
     surface: [[f32; 3]; 8],
     window: [f32; 3],
+    walls: [f32; 3],
 }
 
 impl Palette {
-    fn new(town: &Town) -> Palette {
+    fn new(town: &Town, gains: &MaterialGains) -> Palette {
         let st = &town.style;
         let mut surface = [[0.0; 3]; 8];
         surface[Surface::Offroad as usize] = unit(st.ground);
@@ -192,9 +202,13 @@ impl Palette {
         surface[Surface::CentreLine as usize] = unit(st.centre_line);
         surface[Surface::EdgeLine as usize] = unit(st.edge_line);
         surface[Surface::Building as usize] = [0.3, 0.3, 0.3];
+        for (colour, gain) in surface.iter_mut().zip(gains) {
+            *colour = [0, 1, 2].map(|k| colour[k] * gain[k]);
+        }
         Palette {
             surface,
             window: unit(st.window),
+            walls: gains[Surface::Building as usize],
         }
     }
 }
@@ -223,7 +237,14 @@ impl Renderer {
             ground_fog_density: f32::NAN,
             near: Vec::new(),
             rays,
+            material_gains: NO_MATERIAL_GAINS,
         })
+    }
+
+    /// Draws every surface of the town with its colour scaled by `gains` (texture
+    /// randomisation: the same town in other materials), until set again.
+    pub fn set_material_gains(&mut self, gains: MaterialGains) {
+        self.material_gains = gains;
     }
 
     pub fn config(&self) -> &CameraConfig {
@@ -318,7 +339,7 @@ impl Renderer {
         let hc = cfg.height_m;
         let max_dist = (3.0 / look.fog_density).min(220.0);
         self.cast_walls(town, cam, pose.yaw, max_dist);
-        let pal = Palette::new(town);
+        let pal = Palette::new(town, &self.material_gains);
         let (sy, cy) = pose.yaw.sin_cos();
         let ground = &town.ground;
         let sun_h = Vec2::new(look.sun_dir[0], look.sun_dir[1]);
@@ -393,10 +414,10 @@ impl Renderer {
                 let albedo = if window {
                     let sky = mix(look.sky_horizon, look.sky_zenith, 0.3);
                     mix(pal.window, sky, 0.35)
-                } else if z < 0.5 {
-                    unit(bld.colour).map(|v| v * 0.6)
                 } else {
-                    unit(bld.colour)
+                    let base = if z < 0.5 { 0.6 } else { 1.0 };
+                    let c = unit(bld.colour);
+                    [0, 1, 2].map(|k| c[k] * base * pal.walls[k])
                 };
                 colour = [
                     albedo[0] * light[0],

@@ -331,6 +331,43 @@ fn camera_height_jitter_moves_the_camera_and_nothing_else() {
     assert!(err.to_string().contains("got 1"), "{err}");
 }
 
+#[test]
+fn material_jitter_recolours_the_town_and_keeps_its_segmentation() {
+    let env = |j: f32| {
+        Env::new(EnvConfig {
+            material_jitter: j,
+            segmentation: true,
+            ..camera(32)
+        })
+        .unwrap()
+    };
+    let (mut plain, mut dressed, mut again) = (env(0.0), env(0.5), env(0.5));
+    let ep = spec(Task::Straight, TownId::Town01, 2);
+    let mut looks = Vec::new();
+    for seed in 0..3 {
+        plain.reset(ep, seed).unwrap();
+        dressed.reset(ep, seed).unwrap();
+        again.reset(ep, seed).unwrap();
+        assert_eq!(dressed.frame().rgb, again.frame().rgb, "seed {seed}");
+        assert_eq!(plain.segmentation(), dressed.segmentation(), "seed {seed}");
+        let d = distance(&plain.frame().rgb, &dressed.frame().rgb);
+        assert!(
+            d > 3.0,
+            "seed {seed}: the materials barely changed ({d:.1})"
+        );
+        looks.push(dressed.frame().rgb.clone());
+    }
+    assert_ne!(looks[0], looks[1]);
+    // Off, the town looks as it always has.
+    let mut default = Env::new(EnvConfig {
+        segmentation: true,
+        ..camera(32)
+    })
+    .unwrap();
+    default.reset(ep, 2).unwrap();
+    assert_eq!(default.frame().rgb, plain.frame().rgb);
+}
+
 /// Mean absolute difference per channel (0..255) between two frames.
 fn distance(a: &[u8], b: &[u8]) -> f64 {
     a.iter()

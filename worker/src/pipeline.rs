@@ -82,6 +82,10 @@ pub struct Preset {
     /// (`sim::EnvConfig::camera_height_jitter`); the benchmark keeps the camera where it is.
     #[serde(default)]
     pub camera_height_jitter: f32,
+    /// The material jitter of the training data (`sim::EnvConfig::material_jitter`): V learns
+    /// the town's segmentation in other materials' colours.
+    #[serde(default)]
+    pub material_jitter: f32,
     /// Local workers during evolution (one thread each).
     pub workers: usize,
     pub eval_tasks: Vec<Task>,
@@ -126,6 +130,7 @@ impl Preset {
             sample_z: false,
             lane_penalty: 0.0,
             camera_height_jitter: 0.0,
+            material_jitter: 0.0,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
@@ -163,6 +168,7 @@ impl Preset {
             sample_z: false,
             lane_penalty: 0.0,
             camera_height_jitter: 0.0,
+            material_jitter: 0.0,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
@@ -329,6 +335,7 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
             // At least ten shards, so that a validation split and shuffling across shards work.
             shard_rows: (frames / 10).clamp(50, 1000),
             camera_height_jitter: preset.camera_height_jitter,
+            material_jitter: preset.material_jitter,
             seed: preset.seed,
             ..CollectOptions::default()
         };

@@ -52,6 +52,9 @@ enum Command {
         /// Each episode puts the camera at its height times a factor in [1 - J, 1 + J].
         #[arg(long, value_name = "J", default_value_t = 0.0)]
         camera_height_jitter: f32,
+        /// Each episode draws every surface's colour with gains in [1 - J, 1 + J] per channel.
+        #[arg(long, value_name = "J", default_value_t = 0.0)]
+        material_jitter: f32,
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -185,6 +188,22 @@ enum Command {
         #[arg(long, default_value = "reconstructions.png")]
         out: PathBuf,
     },
+    /// Score the segmentation V draws against the simulator's, per weather: pixel accuracy and
+    /// the drivable surface's IoU and recall (e.g. on frames collected in Town02).
+    ScoreVae {
+        /// Directory with vae.json and vae.safetensors (or a bundle).
+        #[arg(long)]
+        vae: PathBuf,
+        /// Frame data set with segmentations (`model collect` records them).
+        #[arg(long)]
+        data: PathBuf,
+        /// The segmentation target V was trained on: `segmentation`, `road` or `surface`.
+        #[arg(long)]
+        target: model::train_vae::VaeTarget,
+        /// Write the scores as JSON here too.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
 }
 
 fn main() {
@@ -213,6 +232,7 @@ fn run(cli: Cli) -> Result<()> {
             no_traffic,
             no_noise,
             camera_height_jitter,
+            material_jitter,
             seed,
         } => {
             use model::collect::{CollectOptions, collect, frames_for_hours};
@@ -225,6 +245,7 @@ fn run(cli: Cli) -> Result<()> {
                 image_size,
                 shard_rows,
                 camera_height_jitter,
+                material_jitter,
                 seed,
                 ..CollectOptions::default()
             };
@@ -428,6 +449,20 @@ fn run(cli: Cli) -> Result<()> {
             }
             model::picture::reconstruction_grid(&vae, &groups, &out)?;
             println!("wrote {}", out.display());
+        }
+        Command::ScoreVae {
+            vae,
+            data,
+            target,
+            json,
+        } => {
+            let vae = Vae::load(&vae)?;
+            let scores =
+                model::score::score_segmentation(&vae, &Dataset::open(&data)?, target, 64)?;
+            print!("{}", model::score::score_table(&scores));
+            if let Some(path) = json {
+                model::write_json(&path, &scores)?;
+            }
         }
     }
     Ok(())

@@ -68,6 +68,11 @@ struct Cli {
     /// than Town01's; the benchmark keeps the camera where it is (default: the preset's; 0: off).
     #[arg(long, value_name = "J", value_parser = fraction)]
     camera_height_jitter: Option<f32>,
+    /// Each episode of the training data draws every surface (asphalt, pavement, kerb, verge,
+    /// markings, walls) with its colour scaled by its own gains in [1 - J, 1 + J] per channel,
+    /// so that V learns the road by its shape (default: the preset's; 0: off).
+    #[arg(long, value_name = "J", value_parser = fraction)]
+    material_jitter: Option<f32>,
     /// The seed of every random draw of the run: data, training, evolution (default: the
     /// preset's).
     #[arg(long)]
@@ -150,6 +155,7 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.sample_z, cli.z);
     set(&mut preset.lane_penalty, cli.lane_penalty);
     set(&mut preset.camera_height_jitter, cli.camera_height_jitter);
+    set(&mut preset.material_jitter, cli.material_jitter);
     if cli.max_steps.is_some() {
         preset.max_steps = cli.max_steps;
     }

@@ -1,0 +1,241 @@
+//! How well V sees the road: the segmentation V draws from z's mean, read back as classes
+//! (each pixel the nearest of the target's class colours) and scored against the simulator's
+//! segmentation, weather by weather.
+//!
+//! A controller can only keep to a road that z holds, so this separates "V does not see the
+//! road here" from "C does not drive well on what V sees" without running the evolution.
+
+use anyhow::{Result, ensure};
+use serde::Serialize;
+use sim::SegClass;
+use std::collections::BTreeMap;
+
+use crate::dataset::Dataset;
+use crate::train_vae::{VaeTarget, check_frames, check_segmentation};
+use crate::vae::{Vae, frames_to_tensor};
+
+/// Scores of the frames of one weather (or of all of them).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct SegScore {
+    /// CARLA weather id; `None` for every frame together.
+    pub weather: Option<u8>,
+    pub frames: usize,
+    /// Pixels V drew in their class's colour, of all pixels.
+    pub pixel_accuracy: f64,
+    /// Intersection over union of the drivable surface (road and lane markings) as V drew it
+    /// and as it is.
+    pub road_iou: f64,
+    /// Of the drivable pixels, those V drew as drivable.
+    pub road_recall: f64,
+    /// Of all pixels, those V drew as drivable that are not, by their true class (in the order
+    /// of [`SegClass::ALL`]): where V draws road that is not there.
+    pub false_road: [f64; 8],
+}
+
+/// Pixel counts behind a [`SegScore`].
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct Counts {
+    frames: usize,
+    pixels: u64,
+    correct: u64,
+    road_both: u64,
+    road_either: u64,
+    road_true: u64,
+    false_road: [u64; 8],
+}
+
+impl Counts {
+    fn add(&mut self, o: &Counts) {
+        self.frames += o.frames;
+        self.pixels += o.pixels;
+        self.correct += o.correct;
+        self.road_both += o.road_both;
+        self.road_either += o.road_either;
+        self.road_true += o.road_true;
+        for (a, b) in self.false_road.iter_mut().zip(o.false_road) {
+            *a += b;
+        }
+    }
+    fn score(&self, weather: Option<u8>) -> SegScore {
+        let ratio = |a: u64, b: u64| if b == 0 { 0.0 } else { a as f64 / b as f64 };
+        SegScore {
+            weather,
+            frames: self.frames,
+            pixel_accuracy: ratio(self.correct, self.pixels),
+            road_iou: ratio(self.road_both, self.road_either),
+            road_recall: ratio(self.road_both, self.road_true),
+            false_road: self.false_road.map(|n| ratio(n, self.pixels)),
+        }
+    }
+}
+
+/// Counts one frame: `drawn` is V's output (`side x side x 3` in [0, 1]), `classes` the
+/// simulator's class ids for the same pixels.
+fn count_frame(drawn: &[f32], classes: &[u8], target: VaeTarget) -> Counts {
+    let palette: Vec<[u8; 3]> = {
+        let mut p: Vec<[u8; 3]> = SegClass::ALL
+            .iter()
+            .map(|&c| target.class_colour(c as u8))
+            .collect();
+        p.sort();
+        p.dedup();
+        p
+    };
+    let drivable = |c: [u8; 3]| {
+        c == target.class_colour(SegClass::Road as u8)
+            || c == target.class_colour(SegClass::LaneMarking as u8)
+    };
+    let mut n = Counts {
+        frames: 1,
+        ..Counts::default()
+    };
+    for (px, &class) in drawn.chunks_exact(3).zip(classes) {
+        let nearest = *palette
+            .iter()
+            .min_by(|a, b| {
+                let d = |c: &[u8; 3]| {
+                    (0..3)
+                        .map(|i| (px[i] * 255.0 - c[i] as f32).powi(2))
+                        .sum::<f32>()
+                };
+                d(a).total_cmp(&d(b))
+            })
+            .expect("a palette has colours");
+        let truth = target.class_colour(class);
+        n.pixels += 1;
+        n.correct += (nearest == truth) as u64;
+        let (is, drawn_as) = (drivable(truth), drivable(nearest));
+        n.road_true += is as u64;
+        n.road_both += (is && drawn_as) as u64;
+        n.road_either += (is || drawn_as) as u64;
+        if drawn_as && !is {
+            n.false_road[(class as usize).min(7)] += 1;
+        }
+    }
+    n
+}
+
+/// Scores V on every frame of `data` (which must hold segmentations), per weather and over all,
+/// for a V trained to draw `target`.
+pub fn score_segmentation(
+    vae: &Vae,
+    data: &Dataset,
+    target: VaeTarget,
+    batch: usize,
+) -> Result<Vec<SegScore>> {
+    ensure!(
+        target != VaeTarget::Frame,
+        "a V that draws the frame draws no classes to score: name the segmentation target it was trained on"
+    );
+    check_frames(data, &vae.config)?;
+    check_segmentation(data, &vae.config)?;
+    let side = vae.config.image_size;
+    let (fb, sb) = (vae.config.frame_bytes(), side * side);
+    let mut by_weather: BTreeMap<u8, Counts> = BTreeMap::new();
+    for s in 0..data.shards() {
+        let shard = data.read_shard(s)?;
+        let (frames, segs, weathers) = (
+            shard.u8("frames")?,
+            shard.u8("segmentation")?,
+            shard.u8("weather")?,
+        );
+        let rows = frames.len() / fb;
+        for start in (0..rows).step_by(batch.max(1)) {
+            let end = (start + batch.max(1)).min(rows);
+            let inputs: Vec<&[u8]> = (start..end)
+                .map(|r| &frames[r * fb..(r + 1) * fb])
+                .collect();
+            let (mu, _) = vae.encode(&frames_to_tensor(&inputs, side)?)?;
+            let drawn: Vec<f32> = vae.decode(&mu)?.flatten_all()?.to_vec1()?;
+            for (i, r) in (start..end).enumerate() {
+                let n = count_frame(
+                    &drawn[i * fb..(i + 1) * fb],
+                    &segs[r * sb..(r + 1) * sb],
+                    target,
+                );
+                by_weather.entry(weathers[r]).or_default().add(&n);
+            }
+        }
+    }
+    let mut all = Counts::default();
+    let mut scores: Vec<SegScore> = by_weather
+        .iter()
+        .map(|(&w, n)| {
+            all.add(n);
+            n.score(Some(w))
+        })
+        .collect();
+    scores.push(all.score(None));
+    Ok(scores)
+}
+
+/// The scores as a Markdown table, one row per weather and one for all frames.
+pub fn score_table(scores: &[SegScore]) -> String {
+    let mut t = String::from(
+        "| weather | frames | pixel accuracy | road IoU | road recall | drawn as road, not road |\n|---|---|---|---|---|---|\n",
+    );
+    for s in scores {
+        let name = s.weather.map_or_else(
+            || "all".to_string(),
+            |w| {
+                sim::Weather::from_id(w)
+                    .map_or_else(|_| format!("{w}"), |x| format!("{w} {}", x.name()))
+            },
+        );
+        let false_road: Vec<String> = SegClass::ALL
+            .iter()
+            .zip(s.false_road)
+            .filter(|&(_, share)| share >= 0.001)
+            .map(|(c, share)| format!("{:.1} % {c:?}", share * 100.0))
+            .collect();
+        t += &format!(
+            "| {name} | {} | {:.3} | {:.3} | {:.3} | {} |\n",
+            s.frames,
+            s.pixel_accuracy,
+            s.road_iou,
+            s.road_recall,
+            false_road.join(", ")
+        );
+    }
+    t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn drawn(colours: &[[u8; 3]]) -> Vec<f32> {
+        colours
+            .iter()
+            .flat_map(|c| c.map(|v| v as f32 / 255.0))
+            .collect()
+    }
+
+    #[test]
+    fn pixels_are_read_as_the_nearest_class_colour_and_scored_against_the_truth() {
+        let road = SegClass::Road.palette();
+        let mark = SegClass::LaneMarking.palette();
+        let walk = SegClass::Sidewalk.palette();
+        let near_road = [road[0] + 10, road[1] - 10, road[2]];
+        // Truth: road, marking, road, sidewalk, building.
+        let classes = [0u8, 1, 0, 2, 3];
+        // Drawn: a road-ish colour, the marking, sidewalk on the road, sidewalk, road.
+        let pixels = drawn(&[near_road, mark, walk, walk, road]);
+        let n = count_frame(&pixels, &classes, VaeTarget::Road);
+        assert_eq!(n.pixels, 5);
+        assert_eq!(n.correct, 3, "road, marking and sidewalk right");
+        assert_eq!(n.road_true, 3);
+        assert_eq!(n.road_both, 2);
+        assert_eq!(
+            n.road_either, 4,
+            "the building drawn as road joins the union"
+        );
+        let s = n.score(None);
+        assert!((s.road_iou - 0.5).abs() < 1e-12);
+        assert!((s.road_recall - 2.0 / 3.0).abs() < 1e-12);
+        // With the road target the building's truth is the background, whatever V drew.
+        let bg = drawn(&[SegClass::Other.palette()]);
+        assert_eq!(count_frame(&bg, &[3], VaeTarget::Road).correct, 1);
+        assert_eq!(count_frame(&bg, &[3], VaeTarget::Segmentation).correct, 0);
+    }
+}
