@@ -416,6 +416,8 @@ mod tests {
                     collisions_vehicles: 0,
                     collisions_pedestrians: 0,
                     collisions_other: 0,
+                    mean_lane_offset_m: 0.0,
+                    max_lane_offset_m: 0.0,
                 };
                 (*b, s)
             })

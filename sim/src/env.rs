@@ -121,6 +121,12 @@ pub struct EpisodeSummary {
     pub collisions_vehicles: usize,
     pub collisions_pedestrians: usize,
     pub collisions_other: usize,
+    /// Lane keeping: the mean and the largest distance of the car's centre from the route's
+    /// centreline over the episode's steps, metres.
+    #[serde(default)]
+    pub mean_lane_offset_m: f32,
+    #[serde(default)]
+    pub max_lane_offset_m: f32,
 }
 
 impl EpisodeSummary {
@@ -169,6 +175,7 @@ struct Episode {
     seed: u64,
     offroad: Vec<f32>,
     otherlane: Vec<f32>,
+    lane_offsets: Vec<f32>,
     collisions: [usize; 3],
     return_: f32,
     outcome: Option<Outcome>,
@@ -257,6 +264,7 @@ impl Env {
             seed,
             offroad: Vec::new(),
             otherlane: Vec::new(),
+            lane_offsets: Vec::new(),
             collisions: [0; 3],
             return_: 0.0,
             outcome: None,
@@ -269,6 +277,7 @@ impl Env {
         ep.m = self.measure(&mut ep, None);
         ep.offroad.push(ep.m.offroad);
         ep.otherlane.push(ep.m.otherlane);
+        ep.lane_offsets.push(ep.m.lane_offset_m.abs());
         self.ep = Some(ep);
         self.render();
         Ok(&self.frame)
@@ -404,6 +413,7 @@ impl Env {
         ep.return_ += reward;
         ep.offroad.push(m.offroad);
         ep.otherlane.push(m.otherlane);
+        ep.lane_offsets.push(m.lane_offset_m.abs());
         ep.trajectory.push(m.pose.position);
         if let Some(c) = m.collision
             && prev.collision.is_none()
@@ -476,6 +486,9 @@ impl Env {
             collisions_other: ep.collisions[CollisionKind::Other as usize],
             collisions_vehicles: ep.collisions[CollisionKind::Vehicle as usize],
             collisions_pedestrians: ep.collisions[CollisionKind::Pedestrian as usize],
+            mean_lane_offset_m: ep.lane_offsets.iter().sum::<f32>()
+                / ep.lane_offsets.len().max(1) as f32,
+            max_lane_offset_m: ep.lane_offsets.iter().copied().fold(0.0, f32::max),
         })
     }
 }

@@ -86,6 +86,15 @@ fn the_expert_succeeds_on_straight_in_all_four_conditions() {
             if !s.success || s.offroad_infractions + s.otherlane_infractions > 0 {
                 failures.push((ep.weather, ep.pose, s.outcome));
             }
+            // The expert follows the lane's centre: its mean distance from it is small.
+            assert!(
+                s.mean_lane_offset_m < 0.3 && s.max_lane_offset_m < 1.0,
+                "{} pose {}: lane offset mean {} max {}",
+                condition.name(),
+                ep.pose,
+                s.mean_lane_offset_m,
+                s.max_lane_offset_m
+            );
         }
         assert!(failures.is_empty(), "{}: {failures:?}", condition.name());
     }

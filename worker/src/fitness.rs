@@ -150,6 +150,7 @@ impl DrivingConfig {
             max_steps: self.max_steps,
             sample_z: self.sample_z,
             camera_height_jitter: self.camera_height_jitter,
+            ..DriveOptions::benchmark()
         }
     }
 

@@ -445,12 +445,13 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
             conditions: Condition::ALL.to_vec(),
             batch: 25,
             threads: preset.workers.max(1),
+            ..EvaluationOptions::default()
         };
         let params: Vec<f32> = best.parameters.iter().map(|&v| v as f32).collect();
         let eval = evaluate::evaluate(&bundle, &params, &opts, say_progress)?;
         let report = run.path("report");
         eval.write(&report)?;
-        evaluate::write_gifs(&bundle, &params, &eval, &report)
+        evaluate::write_gifs(&bundle, &params, &eval, opts.drive_options(), &report)
     })?;
     let eval: evaluate::Evaluation = model::read_json(&run.path("report").join("results.json"))?;
     Ok(PipelineReport {

@@ -27,6 +27,8 @@ pub struct DriveOptions {
     pub sample_z: bool,
     /// The camera's height jitter per episode ([`EnvConfig::camera_height_jitter`]; 0: off).
     pub camera_height_jitter: f32,
+    /// The towns' material jitter per episode ([`EnvConfig::material_jitter`]; 0: off).
+    pub material_jitter: f32,
 }
 
 impl DriveOptions {
@@ -37,6 +39,7 @@ impl DriveOptions {
             max_steps: None,
             sample_z: false,
             camera_height_jitter: 0.0,
+            material_jitter: 0.0,
         }
     }
 }
@@ -74,6 +77,7 @@ pub fn drive(
             camera: Some(CameraConfig::sized(side, side)),
             reward: opts.reward,
             camera_height_jitter: opts.camera_height_jitter,
+            material_jitter: opts.material_jitter,
             ..EnvConfig::default()
         };
         let mut env = Env::new(cfg)?;

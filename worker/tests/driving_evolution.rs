@@ -259,6 +259,7 @@ fn evaluation_tables_are_computed_from_the_episodes() {
         conditions: vec![Condition::NewTown],
         batch: 25,
         threads: 2,
+        ..EvaluationOptions::default()
     };
     let eval = evaluate::evaluate(&bundle, &params, &opts, |_, _| {}).unwrap();
     let mut env = Env::new(EnvConfig {
@@ -296,6 +297,22 @@ fn evaluation_tables_are_computed_from_the_episodes() {
         dir.join("report/results.md").exists()
             && dir.join("report/birdseye_straight_new-town.png").exists()
     );
+    // A stress test changes only what the camera sees: this controller ignores it, so every
+    // episode ends as before.
+    let stressed = EvaluationOptions {
+        camera_height_jitter: 0.2,
+        material_jitter: 0.5,
+        ..opts.clone()
+    };
+    assert!(stressed.stressed() && !opts.stressed());
+    let again = evaluate::evaluate(&bundle, &params, &stressed, |_, _| {}).unwrap();
+    let summaries = |e: &evaluate::Evaluation| -> Vec<String> {
+        e.episodes
+            .iter()
+            .map(|x| serde_json::to_string(&x.summary).unwrap())
+            .collect()
+    };
+    assert_eq!(summaries(&again), summaries(&eval));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -310,6 +327,7 @@ fn spread_case(name: &str) -> (PathBuf, Arc<Bundle>, EvaluationOptions, ServiceC
         conditions: vec![Condition::NewWeather],
         batch: 5,
         threads: 2,
+        ..EvaluationOptions::default()
     };
     let service = ServiceConfig {
         listen: "127.0.0.1:0".parse().unwrap(),

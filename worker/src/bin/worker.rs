@@ -89,6 +89,14 @@ enum Command {
         tls_cert: Option<PathBuf>,
         #[arg(long, requires = "tls_cert")]
         tls_key: Option<PathBuf>,
+        /// A stress test instead of the benchmark: each episode mounts the camera at 1.4 m
+        /// times a factor in [1 - J, 1 + J] (here only, not with --serve).
+        #[arg(long, value_name = "J", default_value_t = 0.0)]
+        camera_height_jitter: f32,
+        /// A stress test instead of the benchmark: each episode draws every surface with its
+        /// colour scaled by its own gains in [1 - J, 1 + J] (here only, not with --serve).
+        #[arg(long, value_name = "J", default_value_t = 0.0)]
+        material_jitter: f32,
         #[arg(long, default_value = "report")]
         out: PathBuf,
     },
@@ -177,6 +185,8 @@ fn run(cli: Cli) -> Result<()> {
             token_file,
             tls_cert,
             tls_key,
+            camera_height_jitter,
+            material_jitter,
             out,
         } => {
             let bundle = Arc::new(Bundle::load(&bundle_dir)?);
@@ -192,7 +202,13 @@ fn run(cli: Cli) -> Result<()> {
                 conditions,
                 batch: batch as usize,
                 threads,
+                camera_height_jitter,
+                material_jitter,
             };
+            anyhow::ensure!(
+                serve.is_none() || !opts.stressed(),
+                "--camera-height-jitter and --material-jitter are evaluated here only, not with --serve"
+            );
             let progress = |d, n| eprintln!("evaluated {d}/{n} episodes");
             let eval = match serve {
                 None => evaluate::evaluate(&bundle, &params, &opts, progress)?,
@@ -223,7 +239,12 @@ fn run(cli: Cli) -> Result<()> {
                 }
             };
             eval.write(&out)?;
-            evaluate::write_gifs(&bundle, &params, &eval, &out)?;
+            evaluate::write_gifs(&bundle, &params, &eval, opts.drive_options(), &out)?;
+            if opts.stressed() {
+                println!(
+                    "A stress test, not the benchmark: camera height jitter {camera_height_jitter}, material jitter {material_jitter}.\n"
+                );
+            }
             println!("{}", eval.markdown());
             println!("wrote {}", out.display());
             Ok(())

@@ -205,6 +205,7 @@ mod tests {
             conditions: vec![Condition::NewWeather, Condition::NewTown],
             batch: 7,
             threads: 1,
+            ..EvaluationOptions::default()
         };
         let b = batch("r", &[0.5, -1.0], &opts);
         let seeds: Vec<u64> = b

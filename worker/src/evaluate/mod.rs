@@ -32,6 +32,11 @@ pub struct EvaluationOptions {
     pub batch: usize,
     /// Threads, each driving its own batch.
     pub threads: usize,
+    /// A stress test rather than the benchmark: each episode's camera height and materials
+    /// jittered by these amounts ([`sim::EnvConfig::camera_height_jitter`],
+    /// [`sim::EnvConfig::material_jitter`]; both 0 in the benchmark).
+    pub camera_height_jitter: f32,
+    pub material_jitter: f32,
 }
 
 impl Default for EvaluationOptions {
@@ -41,6 +46,8 @@ impl Default for EvaluationOptions {
             conditions: Condition::ALL.to_vec(),
             batch: 25,
             threads: 1,
+            camera_height_jitter: 0.0,
+            material_jitter: 0.0,
         }
     }
 }
@@ -81,7 +88,7 @@ pub fn evaluate(
                 .iter()
                 .map(|&k| {
                     let chunk = chunks[k];
-                    s.spawn(move || drive_chunk(bundle, params, chunk))
+                    s.spawn(move || drive_chunk(bundle, params, chunk, opts.drive_options()))
                 })
                 .collect();
             handles
@@ -104,6 +111,20 @@ pub fn evaluate(
 }
 
 impl EvaluationOptions {
+    /// How the episodes are driven: the benchmark's way, with the stress test's jitter if any.
+    pub fn drive_options(&self) -> DriveOptions {
+        DriveOptions {
+            camera_height_jitter: self.camera_height_jitter,
+            material_jitter: self.material_jitter,
+            ..DriveOptions::benchmark()
+        }
+    }
+
+    /// Whether any stress-test jitter is on (the tables are then not the benchmark's).
+    pub fn stressed(&self) -> bool {
+        self.camera_height_jitter != 0.0 || self.material_jitter != 0.0
+    }
+
     /// Every episode to drive, task by task and condition by condition.
     pub fn episodes(&self) -> Vec<BenchmarkEpisode> {
         self.tasks
@@ -130,10 +151,11 @@ fn drive_chunk(
     bundle: &Arc<Bundle>,
     params: &[f32],
     eps: &[BenchmarkEpisode],
+    drive: DriveOptions,
 ) -> Result<Vec<Driven>> {
     let plans: Vec<EpisodePlan> = eps.iter().map(plan).collect();
     let per: Vec<&[f32]> = plans.iter().map(|_| params).collect();
-    rollout::drive(bundle, &per, &plans, DriveOptions::benchmark(), &[])
+    rollout::drive(bundle, &per, &plans, drive, &[])
 }
 
 impl Evaluation {
@@ -260,24 +282,20 @@ impl Evaluation {
 }
 
 /// Writes a GIF of the camera for the first episode of each task and condition, driving it
-/// again with its frames recorded (episodes are deterministic, so it is the one evaluated).
+/// again with its frames recorded (episodes are deterministic, so it is the one evaluated, as
+/// long as `drive` is the evaluation's: [`EvaluationOptions::drive_options`]).
 pub fn write_gifs(
     bundle: &Arc<Bundle>,
     params: &[f32],
     eval: &Evaluation,
+    drive: DriveOptions,
     dir: &Path,
 ) -> Result<()> {
     for r in &eval.results {
         let Some(first) = benchmark::episodes(r.task, r.condition).into_iter().next() else {
             continue;
         };
-        let driven = rollout::drive(
-            bundle,
-            &[params],
-            &[plan(&first)],
-            DriveOptions::benchmark(),
-            &[0],
-        )?;
+        let driven = rollout::drive(bundle, &[params], &[plan(&first)], drive, &[0])?;
         let name = format!("episode_{}_{}.gif", r.task.name(), r.condition.name());
         picture::save_gif(&driven[0].frames, 5, 2, &dir.join(name))?;
     }
