@@ -7,6 +7,7 @@ use model::dataset::{
     latent_arrays,
 };
 use model::fast::FastEncoder;
+use model::score::score_segmentation;
 use model::train_memory::{MemoryTrainOptions, train_memory};
 use model::train_vae::{VaeTarget, VaeTrainOptions, VaeTrainer, evaluate_shards, train_vae};
 use model::{MemoryConfig, Vae};
@@ -181,6 +182,21 @@ fn a_vae_learns_to_draw_the_segmentation_of_what_it_sees() {
         as_frames.reconstruction > 2.0 * after.reconstruction,
         "{as_frames:?} vs {after:?}"
     );
+
+    // Read back as classes, the trained V's drawing matches more pixels than an untrained one's.
+    let classes = |vae: &Vae| {
+        let scores = score_segmentation(vae, &data, VaeTarget::Segmentation, 16).unwrap();
+        let all = scores.last().unwrap().clone();
+        assert_eq!((all.weather, all.frames), (None, 120));
+        all.pixel_accuracy
+    };
+    let (untrained_acc, trained_acc) = (classes(&untrained), classes(&Vae::load(&out).unwrap()));
+    assert!(
+        trained_acc > untrained_acc + 0.1,
+        "pixel accuracy {untrained_acc} -> {trained_acc}"
+    );
+    let e = score_segmentation(&untrained, &data, VaeTarget::Frame, 16).unwrap_err();
+    assert!(e.to_string().contains("draws no classes"), "{e}");
 
     // A data set without segmentations is refused with the reason.
     let bare = tempdir("vae-seg-bare");
