@@ -1,7 +1,8 @@
 //! Driving workers: the driving fitness, lockstep rollouts with the frozen V + M, the worker side
-//! of the evolution service, the CoRL2017 evaluation with the paper's tables, and the
-//! one-process pipeline that runs the whole paper.
+//! of the evolution service, the evolved controllers' files, the CoRL2017 evaluation with the
+//! paper's tables, and the one-process pipeline that runs the whole paper.
 
+pub mod controller;
 pub mod evaluate;
 pub mod evaluator;
 pub mod fitness;

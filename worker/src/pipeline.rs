@@ -13,12 +13,16 @@
 //!   vae/ latents/ memory/  V, the encoded data set, M
 //!   bundle/              frozen V + M, named by its hash
 //!   evolution/           checkpoint.json, history.jsonl, fitness.png, best.json (the controller)
+//!   evolution-2/ ...     with `ensemble` K > 1: members 2..K, as evolution/
+//!   ensemble.json        with K > 1: the average of the members' controllers, the one evaluated
 //!   report/              results.json, results.md, reconstructions.png, birdseye_*.png, episode_*.gif
 //! ```
 //!
 //! A stage whose output is complete (its `<stage>.done` marker is there) is skipped, so a rerun
 //! continues where the last one stopped; training and evolution resume from their checkpoints.
 
+pub use crate::controller::BestController;
+use crate::controller::{Ensemble, EnsembleMember, member_seed};
 use crate::evaluate::{self, EvaluationOptions};
 use crate::evaluator::spawn_local_workers;
 use crate::fitness::DrivingConfig;
@@ -71,6 +75,10 @@ pub struct Preset {
     /// for the dimension.
     #[serde(default)]
     pub separable: bool,
+    /// Evolutions of C on the same bundle, member k with seed `seed + 1000 k`; the controller
+    /// evaluated is the average of their final means (`crate::controller`). 1: one evolution.
+    #[serde(default = "one")]
+    pub ensemble: usize,
     pub max_steps: Option<u32>,
     /// C sees z drawn from V's posterior while it evolves (`DrivingConfig::sample_z`).
     #[serde(default)]
@@ -90,6 +98,10 @@ pub struct Preset {
     pub workers: usize,
     pub eval_tasks: Vec<Task>,
     pub seed: u64,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl Preset {
@@ -126,6 +138,7 @@ impl Preset {
             // in that budget (c_mu ~ 1e-4), the diagonal one does. Measured on the same bundle
             // and seeds: Straight success 82/31/82/22% against 75/9/64/2% with the full one.
             separable: true,
+            ensemble: 1,
             max_steps: Some(300),
             sample_z: false,
             lane_penalty: 0.0,
@@ -164,6 +177,7 @@ impl Preset {
             sigma0: 0.1,
             paper_selection: true,
             separable: false,
+            ensemble: 1,
             max_steps: None,
             sample_z: false,
             lane_penalty: 0.0,
@@ -217,8 +231,9 @@ impl Preset {
     }
 }
 
-/// The `coordinator serve` command that runs this preset's evolution as a service, for worker
+/// The `coordinator serve` commands that run this preset's evolutions as services, for worker
 /// processes started by hand (`worker run --connect ...`): same run, same seeds, same result.
+/// An ensemble's members are served one after the other, then averaged by `worker average`.
 pub fn serve_command(dir: &Path, preset: &Preset) -> Result<String> {
     let bundle_dir = dir.join("bundle");
     let bundle = Bundle::load(&bundle_dir).with_context(|| {
@@ -227,39 +242,68 @@ pub fn serve_command(dir: &Path, preset: &Preset) -> Result<String> {
             dir.display()
         )
     })?;
-    let evo = dir.join("evolution-distributed");
-    Ok(format!(
-        "coordinator serve --run-id {}-{} --objective '{}' --dimension {} --x0 0 --sigma0 {} --population {} --selection {}{} \\\n  --maximize --seed {} --episodes {} --episode-seed {} --max-generations {} \\\n  --bundle {} --checkpoint {} --history {} --plot {} --best {}",
-        preset.name,
-        &bundle.hash()[..12],
-        preset.driving().objective(),
-        bundle.controller_params(),
-        preset.sigma0,
-        preset.population,
-        if preset.paper_selection {
-            "paper"
-        } else {
-            "standard"
-        },
-        if preset.separable { " --separable" } else { "" },
-        preset.seed,
-        preset.episodes_per_candidate,
-        preset.seed,
-        preset.generations,
-        bundle_dir.display(),
-        evo.join("checkpoint.json").display(),
-        evo.join("history.jsonl").display(),
-        evo.join("fitness.png").display(),
-        evo.join("best.json").display(),
-    ))
+    let mut commands = Vec::new();
+    let mut bests = Vec::new();
+    for k in 0..preset.ensemble.max(1) {
+        let (_, evo) = member_names(k);
+        let evo = dir.join(evo.replace("evolution", "evolution-distributed"));
+        let seed = member_seed(preset.seed, k);
+        commands.push(format!(
+            "coordinator serve --run-id {} --objective '{}' --dimension {} --x0 0 --sigma0 {} --population {} --selection {}{} \\\n  --maximize --seed {seed} --episodes {} --episode-seed {seed} --max-generations {} \\\n  --bundle {} --checkpoint {} --history {} --plot {} --best {}",
+            run_id(preset, &bundle, k),
+            preset.driving().objective(),
+            bundle.controller_params(),
+            preset.sigma0,
+            preset.population,
+            if preset.paper_selection {
+                "paper"
+            } else {
+                "standard"
+            },
+            if preset.separable { " --separable" } else { "" },
+            preset.episodes_per_candidate,
+            preset.generations,
+            bundle_dir.display(),
+            evo.join("checkpoint.json").display(),
+            evo.join("history.jsonl").display(),
+            evo.join("fitness.png").display(),
+            evo.join("best.json").display(),
+        ));
+        bests.push(evo.join("best.json").display().to_string());
+    }
+    if bests.len() > 1 {
+        commands.push(format!(
+            "worker average --out {} {}",
+            dir.join("ensemble-distributed.json").display(),
+            bests.join(" ")
+        ));
+    }
+    Ok(commands.join("\n"))
+}
+
+/// The stage and the directory of ensemble member `k`: member 0 is the single evolution's.
+fn member_names(k: usize) -> (String, String) {
+    match k {
+        0 => ("evolve".into(), "evolution".into()),
+        _ => (format!("evolve-{}", k + 1), format!("evolution-{}", k + 1)),
+    }
+}
+
+/// The evolution's run id, which its checkpoints carry.
+fn run_id(preset: &Preset, bundle: &Bundle, k: usize) -> String {
+    let base = format!("{}-{}", preset.name, &bundle.hash()[..12]);
+    match k {
+        0 => base,
+        _ => format!("{base}-m{}", k + 1),
+    }
 }
 
 /// What the pipeline produced.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct PipelineReport {
     pub bundle_hash: String,
-    pub best_fitness: f64,
-    pub generations: u64,
+    /// The evolutions whose controller (or average of controllers) was evaluated.
+    pub evolutions: Vec<EnsembleMember>,
     pub paper_table: String,
     pub timings: Vec<(String, f64)>,
 }
@@ -290,12 +334,30 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
     let preset_path = run.path("preset.json");
     if preset_path.exists() {
         let old: Preset = model::read_json(&preset_path)?;
+        let same_but_ensemble = Preset {
+            ensemble: preset.ensemble,
+            ..old.clone()
+        } == *preset;
         ensure!(
-            &old == preset,
+            same_but_ensemble,
             "{} was started with preset '{}' and other settings; use another directory or the same preset",
             dir.display(),
             old.name
         );
+        if old.ensemble != preset.ensemble {
+            // The members already evolved stay valid (each has its own seed and directory);
+            // only the average, and so the evaluation, changes.
+            say(&format!(
+                "ensemble of {} evolutions instead of {}: evolving what is missing and evaluating again",
+                preset.ensemble, old.ensemble
+            ));
+            let evaluated = run.path("evaluate.done");
+            if evaluated.exists() {
+                std::fs::remove_file(&evaluated)
+                    .with_context(|| format!("removing {}", evaluated.display()))?;
+            }
+            model::write_json(&preset_path, preset)?;
+        }
     } else {
         model::write_json(&preset_path, preset)?;
     }
@@ -431,13 +493,35 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
         bundle.controller_params()
     ));
 
-    stage("evolve", &mut say, &mut |say| {
-        let evo = run.path("evolution");
-        std::fs::create_dir_all(&evo)?;
-        let best = evolve(&evo, &run.path("bundle"), bundle.clone(), preset, say)?;
-        model::write_json(&evo.join("best.json"), &best)
-    })?;
-    let best: BestController = model::read_json(&run.path("evolution").join("best.json"))?;
+    let mut members = Vec::new();
+    for k in 0..preset.ensemble.max(1) {
+        let (name, evo) = member_names(k);
+        let evo = run.path(&evo);
+        stage(&name, &mut say, &mut |say| {
+            std::fs::create_dir_all(&evo)?;
+            let seed = member_seed(preset.seed, k);
+            let id = run_id(preset, &bundle, k);
+            let best = evolve(
+                &evo,
+                &run.path("bundle"),
+                bundle.clone(),
+                preset,
+                &id,
+                seed,
+                say,
+            )?;
+            model::write_json(&evo.join("best.json"), &best)
+        })?;
+        let best: BestController = model::read_json(&evo.join("best.json"))?;
+        members.push((format!("{}/best.json", member_names(k).1), best));
+    }
+    let controller = if members.len() == 1 {
+        run.path("evolution").join("best.json")
+    } else {
+        let path = run.path("ensemble.json");
+        model::write_json(&path, &Ensemble::average(&members)?)?;
+        path
+    };
 
     stage("evaluate", &mut say, &mut |_say| {
         let opts = EvaluationOptions {
@@ -447,7 +531,7 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
             threads: preset.workers.max(1),
             ..EvaluationOptions::default()
         };
-        let params: Vec<f32> = best.parameters.iter().map(|&v| v as f32).collect();
+        let params = crate::controller::read_parameters(&controller, bundle.hash())?;
         let eval = evaluate::evaluate(&bundle, &params, &opts, say_progress)?;
         let report = run.path("report");
         eval.write(&report)?;
@@ -456,8 +540,7 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
     let eval: evaluate::Evaluation = model::read_json(&run.path("report").join("results.json"))?;
     Ok(PipelineReport {
         bundle_hash: bundle.hash().to_string(),
-        best_fitness: best.fitness,
-        generations: best.generations,
+        evolutions: Ensemble::average(&members)?.members,
         paper_table: eval.paper_table(),
         timings: model::read_json(&timings_path)?,
     })
@@ -489,22 +572,6 @@ fn pick(dir: &Path, config: &VaeConfig, n: usize) -> Result<Vec<Vec<u8>>> {
         .collect())
 }
 
-/// The evolved controller: the search distribution's final mean, which averages out the luck
-/// of single samples (the best sample ever drawn was scored on only a few episodes). The best
-/// sample is kept beside it.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct BestController {
-    pub parameters: Vec<f64>,
-    /// The best sample's mean return over its episodes (the training fitness).
-    pub fitness: f64,
-    pub best_sample: Vec<f64>,
-    pub generations: u64,
-    /// The model's hash; empty in a file written by `coordinator serve --best`, which knows
-    /// the bundle only by the SHA-256 of its files.
-    #[serde(default)]
-    pub bundle_hash: String,
-}
-
 /// Evolves C: an in-process coordinator on 127.0.0.1 and `preset.workers` local driving
 /// workers, over real gRPC. Resumes from `evo/checkpoint.json` when one is there.
 fn evolve(
@@ -512,6 +579,8 @@ fn evolve(
     bundle_dir: &Path,
     bundle: Arc<Bundle>,
     preset: &Preset,
+    run_id: &str,
+    seed: u64,
     say: &mut dyn FnMut(&str),
 ) -> Result<BestController> {
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -527,10 +596,10 @@ fn evolve(
         ..ServiceConfig::default()
     };
     let run = RunConfig {
-        run_id: format!("{}-{}", preset.name, &bundle.hash()[..12]),
+        run_id: run_id.to_string(),
         objective: preset.driving().objective(),
         episodes_per_candidate: preset.episodes_per_candidate,
-        episode_seed: preset.seed,
+        episode_seed: seed,
         x0: vec![0.0; dimension],
         sigma0: preset.sigma0,
         cma: Options {
@@ -542,7 +611,7 @@ fn evolve(
             },
             direction: Direction::Maximize,
             separable: preset.separable,
-            seed: preset.seed,
+            seed,
             stop: StopCriteria {
                 max_generations: Some(preset.generations),
                 ..StopCriteria::default()

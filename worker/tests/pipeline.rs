@@ -1,5 +1,5 @@
-//! The one-command pipeline end to end on the tiny preset: every stage, its outputs, and a
-//! rerun that skips what is done.
+//! The one-command pipeline end to end on the tiny preset: every stage, its outputs, a rerun
+//! that skips what is done, and an ensemble grown on the same run.
 
 use worker::pipeline::{self, Preset};
 
@@ -57,9 +57,39 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
 
     let other = Preset {
         generations: preset.generations + 1,
-        ..preset
+        ..preset.clone()
     };
     let e = pipeline::run(&dir, &other, |_| {}).unwrap_err().to_string();
     assert!(e.contains("other settings"), "{e}");
+
+    // Growing the ensemble keeps the first evolution, evolves a second member with a seed of
+    // its own, and evaluates the average of the two.
+    let two = Preset {
+        ensemble: 2,
+        ..preset
+    };
+    let mut grown = Vec::new();
+    let ensemble = pipeline::run(&dir, &two, |l| grown.push(l.to_string())).unwrap();
+    assert!(
+        grown.contains(&"[evolve] done already, skipped".to_string()),
+        "{grown:?}"
+    );
+    assert!(grown.contains(&"[evolve-2] ...".to_string()), "{grown:?}");
+    assert!(grown.contains(&"[evaluate] ...".to_string()), "{grown:?}");
+    assert_eq!(ensemble.evolutions.len(), 2);
+    let read = |f: &str| -> Vec<f64> {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join(f)).unwrap()).unwrap();
+        serde_json::from_value(v["parameters"].clone()).unwrap()
+    };
+    let (a, b, mean) = (
+        read("evolution/best.json"),
+        read("evolution-2/best.json"),
+        read("ensemble.json"),
+    );
+    assert_ne!(a, b, "the second member drew nothing of its own");
+    for ((x, y), m) in a.iter().zip(&b).zip(&mean) {
+        assert!((m - (x + y) / 2.0).abs() < 1e-12);
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -35,6 +35,10 @@ struct Cli {
     /// Separable CMA-ES (diagonal covariance) instead of the full one.
     #[arg(long)]
     separable: bool,
+    /// Evolve C K times on the same bundle (member k with seed + 1000 k) and evaluate the
+    /// average of their controllers (default: the preset's).
+    #[arg(long, value_name = "K", value_parser = at_least_one)]
+    ensemble: Option<usize>,
     /// Simulated hours of expert driving to collect (default: the preset's).
     #[arg(long, value_parser = positive)]
     data_hours: Option<f64>,
@@ -146,6 +150,7 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.generations, cli.generations);
     set(&mut preset.population, cli.population);
     set(&mut preset.episodes_per_candidate, cli.episodes);
+    set(&mut preset.ensemble, cli.ensemble);
     set(&mut preset.vae_epochs, cli.vae_epochs);
     set(&mut preset.vae_colour_jitter, cli.vae_colour_jitter);
     set(&mut preset.vae_target, cli.vae_target);
@@ -170,10 +175,19 @@ fn run(cli: Cli) -> Result<()> {
     let report = pipeline::run(&dir, &preset, |line| eprintln!("{line}"))?;
     println!("\nSuccess rate (%), Straight task, CoRL2017 benchmark in the embedded simulator:\n");
     println!("{}", report.paper_table);
-    println!(
-        "bundle {}, best training return {:.1} after {} generations",
-        report.bundle_hash, report.best_fitness, report.generations
-    );
+    println!("bundle {}", report.bundle_hash);
+    if report.evolutions.len() > 1 {
+        println!(
+            "controller: the average of {} evolutions' (ensemble.json)",
+            report.evolutions.len()
+        );
+    }
+    for m in &report.evolutions {
+        println!(
+            "  {}: best training return {:.1} after {} generations",
+            m.source, m.fitness, m.generations
+        );
+    }
     for (stage, secs) in &report.timings {
         println!("  {stage:<13} {secs:>8.1} s");
     }

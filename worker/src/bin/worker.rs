@@ -8,8 +8,8 @@ use model::Bundle;
 use sim::benchmark::{Condition, Task};
 use std::path::PathBuf;
 use std::sync::Arc;
+use worker::controller::{BestController, Ensemble};
 use worker::evaluate::{self, EvaluationOptions};
-use worker::pipeline::BestController;
 
 #[derive(Parser)]
 #[command(
@@ -56,7 +56,7 @@ enum Command {
     Evaluate {
         #[arg(long)]
         bundle: PathBuf,
-        /// best.json from an evolution (parameters and fitness).
+        /// best.json from an evolution, or an ensemble's average (`worker average`).
         #[arg(long)]
         controller: PathBuf,
         /// Tasks to evaluate (default: straight).
@@ -99,6 +99,16 @@ enum Command {
         material_jitter: f32,
         #[arg(long, default_value = "report")]
         out: PathBuf,
+    },
+    /// Average several evolutions' controllers (best.json files of one bundle) into one: C is
+    /// linear on the shared [z, h], so this averages the members' decisions.
+    Average {
+        /// Where the ensemble's file goes; `worker evaluate --controller` reads it.
+        #[arg(long)]
+        out: PathBuf,
+        /// The members' best.json files.
+        #[arg(required = true, num_args = 1..)]
+        members: Vec<PathBuf>,
     },
 }
 
@@ -190,8 +200,7 @@ fn run(cli: Cli) -> Result<()> {
             out,
         } => {
             let bundle = Arc::new(Bundle::load(&bundle_dir)?);
-            let best: BestController = model::read_json(&controller)?;
-            let params: Vec<f32> = best.parameters.iter().map(|&v| v as f32).collect();
+            let params = worker::controller::read_parameters(&controller, bundle.hash())?;
             let conditions = if conditions.is_empty() {
                 Condition::ALL.to_vec()
             } else {
@@ -247,6 +256,23 @@ fn run(cli: Cli) -> Result<()> {
             }
             println!("{}", eval.markdown());
             println!("wrote {}", out.display());
+            Ok(())
+        }
+        Command::Average { out, members } => {
+            let members = members
+                .iter()
+                .map(|p| {
+                    let best: BestController = model::read_json(p)?;
+                    Ok((p.display().to_string(), best))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let ensemble = Ensemble::average(&members)?;
+            model::write_json(&out, &ensemble)?;
+            println!(
+                "wrote {}: the average of {} controllers",
+                out.display(),
+                members.len()
+            );
             Ok(())
         }
     }
