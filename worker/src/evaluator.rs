@@ -96,6 +96,10 @@ impl Evaluator for DrivingEvaluator {
                 (plans, DriveOptions::benchmark())
             }
         };
+        let penalty = match &episodes {
+            Episodes::Training(cfg) => cfg.weight_penalty(&task.parameters),
+            Episodes::Benchmark => 0.0,
+        };
         let per_episode: Vec<&[f32]> = plans.iter().map(|_| params.as_slice()).collect();
         let driven = rollout::drive(&self.bundle, &per_episode, &plans, opts, &[])?;
         let seeds = &task.episode_seeds;
@@ -113,7 +117,7 @@ impl Evaluator for DrivingEvaluator {
                 };
                 let s = d.summary;
                 let completion = s.completion();
-                let metrics = HashMap::from([
+                let mut metrics = HashMap::from([
                     ("success".to_string(), s.success as u8 as f64),
                     ("completion".to_string(), completion as f64),
                     ("distance_m".to_string(), s.km_driven as f64 * 1000.0),
@@ -132,9 +136,13 @@ impl Evaluator for DrivingEvaluator {
                             as f64,
                     ),
                 ]);
+                if penalty != 0.0 {
+                    // The return is the fitness; what eq. 1 alone gave is the sum of the two.
+                    metrics.insert("weight_penalty".to_string(), penalty);
+                }
                 EpisodeStats {
                     seed,
-                    episode_return: s.return_ as f64,
+                    episode_return: s.return_ as f64 - penalty,
                     steps: s.steps as u64,
                     metrics,
                     detail,

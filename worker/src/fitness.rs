@@ -29,6 +29,12 @@ pub struct DrivingConfig {
     /// The camera's height jitter per episode ([`sim::EnvConfig::camera_height_jitter`]).
     #[serde(default)]
     pub camera_height_jitter: f32,
+    /// The fitness's weight decay K: each episode's return is lowered by `K |theta|^2`, so
+    /// that of two controllers that drive Town01 alike the smaller one wins. Directions of the
+    /// parameters that Town01 never tests otherwise drift freely over the evolution, and
+    /// steer at random wherever z leaves Town01's range.
+    #[serde(default)]
+    pub weight_decay: f32,
 }
 
 impl Default for DrivingConfig {
@@ -41,6 +47,7 @@ impl Default for DrivingConfig {
             sample_z: false,
             reward: RewardConfig::default(),
             camera_height_jitter: 0.0,
+            weight_decay: 0.0,
         }
     }
 }
@@ -77,12 +84,15 @@ impl DrivingConfig {
         if self.camera_height_jitter != 0.0 {
             s += &format!(",camera_height={}", self.camera_height_jitter);
         }
+        if self.weight_decay != 0.0 {
+            s += &format!(",l2={}", self.weight_decay);
+        }
         s
     }
 
     /// Reads an objective string written by [`DrivingConfig::objective`]; the reward is eq. 1's,
     /// with the lane term of [`RewardConfig::lane`] where the string has `lane=K`, and the camera
-    /// height jitter J where it has `camera_height=J`.
+    /// height jitter J where it has `camera_height=J`, and the weight decay K where it has `l2=K`.
     pub fn from_objective(objective: &str) -> Result<DrivingConfig> {
         let Some(rest) = objective.strip_prefix("driving:") else {
             bail!(
@@ -132,8 +142,16 @@ impl DrivingConfig {
                         ),
                     }
                 }
+                "l2" => {
+                    cfg.weight_decay = match value.parse::<f32>() {
+                        Ok(k) if k.is_finite() && k >= 0.0 => k,
+                        _ => bail!(
+                            "objective '{objective}': l2 '{value}' is not a non-negative number"
+                        ),
+                    }
+                }
                 _ => bail!(
-                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane, camera_height)"
+                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane, camera_height, l2)"
                 ),
             }
         }
@@ -141,6 +159,11 @@ impl DrivingConfig {
             bail!("objective '{objective}' names no weather");
         }
         Ok(cfg)
+    }
+
+    /// What the weight decay takes from each episode's return for a controller of `params`.
+    pub fn weight_penalty(&self, params: &[f64]) -> f64 {
+        self.weight_decay as f64 * params.iter().map(|v| v * v).sum::<f64>()
     }
 
     /// How its episodes are driven.
@@ -218,6 +241,19 @@ mod tests {
             DrivingConfig::from_objective(&mounted.objective()).unwrap(),
             mounted
         );
+        let decayed = DrivingConfig {
+            weight_decay: 0.5,
+            ..cfg.clone()
+        };
+        assert!(decayed.objective().ends_with(",l2=0.5"));
+        assert_eq!(
+            DrivingConfig::from_objective(&decayed.objective()).unwrap(),
+            decayed
+        );
+        assert_eq!(decayed.weight_penalty(&[1.0, -2.0]), 2.5);
+        assert_eq!(cfg.weight_penalty(&[1.0, -2.0]), 0.0);
+        let e = DrivingConfig::from_objective("driving:l2=-0.1").unwrap_err();
+        assert!(e.to_string().contains("l2 '-0.1'"), "{e}");
         let e = DrivingConfig::from_objective("driving:camera_height=1.5").unwrap_err();
         assert!(e.to_string().contains("'1.5'"), "{e}");
         let e = DrivingConfig::from_objective("driving:lane=-1").unwrap_err();

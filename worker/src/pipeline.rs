@@ -86,6 +86,9 @@ pub struct Preset {
     /// The fitness's lane term (`RewardConfig::lane`): 0 is eq. 1 alone.
     #[serde(default)]
     pub lane_penalty: f32,
+    /// The fitness's weight decay (`DrivingConfig::weight_decay`): 0 is eq. 1 alone.
+    #[serde(default)]
+    pub weight_decay: f32,
     /// The camera's height jitter per episode in the training data and the evolution
     /// (`sim::EnvConfig::camera_height_jitter`); the benchmark keeps the camera where it is.
     #[serde(default)]
@@ -142,6 +145,7 @@ impl Preset {
             max_steps: Some(300),
             sample_z: false,
             lane_penalty: 0.0,
+            weight_decay: 0.0,
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
             workers: 2,
@@ -181,6 +185,7 @@ impl Preset {
             max_steps: None,
             sample_z: false,
             lane_penalty: 0.0,
+            weight_decay: 0.0,
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
             workers: 2,
@@ -226,6 +231,7 @@ impl Preset {
                 ..sim::RewardConfig::default()
             },
             camera_height_jitter: self.camera_height_jitter,
+            weight_decay: self.weight_decay,
             ..DrivingConfig::default()
         }
     }

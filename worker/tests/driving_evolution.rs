@@ -244,6 +244,49 @@ fn training_episodes_with_sampled_z_are_named_by_their_seeds() {
 }
 
 #[test]
+fn the_weight_decay_lowers_each_return_by_the_parameters_squared_norm() {
+    use coordinator::client::Evaluator;
+    let dir = temp("decay");
+    let bundle = tiny_bundle(&dir.join("bundle"), 3);
+    let evaluator = DrivingEvaluator::new(bundle.clone());
+    let parameters: Vec<f64> = (0..bundle.controller_params())
+        .map(|i| ((i * 13 % 7) as f64 - 3.0) * 0.1)
+        .collect();
+    let norm2: f64 = parameters.iter().map(|v| v * v).sum();
+    let task = proto::Task {
+        task_id: 1,
+        run_id: "decay".into(),
+        parameters,
+        episode_seeds: vec![4, 5],
+        ..proto::Task::default()
+    };
+    let returns = |weight_decay: f32| {
+        let objective = DrivingConfig {
+            max_steps: Some(40),
+            weight_decay,
+            ..DrivingConfig::default()
+        }
+        .objective();
+        let welcome = proto::Welcome {
+            run_id: "decay".into(),
+            objective,
+            dimension: bundle.controller_params() as u32,
+            ..proto::Welcome::default()
+        };
+        evaluator.prepare(&welcome).unwrap();
+        evaluator.evaluate(&welcome, &task).unwrap()
+    };
+    let (plain, decayed) = (returns(0.0), returns(0.5));
+    for (p, d) in plain.iter().zip(&decayed) {
+        assert!((p.episode_return - 0.5 * norm2 - d.episode_return).abs() < 1e-9);
+        assert_eq!(d.metrics["weight_penalty"], 0.5 * norm2);
+        assert!(!p.metrics.contains_key("weight_penalty"));
+        assert_eq!(p.steps, d.steps, "the penalty changed the driving");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn evaluation_tables_are_computed_from_the_episodes() {
     // A scripted controller: W = 0 and a bias for gentle throttle, straight wheels. Its action
     // is the same every step, so the benchmark's outcomes can be driven independently.

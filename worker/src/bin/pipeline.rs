@@ -67,6 +67,10 @@ struct Cli {
     /// K x l, on top of eq. 1 (default: the preset's; 0 is eq. 1 alone).
     #[arg(long, value_name = "K", value_parser = non_negative)]
     lane_penalty: Option<f32>,
+    /// The fitness's weight decay: each episode's return is lowered by K |theta|^2, C's
+    /// parameters' squared norm (default: the preset's; 0 is eq. 1 alone).
+    #[arg(long, value_name = "K", value_parser = non_negative)]
+    weight_decay: Option<f32>,
     /// Each episode of the training data and the evolution puts the camera at its height
     /// times a factor in [1 - J, 1 + J], so that lanes and pavements look narrower and wider
     /// than Town01's; the benchmark keeps the camera where it is (default: the preset's; 0: off).
@@ -159,6 +163,7 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.data_hours, cli.data_hours);
     set(&mut preset.sample_z, cli.z);
     set(&mut preset.lane_penalty, cli.lane_penalty);
+    set(&mut preset.weight_decay, cli.weight_decay);
     set(&mut preset.camera_height_jitter, cli.camera_height_jitter);
     set(&mut preset.material_jitter, cli.material_jitter);
     if cli.max_steps.is_some() {
