@@ -88,6 +88,20 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
         read("ensemble.json"),
     );
     assert_ne!(a, b, "the second member drew nothing of its own");
+    // The same members as services: one command per member with its seed, then the average.
+    let commands = pipeline::serve_command(&dir, &two).unwrap();
+    let seed2 = worker::controller::member_seed(two.seed, 1);
+    assert_eq!(
+        commands.matches("coordinator serve").count(),
+        2,
+        "{commands}"
+    );
+    assert!(commands.contains(&format!("--seed {seed2} ")), "{commands}");
+    assert!(
+        commands.contains("evolution-distributed-2/best.json"),
+        "{commands}"
+    );
+    assert!(commands.contains("worker average --out"), "{commands}");
     for ((x, y), m) in a.iter().zip(&b).zip(&mean) {
         assert!((m - (x + y) / 2.0).abs() < 1e-12);
     }
