@@ -145,7 +145,11 @@ impl Preset {
             max_steps: Some(300),
             sample_z: false,
             lane_penalty: 0.0,
-            weight_decay: 0.0,
+            // Evolutions from different seeds end nearly orthogonal (cosines 0.09-0.20 on seed
+            // 3's bundle): most of each controller is drift along directions Town01 never
+            // tests, which steer at random in Town02. The decay pulls them to zero. Seeds 1-5:
+            // 98.6/61.8/98.8/70.0 % against 95.6/55.6/94.4/56.8 % without.
+            weight_decay: 1.0,
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
             workers: 2,
@@ -185,6 +189,7 @@ impl Preset {
             max_steps: None,
             sample_z: false,
             lane_penalty: 0.0,
+            // The quick preset's decay has not been measured at these sizes (1155 parameters).
             weight_decay: 0.0,
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
