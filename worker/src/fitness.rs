@@ -212,44 +212,46 @@ mod tests {
             "driving:town=Town01,task=straight,weathers=1+3+6+8,max_steps=300"
         );
         assert_eq!(DrivingConfig::from_objective(&s).unwrap(), cfg);
-        let sampling = DrivingConfig {
-            sample_z: true,
-            ..cfg.clone()
-        };
-        assert_eq!(
-            DrivingConfig::from_objective(&sampling.objective()).unwrap(),
-            sampling
-        );
-        let centred = DrivingConfig {
-            reward: RewardConfig {
-                lane: 2.5,
-                ..RewardConfig::default()
-            },
-            ..cfg.clone()
-        };
-        assert!(centred.objective().ends_with(",lane=2.5"));
-        assert_eq!(
-            DrivingConfig::from_objective(&centred.objective()).unwrap(),
-            centred
-        );
-        let mounted = DrivingConfig {
-            camera_height_jitter: 0.15,
-            ..cfg.clone()
-        };
-        assert!(mounted.objective().ends_with(",camera_height=0.15"));
-        assert_eq!(
-            DrivingConfig::from_objective(&mounted.objective()).unwrap(),
-            mounted
-        );
-        let decayed = DrivingConfig {
-            weight_decay: 0.5,
-            ..cfg.clone()
-        };
-        assert!(decayed.objective().ends_with(",l2=0.5"));
-        assert_eq!(
-            DrivingConfig::from_objective(&decayed.objective()).unwrap(),
-            decayed
-        );
+        // Each option off the defaults, with the key it writes at the end of the string.
+        let variants = [
+            (
+                DrivingConfig {
+                    sample_z: true,
+                    ..cfg.clone()
+                },
+                ",z=sample",
+            ),
+            (
+                DrivingConfig {
+                    reward: RewardConfig {
+                        lane: 2.5,
+                        ..RewardConfig::default()
+                    },
+                    ..cfg.clone()
+                },
+                ",lane=2.5",
+            ),
+            (
+                DrivingConfig {
+                    camera_height_jitter: 0.15,
+                    ..cfg.clone()
+                },
+                ",camera_height=0.15",
+            ),
+            (
+                DrivingConfig {
+                    weight_decay: 0.5,
+                    ..cfg.clone()
+                },
+                ",l2=0.5",
+            ),
+        ];
+        for (variant, key) in &variants {
+            let s = variant.objective();
+            assert!(s.ends_with(key), "{s} does not end with {key}");
+            assert_eq!(&DrivingConfig::from_objective(&s).unwrap(), variant);
+        }
+        let decayed = &variants[3].0;
         assert_eq!(decayed.weight_penalty(&[1.0, -2.0]), 2.5);
         assert_eq!(cfg.weight_penalty(&[1.0, -2.0]), 0.0);
         let e = DrivingConfig::from_objective("driving:l2=-0.1").unwrap_err();
