@@ -57,13 +57,30 @@ impl Task {
             _ => TrafficConfig::default(),
         }
     }
-    fn accepts(self, turns: usize, length_m: f32) -> bool {
+    /// Which kind of route the task drives: 0 Straight, 1 One turn, 2 Navigation (with or
+    /// without traffic, on the same routes).
+    fn routes(self) -> usize {
         match self {
-            Task::Straight => turns == 0 && (45.0..=260.0).contains(&length_m),
-            Task::OneTurn => turns == 1 && (50.0..=300.0).contains(&length_m),
-            Task::Navigation | Task::NavigationDynamic => {
-                turns >= 2 && (150.0..=700.0).contains(&length_m)
-            }
+            Task::Straight => 0,
+            Task::OneTurn => 1,
+            Task::Navigation | Task::NavigationDynamic => 2,
+        }
+    }
+
+    fn accepts(self, turns: usize, length_m: f32) -> bool {
+        let turns_fit = match self {
+            Task::Straight => turns == 0,
+            Task::OneTurn => turns == 1,
+            Task::Navigation | Task::NavigationDynamic => turns >= 2,
+        };
+        turns_fit && self.accepts_length(length_m)
+    }
+
+    fn accepts_length(self, length_m: f32) -> bool {
+        match self {
+            Task::Straight => (45.0..=260.0).contains(&length_m),
+            Task::OneTurn => (50.0..=300.0).contains(&length_m),
+            Task::Navigation | Task::NavigationDynamic => (150.0..=700.0).contains(&length_m),
         }
     }
 }
@@ -133,18 +150,43 @@ impl FromStr for Condition {
     }
 }
 
-/// The 25 (start, goal) spawn-point pairs of each task in a town.
-/// A town's poses for Straight, One turn and Navigation.
-type TownPoses = [Vec<(usize, usize)>; 3];
+/// (start, goal) spawn-point pairs.
+type Pairs = Vec<(usize, usize)>;
+/// A town's pairs for Straight, One turn and Navigation, in that order ([`Task::routes`]).
+type TownPoses = [Pairs; 3];
 
+/// The 25 (start, goal) spawn-point pairs of each task in a town.
 pub fn poses(town: TownId, task: Task) -> &'static [(usize, usize)] {
     static CACHE: [OnceLock<TownPoses>; 2] = [OnceLock::new(), OnceLock::new()];
-    let all = CACHE[town as usize].get_or_init(|| choose_poses(&Town::get(town)));
-    match task {
-        Task::Straight => &all[0],
-        Task::OneTurn => &all[1],
-        Task::Navigation | Task::NavigationDynamic => &all[2],
-    }
+    &CACHE[town as usize].get_or_init(|| choose_poses(&Town::get(town)))[task.routes()]
+}
+
+/// Every (start, goal) spawn-point pair of a town whose route fits the task, in order of start
+/// then goal: the 25 poses of [`poses`] and all the others like them. Straight has 683 in
+/// Town01, from 146 of its 190 spawn points. A fitness that draws its routes from here trains
+/// on the whole town's roads instead of the 25 routes the benchmark's training condition tests.
+pub fn route_pool(town: TownId, task: Task) -> &'static [(usize, usize)] {
+    static CACHE: [OnceLock<Pairs>; 6] = [const { OnceLock::new() }; 6];
+    CACHE[3 * town as usize + task.routes()].get_or_init(|| {
+        let town = Town::get(town);
+        let n = town.spawn_points().len();
+        let mut pool = Vec::new();
+        for a in 0..n {
+            let search = town.search(a);
+            for b in (0..n).filter(|&b| b != a) {
+                let len = town.route_length(&search, a, b);
+                if !task.accepts_length(len) {
+                    continue;
+                }
+                if let Ok(route) = town.plan(a, b)
+                    && task.accepts(route.turns, len)
+                {
+                    pool.push((a, b));
+                }
+            }
+        }
+        pool
+    })
 }
 
 /// Walks all spawn-point pairs in a fixed shuffled order and keeps the first 25 that fit each
@@ -376,6 +418,26 @@ mod tests {
                 poses(town, Task::Navigation),
                 poses(town, Task::NavigationDynamic)
             );
+        }
+    }
+
+    #[test]
+    fn the_route_pool_holds_the_poses_and_every_other_route_of_the_task() {
+        let t = Town::get(TownId::Town01);
+        let pool = route_pool(TownId::Town01, Task::Straight);
+        for pose in poses(TownId::Town01, Task::Straight) {
+            assert!(pool.contains(pose), "{pose:?} is not in the pool");
+        }
+        assert!(pool.len() > 20 * POSES_PER_TASK, "{} routes", pool.len());
+        let starts: std::collections::BTreeSet<usize> = pool.iter().map(|p| p.0).collect();
+        assert!(
+            starts.len() > 100,
+            "routes start at {} spawn points",
+            starts.len()
+        );
+        for &(a, b) in pool.iter().step_by(7) {
+            let r = t.plan(a, b).unwrap();
+            assert!(Task::Straight.accepts(r.turns, r.length_m()), "{a}->{b}");
         }
     }
 

@@ -35,6 +35,42 @@ pub struct DrivingConfig {
     /// steer at random wherever z leaves Town01's range.
     #[serde(default)]
     pub weight_decay: f32,
+    /// Which of the town's routes for the task the episodes start from.
+    #[serde(default)]
+    pub routes: Routes,
+}
+
+/// The routes a training episode is drawn from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Routes {
+    /// The task's 25 benchmark poses, the very routes the training condition then tests.
+    #[default]
+    Benchmark,
+    /// Every route of the town that fits the task ([`benchmark::route_pool`]: 683 for
+    /// Straight in Town01), so that C cannot fit 25 particular stretches of road.
+    All,
+}
+
+impl Routes {
+    fn name(self) -> &'static str {
+        match self {
+            Routes::Benchmark => "benchmark",
+            Routes::All => "all",
+        }
+    }
+}
+
+impl std::str::FromStr for Routes {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Routes, String> {
+        match s {
+            "benchmark" => Ok(Routes::Benchmark),
+            "all" => Ok(Routes::All),
+            _ => Err(format!("routes '{s}' is neither 'benchmark' nor 'all'")),
+        }
+    }
 }
 
 impl Default for DrivingConfig {
@@ -48,6 +84,7 @@ impl Default for DrivingConfig {
             reward: RewardConfig::default(),
             camera_height_jitter: 0.0,
             weight_decay: 0.0,
+            routes: Routes::Benchmark,
         }
     }
 }
@@ -87,12 +124,16 @@ impl DrivingConfig {
         if self.weight_decay != 0.0 {
             s += &format!(",l2={}", self.weight_decay);
         }
+        if self.routes != Routes::Benchmark {
+            s += &format!(",routes={}", self.routes.name());
+        }
         s
     }
 
     /// Reads an objective string written by [`DrivingConfig::objective`]; the reward is eq. 1's,
     /// with the lane term of [`RewardConfig::lane`] where the string has `lane=K`, and the camera
-    /// height jitter J where it has `camera_height=J`, and the weight decay K where it has `l2=K`.
+    /// height jitter J where it has `camera_height=J`, the weight decay K where it has `l2=K`, and every route of the task where it has
+    /// `routes=all`.
     pub fn from_objective(objective: &str) -> Result<DrivingConfig> {
         let Some(rest) = objective.strip_prefix("driving:") else {
             bail!(
@@ -150,8 +191,13 @@ impl DrivingConfig {
                         ),
                     }
                 }
+                "routes" => {
+                    cfg.routes = value
+                        .parse()
+                        .map_err(|e| anyhow::anyhow!("objective '{objective}': {e}"))?
+                }
                 _ => bail!(
-                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane, camera_height, l2)"
+                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane, camera_height, l2, routes)"
                 ),
             }
         }
@@ -180,7 +226,10 @@ impl DrivingConfig {
     /// The training episode that `seed` names.
     pub fn episode(&self, seed: u64) -> EpisodePlan {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let poses = benchmark::poses(self.town, self.task);
+        let poses = match self.routes {
+            Routes::Benchmark => benchmark::poses(self.town, self.task),
+            Routes::All => benchmark::route_pool(self.town, self.task),
+        };
         let (start, goal) = poses[rng.random_range(0..poses.len())];
         let weather = self.weathers[rng.random_range(0..self.weathers.len())];
         EpisodePlan {
@@ -245,6 +294,13 @@ mod tests {
                 },
                 ",l2=0.5",
             ),
+            (
+                DrivingConfig {
+                    routes: Routes::All,
+                    ..cfg.clone()
+                },
+                ",routes=all",
+            ),
         ];
         for (variant, key) in &variants {
             let s = variant.objective();
@@ -260,6 +316,8 @@ mod tests {
         assert!(e.to_string().contains("'1.5'"), "{e}");
         let e = DrivingConfig::from_objective("driving:lane=-1").unwrap_err();
         assert!(e.to_string().contains("'-1'"), "{e}");
+        let e = DrivingConfig::from_objective("driving:routes=some").unwrap_err();
+        assert!(e.to_string().contains("routes 'some'"), "{e}");
         let e = DrivingConfig::from_objective("driving:z=median").unwrap_err();
         assert!(e.to_string().contains("'median'"), "{e}");
         assert!(
@@ -291,5 +349,37 @@ mod tests {
         let starts: std::collections::HashSet<_> = plans.iter().map(|p| p.spec.start).collect();
         let weathers: std::collections::HashSet<_> = plans.iter().map(|p| p.weather).collect();
         assert!(starts.len() > 10 && weathers.len() == 4);
+        let poses = benchmark::poses(TownId::Town01, Task::Straight);
+        assert!(
+            plans
+                .iter()
+                .all(|p| poses.contains(&(p.spec.start, p.spec.goal)))
+        );
+    }
+
+    #[test]
+    fn all_routes_draw_most_episodes_off_the_benchmark_poses() {
+        let cfg = DrivingConfig {
+            routes: Routes::All,
+            ..DrivingConfig::default()
+        };
+        let poses = benchmark::poses(TownId::Town01, Task::Straight);
+        let pool = benchmark::route_pool(TownId::Town01, Task::Straight);
+        let plans: Vec<_> = (0..200).map(|s| cfg.episode(s)).collect();
+        assert!(
+            plans
+                .iter()
+                .all(|p| pool.contains(&(p.spec.start, p.spec.goal)))
+        );
+        let on_poses = plans
+            .iter()
+            .filter(|p| poses.contains(&(p.spec.start, p.spec.goal)))
+            .count();
+        assert!(
+            on_poses < 20,
+            "{on_poses} of 200 episodes on the benchmark poses"
+        );
+        let starts: std::collections::HashSet<_> = plans.iter().map(|p| p.spec.start).collect();
+        assert!(starts.len() > 80, "{} starts", starts.len());
     }
 }

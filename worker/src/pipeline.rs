@@ -25,7 +25,7 @@ pub use crate::controller::BestController;
 use crate::controller::{Ensemble, EnsembleMember, member_seed};
 use crate::evaluate::{self, EvaluationOptions};
 use crate::evaluator::spawn_local_workers;
-use crate::fitness::DrivingConfig;
+use crate::fitness::{DrivingConfig, Routes};
 use anyhow::{Context, Result, bail, ensure};
 use coordinator::client::ConnectOptions;
 use coordinator::{
@@ -89,6 +89,9 @@ pub struct Preset {
     /// The fitness's weight decay (`DrivingConfig::weight_decay`): 0 is eq. 1 alone.
     #[serde(default)]
     pub weight_decay: f32,
+    /// Which routes the training episodes start from (`DrivingConfig::routes`).
+    #[serde(default)]
+    pub routes: Routes,
     /// The camera's height jitter per episode in the training data and the evolution
     /// (`sim::EnvConfig::camera_height_jitter`); the benchmark keeps the camera where it is.
     #[serde(default)]
@@ -150,6 +153,7 @@ impl Preset {
             // tests, which steer at random in Town02. The decay pulls them to zero. Seeds 1-5:
             // 98.6/61.8/98.8/70.0 % against 95.6/55.6/94.4/56.8 % without.
             weight_decay: 1.0,
+            routes: Routes::Benchmark,
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
             workers: 2,
@@ -191,6 +195,7 @@ impl Preset {
             lane_penalty: 0.0,
             // The quick preset's decay has not been measured at these sizes (1155 parameters).
             weight_decay: 0.0,
+            routes: Routes::Benchmark,
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
             workers: 2,
@@ -237,6 +242,7 @@ impl Preset {
             },
             camera_height_jitter: self.camera_height_jitter,
             weight_decay: self.weight_decay,
+            routes: self.routes,
             ..DrivingConfig::default()
         }
     }

@@ -16,7 +16,8 @@ pub struct Route {
     pub lanes: Vec<usize>,
     /// Connectors taken across junctions, in order.
     pub connectors: Vec<usize>,
-    /// Turns: junction turns plus bends of the road of more than 45 degrees.
+    /// Turns: junction turns plus the road's bends, one per 90 degrees they add up to, rounded
+    /// (so more than 45 degrees of bend is a turn).
     pub turns: usize,
 }
 
@@ -146,6 +147,8 @@ impl Town {
         let net = &self.network;
         let mut path = Polyline::default();
         let mut turns = 0;
+        // The road's own bends, summed over the lanes: a corner may span two lanes' ends.
+        let mut bend = 0.0;
         for (i, &l) in lanes.iter().enumerate() {
             let lane = &net.lanes[l].path;
             let from = if i == 0 { s0 } else { 0.0 };
@@ -154,13 +157,14 @@ impl Town {
             } else {
                 lane.length()
             };
-            turns += (lane.turning(from, to) / std::f32::consts::FRAC_PI_4).floor() as usize / 2;
+            bend += lane.turning(from, to);
             path.extend(&lane.slice(from, to));
             if let Some(&c) = cons.get(i) {
                 path.extend(&net.connectors[c].path);
                 turns += (net.connectors[c].turn != Turn::Straight) as usize;
             }
         }
+        turns += bends(bend);
         Route {
             path,
             lanes: lanes.to_vec(),
@@ -170,9 +174,38 @@ impl Town {
     }
 }
 
+/// The turns that `turning` radians of road bend make: one per quarter turn, rounded, so that
+/// bends of more than 45 degrees in all make a turn. (Counting whole quarter turns only, as this
+/// once did, made a 90-degree corner whose arc sums to 89.99 degrees no turn at all: 7 of
+/// Town02's 25 Straight routes went round a corner.)
+fn bends(turning: f32) -> usize {
+    (turning / std::f32::consts::FRAC_PI_2).round() as usize
+}
+
 #[cfg(test)]
 mod tests {
+    use super::bends;
     use crate::town::{Town, TownId};
+
+    #[test]
+    fn a_bend_of_more_than_45_degrees_is_a_turn() {
+        let deg = |d: f32| d.to_radians();
+        assert_eq!(bends(deg(20.0)), 0);
+        assert_eq!(bends(deg(44.0)), 0);
+        assert_eq!(bends(deg(46.0)), 1);
+        assert_eq!(bends(deg(89.99)), 1);
+        assert_eq!(bends(deg(90.0)), 1);
+        assert_eq!(bends(deg(180.0)), 2);
+        // Town02's spawn points 17 -> 49 go round one of the town's rounded corners.
+        let t = Town::get(TownId::Town02);
+        let r = t.plan(17, 49).unwrap();
+        assert!(
+            (r.path.turning(0.0, r.length_m()).to_degrees() - 90.0).abs() < 1.0,
+            "the route turns {} degrees",
+            r.path.turning(0.0, r.length_m()).to_degrees()
+        );
+        assert_eq!(r.turns, 1);
+    }
 
     #[test]
     fn route_within_one_lane_is_the_gap_between_spawn_points() {

@@ -3,6 +3,7 @@
 use anyhow::Result;
 use clap::Parser;
 use std::path::PathBuf;
+use worker::fitness::Routes;
 use worker::pipeline::{self, Preset};
 
 #[derive(Parser)]
@@ -71,6 +72,11 @@ struct Cli {
     /// parameters' squared norm (default: the preset's; 0 is eq. 1 alone).
     #[arg(long, value_name = "K", value_parser = non_negative)]
     weight_decay: Option<f32>,
+    /// Where the training episodes start: `benchmark` (the task's 25 poses, which the
+    /// benchmark's training condition tests) or `all` (every route of Town01 that fits the
+    /// task) (default: the preset's).
+    #[arg(long)]
+    routes: Option<Routes>,
     /// Each episode of the training data and the evolution puts the camera at its height
     /// times a factor in [1 - J, 1 + J], so that lanes and pavements look narrower and wider
     /// than Town01's; the benchmark keeps the camera where it is (default: the preset's; 0: off).
@@ -164,6 +170,7 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.sample_z, cli.z);
     set(&mut preset.lane_penalty, cli.lane_penalty);
     set(&mut preset.weight_decay, cli.weight_decay);
+    set(&mut preset.routes, cli.routes);
     set(&mut preset.camera_height_jitter, cli.camera_height_jitter);
     set(&mut preset.material_jitter, cli.material_jitter);
     if cli.max_steps.is_some() {
