@@ -412,6 +412,13 @@ mod tests {
                         r.turns,
                         r.length_m()
                     );
+                    if task == Task::Straight {
+                        let turning = r.path.turning(0.0, r.length_m()).to_degrees();
+                        assert!(
+                            turning < 45.0,
+                            "{town} straight {a}->{b} turns {turning} deg"
+                        );
+                    }
                 }
             }
             assert_eq!(
