@@ -155,7 +155,12 @@ impl Preset {
             weight_decay: 1.0,
             routes: Routes::Benchmark,
             camera_height_jitter: 0.0,
-            material_jitter: 0.0,
+            // Town02 at sunset is dark, and its asphalt and red paving differ by a third of
+            // the brightness Town01's do: V trained on Town01's own materials loses the kerb
+            // there (seed 1: 0 of 50 sunset episodes in Town02, 69 of 75 at noon). Surfaces
+            // drawn with gains of their own teach V the kerb in any contrast. The README's
+            // results table has the seeds.
+            material_jitter: 0.5,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
