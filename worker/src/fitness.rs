@@ -38,6 +38,10 @@ pub struct DrivingConfig {
     /// Which of the town's routes for the task the episodes start from.
     #[serde(default)]
     pub routes: Routes,
+    /// The town's material jitter per episode ([`sim::EnvConfig::material_jitter`]): C learns
+    /// to drive on what V makes of surfaces in colours the benchmark's Town01 never has.
+    #[serde(default)]
+    pub material_jitter: f32,
 }
 
 /// The routes a training episode is drawn from.
@@ -85,6 +89,7 @@ impl Default for DrivingConfig {
             camera_height_jitter: 0.0,
             weight_decay: 0.0,
             routes: Routes::Benchmark,
+            material_jitter: 0.0,
         }
     }
 }
@@ -127,13 +132,17 @@ impl DrivingConfig {
         if self.routes != Routes::Benchmark {
             s += &format!(",routes={}", self.routes.name());
         }
+        if self.material_jitter != 0.0 {
+            s += &format!(",material={}", self.material_jitter);
+        }
         s
     }
 
     /// Reads an objective string written by [`DrivingConfig::objective`]; the reward is eq. 1's,
     /// with the lane term of [`RewardConfig::lane`] where the string has `lane=K`, and the camera
-    /// height jitter J where it has `camera_height=J`, the weight decay K where it has `l2=K`, and every route of the task where it has
-    /// `routes=all`.
+    /// height jitter J where it has `camera_height=J`, the weight decay K where it has `l2=K`,
+    /// every route of the task where it has `routes=all`, and the material jitter J where it
+    /// has `material=J`.
     pub fn from_objective(objective: &str) -> Result<DrivingConfig> {
         let Some(rest) = objective.strip_prefix("driving:") else {
             bail!(
@@ -175,12 +184,16 @@ impl DrivingConfig {
                         ),
                     }
                 }
-                "camera_height" => {
-                    cfg.camera_height_jitter = match value.parse::<f32>() {
+                "camera_height" | "material" => {
+                    let j = match value.parse::<f32>() {
                         Ok(j) if (0.0..1.0).contains(&j) => j,
                         _ => bail!(
-                            "objective '{objective}': camera_height '{value}' is not a number in [0, 1)"
+                            "objective '{objective}': {key} '{value}' is not a number in [0, 1)"
                         ),
+                    };
+                    match key {
+                        "material" => cfg.material_jitter = j,
+                        _ => cfg.camera_height_jitter = j,
                     }
                 }
                 "l2" => {
@@ -197,7 +210,7 @@ impl DrivingConfig {
                         .map_err(|e| anyhow::anyhow!("objective '{objective}': {e}"))?
                 }
                 _ => bail!(
-                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane, camera_height, l2, routes)"
+                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane, camera_height, l2, routes, material)"
                 ),
             }
         }
@@ -219,6 +232,7 @@ impl DrivingConfig {
             max_steps: self.max_steps,
             sample_z: self.sample_z,
             camera_height_jitter: self.camera_height_jitter,
+            material_jitter: self.material_jitter,
             ..DriveOptions::benchmark()
         }
     }
@@ -301,6 +315,13 @@ mod tests {
                 },
                 ",routes=all",
             ),
+            (
+                DrivingConfig {
+                    material_jitter: 0.5,
+                    ..cfg.clone()
+                },
+                ",material=0.5",
+            ),
         ];
         for (variant, key) in &variants {
             let s = variant.objective();
@@ -314,6 +335,8 @@ mod tests {
         assert!(e.to_string().contains("l2 '-0.1'"), "{e}");
         let e = DrivingConfig::from_objective("driving:camera_height=1.5").unwrap_err();
         assert!(e.to_string().contains("'1.5'"), "{e}");
+        let e = DrivingConfig::from_objective("driving:material=1").unwrap_err();
+        assert!(e.to_string().contains("material '1'"), "{e}");
         let e = DrivingConfig::from_objective("driving:lane=-1").unwrap_err();
         assert!(e.to_string().contains("'-1'"), "{e}");
         let e = DrivingConfig::from_objective("driving:routes=some").unwrap_err();

@@ -100,6 +100,10 @@ pub struct Preset {
     /// the town's segmentation in other materials' colours.
     #[serde(default)]
     pub material_jitter: f32,
+    /// The material jitter of the evolution's episodes (`DrivingConfig::material_jitter`): C
+    /// drives on surfaces in colours of their own; the benchmark keeps the towns' own.
+    #[serde(default)]
+    pub evolve_material_jitter: f32,
     /// Local workers during evolution (one thread each).
     pub workers: usize,
     pub eval_tasks: Vec<Task>,
@@ -161,6 +165,7 @@ impl Preset {
             // drawn with gains of their own teach V the kerb in any contrast. The README's
             // results table has the seeds.
             material_jitter: 0.5,
+            evolve_material_jitter: 0.0,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
@@ -203,6 +208,7 @@ impl Preset {
             routes: Routes::Benchmark,
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
+            evolve_material_jitter: 0.0,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
@@ -248,6 +254,7 @@ impl Preset {
             camera_height_jitter: self.camera_height_jitter,
             weight_decay: self.weight_decay,
             routes: self.routes,
+            material_jitter: self.evolve_material_jitter,
             ..DrivingConfig::default()
         }
     }

@@ -204,43 +204,60 @@ fn one_process_and_separate_worker_processes_end_in_the_same_state() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-#[test]
-fn training_episodes_with_sampled_z_are_named_by_their_seeds() {
-    let dir = temp("sampled");
+/// Drives three training episodes of `cfg` twice, and once with `off` instead: the same seeds
+/// must give the same trajectories, and what `cfg` changes must change every episode.
+fn assert_named_by_seeds_and_felt(name: &str, cfg: DrivingConfig, off: DrivingConfig) {
+    let dir = temp(name);
     let bundle = tiny_bundle(&dir.join("bundle"), 2);
-    // A controller that steers by what it sees: the noise on z has to move the wheel.
-    let params: Vec<f32> = (0..bundle.controller_params())
-        .map(|i| ((i * 37 % 11) as f32 - 5.0) * 0.2)
-        .collect();
-    let cfg = DrivingConfig {
-        max_steps: Some(80),
-        sample_z: true,
-        ..DrivingConfig::default()
-    };
+    // A controller that drives on and steers by what it sees: what moves z has to move the
+    // wheel.
+    let n = bundle.controller_params();
+    let mut params: Vec<f32> = (0..n).map(|i| ((i * 37 % 11) as f32 - 5.0) * 0.2).collect();
+    params[n - 2] = 1.0; // throttle
+    params[n - 1] = -3.0; // brake
     let plans: Vec<_> = (0..3).map(|s| cfg.episode(s)).collect();
+    assert_eq!(plans, (0..3).map(|s| off.episode(s)).collect::<Vec<_>>());
     let refs = vec![params.as_slice(); plans.len()];
     let drive = |opts| {
         let driven = worker::rollout::drive(&bundle, &refs, &plans, opts, &[]).unwrap();
         driven.into_iter().map(|d| d.trajectory).collect::<Vec<_>>()
     };
-    let sampled = drive(cfg.drive_options());
-    assert_eq!(
-        sampled,
-        drive(cfg.drive_options()),
-        "same seeds, same episodes"
-    );
-    let mean = drive(
-        DrivingConfig {
-            sample_z: false,
-            ..cfg.clone()
-        }
-        .drive_options(),
-    );
+    let on = drive(cfg.drive_options());
+    assert_eq!(on, drive(cfg.drive_options()), "same seeds, same episodes");
+    let plain = drive(off.drive_options());
     assert!(
-        sampled.iter().zip(&mean).all(|(s, m)| s != m),
-        "the draws of z changed no episode"
+        on.iter().zip(&plain).all(|(a, b)| a != b),
+        "{name}: some episode drove as without it"
     );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn training_episodes_with_sampled_z_are_named_by_their_seeds() {
+    let cfg = DrivingConfig {
+        max_steps: Some(80),
+        sample_z: true,
+        ..DrivingConfig::default()
+    };
+    let off = DrivingConfig {
+        sample_z: false,
+        ..cfg.clone()
+    };
+    assert_named_by_seeds_and_felt("sampled", cfg, off);
+}
+
+#[test]
+fn training_episodes_with_material_jitter_are_named_by_their_seeds() {
+    let cfg = DrivingConfig {
+        max_steps: Some(80),
+        material_jitter: 0.5,
+        ..DrivingConfig::default()
+    };
+    let off = DrivingConfig {
+        material_jitter: 0.0,
+        ..cfg.clone()
+    };
+    assert_named_by_seeds_and_felt("materials", cfg, off);
 }
 
 #[test]

@@ -87,6 +87,11 @@ struct Cli {
     /// so that V learns the road by its shape (default: the preset's; 0: off).
     #[arg(long, value_name = "J", value_parser = fraction)]
     material_jitter: Option<f32>,
+    /// Each episode of the evolution draws the surfaces' colours the same way, so that C learns
+    /// to drive on what V makes of them; the benchmark keeps the towns' own (default: the
+    /// preset's; 0: off).
+    #[arg(long, value_name = "J", value_parser = fraction)]
+    evolve_material_jitter: Option<f32>,
     /// The seed of every random draw of the run: data, training, evolution (default: the
     /// preset's).
     #[arg(long)]
@@ -173,6 +178,10 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.routes, cli.routes);
     set(&mut preset.camera_height_jitter, cli.camera_height_jitter);
     set(&mut preset.material_jitter, cli.material_jitter);
+    set(
+        &mut preset.evolve_material_jitter,
+        cli.evolve_material_jitter,
+    );
     if cli.max_steps.is_some() {
         preset.max_steps = cli.max_steps;
     }
