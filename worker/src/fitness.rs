@@ -233,7 +233,6 @@ impl DrivingConfig {
             sample_z: self.sample_z,
             camera_height_jitter: self.camera_height_jitter,
             material_jitter: self.material_jitter,
-            ..DriveOptions::benchmark()
         }
     }
 

@@ -203,7 +203,9 @@ impl Preset {
             max_steps: None,
             sample_z: false,
             lane_penalty: 0.0,
-            // The quick preset's decay has not been measured at these sizes (1155 parameters).
+            // The quick preset's decay and material jitter, scaled as in the README (15 minutes
+            // of data, 3 V epochs, 40 generations of lambda 16), gave 82/42/48/26 % against
+            // 71/56/52/42 % without: one run each, with V still learning, so neither is on.
             weight_decay: 0.0,
             routes: Routes::Benchmark,
             camera_height_jitter: 0.0,
