@@ -28,6 +28,10 @@ pub struct CollectOptions {
     pub camera_height_jitter: f32,
     /// Each episode's material colour gains ([`EnvConfig::material_jitter`]; 0: off).
     pub material_jitter: f32,
+    /// Restyled copies of the town ([`sim::town::TownStyle::restyled`]) that the episodes
+    /// drive in besides the town itself, each episode in one drawn from its seed (0: the town
+    /// only).
+    pub town_variants: u32,
     pub seed: u64,
 }
 
@@ -48,10 +52,14 @@ impl Default for CollectOptions {
             noise: NoiseConfig::DATA,
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
+            town_variants: 0,
             seed: 0,
         }
     }
 }
+
+/// The most restyled copies of a town one collection drives in (Town01's map is 15 MB).
+pub const MAX_TOWN_VARIANTS: u32 = 32;
 
 /// Frames in `hours` of simulated driving at the simulator's 10 Hz.
 pub fn frames_for_hours(hours: f64) -> usize {
@@ -70,17 +78,26 @@ pub struct CollectReport {
 pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
     ensure!(!opts.weathers.is_empty(), "no weather given");
     ensure!(opts.frames > 0, "nothing to collect: 0 frames asked for");
+    ensure!(
+        opts.town_variants <= MAX_TOWN_VARIANTS,
+        "{} restyled copies of the town asked for: at most {MAX_TOWN_VARIANTS} (each is a map of its own in memory)",
+        opts.town_variants
+    );
     let camera = sim::CameraConfig::sized(opts.image_size, opts.image_size);
-    let mut env = Env::new(EnvConfig {
+    let env_config = |town_variant| EnvConfig {
         town: opts.town,
         weather: opts.weathers[0],
-        camera: Some(camera),
+        camera: Some(camera.clone()),
         segmentation: true,
         camera_height_jitter: opts.camera_height_jitter,
         material_jitter: opts.material_jitter,
+        town_variant,
         ..Default::default()
-    })
-    .context("starting the simulator")?;
+    };
+    // One simulator per copy of the town, started when an episode first drives in it; the
+    // town's own starts now, so that a bad option is reported before anything is written.
+    let mut envs: Vec<Option<Env>> = (0..=opts.town_variants).map(|_| None).collect();
+    envs[0] = Some(Env::new(env_config(0)).context("starting the simulator")?);
     let attrs = serde_json::json!({
         "image_size": opts.image_size,
         "town": opts.town.to_string(),
@@ -91,6 +108,7 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
         "noise": opts.noise,
         "camera_height_jitter": opts.camera_height_jitter,
         "material_jitter": opts.material_jitter,
+        "town_variants": opts.town_variants,
         "traffic": { "vehicles": opts.traffic.vehicles, "pedestrians": opts.traffic.pedestrians },
         "seed": opts.seed,
     });
@@ -101,15 +119,25 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
         opts.shard_rows,
         attrs,
     )?;
-    let spawns = env.town().spawn_points().len();
-    ensure!(spawns >= 2, "{} has fewer than 2 spawn points", opts.town);
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     let pb = crate::progress::bar(opts.frames as u64, "collect", "frames");
     let mut episode = 0u32;
     while writer.rows() < opts.frames {
         let weather = opts.weathers[episode as usize % opts.weathers.len()];
-        env.set_weather(weather);
         let ep_seed = rng.random::<u64>();
+        // The copy comes from a stream of its own, so that without copies every draw of the
+        // seed is as it was.
+        let copy = match opts.town_variants {
+            0 => 0,
+            n => ChaCha8Rng::seed_from_u64(ep_seed ^ 0xc0b1_e500_0000_0000).random_range(0..=n),
+        };
+        let env = match &mut envs[copy as usize] {
+            Some(env) => env,
+            slot => slot.insert(Env::new(env_config(copy)).context("starting the simulator")?),
+        };
+        env.set_weather(weather);
+        let spawns = env.town().spawn_points().len();
+        ensure!(spawns >= 2, "{} has fewer than 2 spawn points", opts.town);
         // Random start and goal; some pairs have no route, so draw again (bounded).
         let mut started = false;
         for _ in 0..100 {
@@ -138,7 +166,7 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
         let mut expert = Expert::new(opts.noise, ep_seed);
         while !env.done() && writer.rows() < opts.frames {
             let m = *env.measurements().context("episode not running")?;
-            let action = expert.act(&env).applied;
+            let action = expert.act(env).applied;
             let collision = m.collision.map_or(0.0, |c| c.intensity);
             let meas = [
                 m.speed_kmh,

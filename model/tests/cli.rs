@@ -252,3 +252,56 @@ fn pipeline_from_frames_to_bundle() {
     let (ok, _, err) = model(&["init-bundle", "--out", &p("bad"), "--channels", "1,2"]);
     assert!(!ok && err.contains("--channels takes 4 numbers"), "{err}");
 }
+
+#[test]
+fn collection_in_restyled_copies_is_named_by_its_seed() {
+    let root = tempdir("collect-copies");
+    let run = |name: &str, copies: &str| {
+        let out = root.join(name);
+        let (ok, _, err) = model(&[
+            "collect",
+            "--out",
+            &out.display().to_string(),
+            "--frames",
+            "150",
+            "--image-size",
+            "32",
+            "--shard-rows",
+            "150",
+            "--town-variants",
+            copies,
+            "--seed",
+            "5",
+        ]);
+        assert!(ok, "{err}");
+        let data = model::dataset::Dataset::open(&out).unwrap();
+        let shard = data.read_shard(0).unwrap();
+        (
+            shard.u8("frames").unwrap().to_vec(),
+            shard.u8("segmentation").unwrap().to_vec(),
+        )
+    };
+    let copies = run("a", "4");
+    assert_eq!(copies, run("b", "4"), "same seed, same copies, same data");
+    let own = run("own", "0");
+    assert_ne!(copies.0, own.0, "the copies' frames are the town's own");
+    assert_ne!(
+        copies.1, own.1,
+        "the copies' segmentation is the town's own"
+    );
+    let (ok, _, err) = model(&[
+        "collect",
+        "--out",
+        &root.join("many").display().to_string(),
+        "--town-variants",
+        "33",
+    ]);
+    assert!(
+        !ok && err.contains("33 restyled copies") && err.contains("at most 32"),
+        "{err}"
+    );
+    assert!(
+        !root.join("many").exists(),
+        "nothing written on a bad option"
+    );
+}

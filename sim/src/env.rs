@@ -56,6 +56,11 @@ pub struct EnvConfig {
     /// cannot tell road from pavement by their colours alone. The segmentation is unchanged.
     #[serde(default)]
     pub material_jitter: f32,
+    /// Which restyled copy of the town to drive in ([`crate::town::TownStyle::restyled`]: its
+    /// widths, buildings and markings redrawn; 0: the town itself). Spawn points, and so
+    /// episode specs, are the copy's own.
+    #[serde(default)]
+    pub town_variant: u32,
 }
 
 impl Default for EnvConfig {
@@ -72,6 +77,7 @@ impl Default for EnvConfig {
             steering_play: 0.02,
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
+            town_variant: 0,
         }
     }
 }
@@ -214,7 +220,7 @@ impl Env {
         let renderer = cfg.camera.as_ref().map(Renderer::new).transpose()?;
         let (w, h) = cfg.camera.as_ref().map_or((0, 0), |c| (c.width, c.height));
         Ok(Env {
-            town: Town::get(cfg.town),
+            town: Town::variant(cfg.town, cfg.town_variant),
             look: cfg.weather.look(),
             renderer,
             frame: Frame::new(w, h),

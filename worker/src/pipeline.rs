@@ -100,6 +100,10 @@ pub struct Preset {
     /// the town's segmentation in other materials' colours.
     #[serde(default)]
     pub material_jitter: f32,
+    /// Restyled copies of Town01 that the training data also drives in
+    /// (`CollectOptions::town_variants`): V learns roads of other widths and markings.
+    #[serde(default)]
+    pub town_variants: u32,
     /// The material jitter of the evolution's episodes (`DrivingConfig::material_jitter`): C
     /// drives on surfaces in colours of their own; the benchmark keeps the towns' own.
     #[serde(default)]
@@ -165,6 +169,7 @@ impl Preset {
             // drawn with gains of their own teach V the kerb in any contrast. The README's
             // results table has the seeds.
             material_jitter: 0.5,
+            town_variants: 0,
             evolve_material_jitter: 0.0,
             workers: 2,
             eval_tasks: vec![Task::Straight],
@@ -210,6 +215,7 @@ impl Preset {
             routes: Routes::Benchmark,
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
+            town_variants: 0,
             evolve_material_jitter: 0.0,
             workers: 2,
             eval_tasks: vec![Task::Straight],
@@ -429,6 +435,7 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
             shard_rows: (frames / 10).clamp(50, 1000),
             camera_height_jitter: preset.camera_height_jitter,
             material_jitter: preset.material_jitter,
+            town_variants: preset.town_variants,
             seed: preset.seed,
             ..CollectOptions::default()
         };

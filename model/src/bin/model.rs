@@ -55,6 +55,10 @@ enum Command {
         /// Each episode draws every surface's colour with gains in [1 - J, 1 + J] per channel.
         #[arg(long, value_name = "J", default_value_t = 0.0)]
         material_jitter: f32,
+        /// Drive in N restyled copies of the town besides the town itself (other lane,
+        /// pavement and kerb widths, buildings and markings), each episode in one of them.
+        #[arg(long, value_name = "N", default_value_t = 0)]
+        town_variants: u32,
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -233,6 +237,7 @@ fn run(cli: Cli) -> Result<()> {
             no_noise,
             camera_height_jitter,
             material_jitter,
+            town_variants,
             seed,
         } => {
             use model::collect::{CollectOptions, collect, frames_for_hours};
@@ -246,6 +251,7 @@ fn run(cli: Cli) -> Result<()> {
                 shard_rows,
                 camera_height_jitter,
                 material_jitter,
+                town_variants,
                 seed,
                 ..CollectOptions::default()
             };

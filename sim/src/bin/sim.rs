@@ -30,6 +30,9 @@ enum Command {
         weather: Weather,
         #[arg(long, default_value_t = 0)]
         spawn: usize,
+        /// Draw restyled copy K of the town (other widths and markings; 0: the town itself).
+        #[arg(long, value_name = "K", default_value_t = 0)]
+        copy: u32,
         #[arg(long, default_value_t = 128)]
         width: usize,
         #[arg(long, default_value_t = 128)]
@@ -47,6 +50,9 @@ enum Command {
         /// Metres per pixel.
         #[arg(long, default_value_t = 0.5)]
         scale: f32,
+        /// Draw restyled copy K of the town (other widths and markings; 0: the town itself).
+        #[arg(long, value_name = "K", default_value_t = 0)]
+        copy: u32,
         #[arg(long, short, default_value = "map.png")]
         out: PathBuf,
     },
@@ -100,12 +106,13 @@ fn main() -> Result<()> {
             town,
             weather,
             spawn,
+            copy,
             width,
             height,
             segmentation,
             out,
         } => {
-            let town = Town::get(town);
+            let town = Town::variant(town, copy);
             let pose = town.spawn_point(spawn)?.pose;
             let mut renderer = Renderer::new(&CameraConfig::sized(width, height))?;
             let mut frame = Frame::new(width, height);
@@ -123,8 +130,13 @@ fn main() -> Result<()> {
             picture::save_png(&img, &out)?;
             println!("wrote {}", out.display());
         }
-        Command::Map { town, scale, out } => {
-            let town = Town::get(town);
+        Command::Map {
+            town,
+            scale,
+            copy,
+            out,
+        } => {
+            let town = Town::variant(town, copy);
             let mut map = picture::BirdsEye::new(&town, scale);
             for sp in town.spawn_points() {
                 map.dot(sp.pose.position, [255, 40, 40], 3);

@@ -19,7 +19,11 @@ pub use style::{Rgb, TownId, TownStyle};
 
 use crate::error::SimError;
 use crate::geom::{Aabb, Vec2};
-use std::sync::{Arc, OnceLock};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock, PoisonError};
+
+/// A restyled copy of a town, by the town and the copy's number.
+type CopyKey = (TownId, u32);
 
 /// Land around the road network that is painted and built on, so the camera never sees the edge.
 const MARGIN: f32 = 60.0;
@@ -28,6 +32,8 @@ const BUCKET: f32 = 32.0;
 
 pub struct Town {
     pub id: TownId,
+    /// Which restyled copy of the town this is ([`TownStyle::restyled`]; 0: the town itself).
+    pub variant: u32,
     pub style: TownStyle,
     pub network: Network,
     pub ground: GroundMap,
@@ -42,7 +48,25 @@ impl Town {
     pub fn get(id: TownId) -> Arc<Town> {
         static CACHE: [OnceLock<Arc<Town>>; 2] = [OnceLock::new(), OnceLock::new()];
         CACHE[id as usize]
-            .get_or_init(|| Arc::new(Town::build(id)))
+            .get_or_init(|| Arc::new(Town::build(id, 0)))
+            .clone()
+    }
+
+    /// Restyled copy `k` of the town ([`TownStyle::restyled`]; 0 is [`Town::get`]), built on
+    /// first use and shared afterwards. Its spawn points are its own: a copy's lanes are
+    /// shorter or longer than the town's, so it may have more or fewer of them.
+    pub fn variant(id: TownId, k: u32) -> Arc<Town> {
+        static CACHE: OnceLock<Mutex<HashMap<CopyKey, Arc<Town>>>> = OnceLock::new();
+        if k == 0 {
+            return Town::get(id);
+        }
+        let mut cache = CACHE
+            .get_or_init(Default::default)
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        cache
+            .entry((id, k))
+            .or_insert_with(|| Arc::new(Town::build(id, k)))
             .clone()
     }
 
@@ -50,8 +74,9 @@ impl Town {
         Ok(Town::get(name.parse()?))
     }
 
-    fn build(id: TownId) -> Town {
-        let bp = style::blueprint(id);
+    fn build(id: TownId, variant: u32) -> Town {
+        let mut bp = style::blueprint(id);
+        bp.style = bp.style.restyled(variant);
         let network = Network::build(&bp);
         let (ground, buildings) = GroundMap::paint(&network, &bp.style, MARGIN);
         let bounds = ground.bounds();
@@ -69,6 +94,7 @@ impl Town {
         }
         Town {
             id,
+            variant,
             style: bp.style,
             network,
             ground,
@@ -131,59 +157,73 @@ mod tests {
     use super::*;
     use crate::geom::{OrientedBox, Pose};
 
+    /// A town (or a restyled copy) has junctions of both kinds, buildings, spawn points that sit
+    /// in their lanes, and no dead ends.
+    fn assert_drivable(t: &Town) {
+        let name = format!("{} copy {}", t.id, t.variant);
+        let arms = |n: usize| {
+            t.network
+                .junctions
+                .iter()
+                .filter(|j| j.arms.iter().filter(|&&x| x).count() == n)
+                .count()
+        };
+        let (four, three) = (arms(4), arms(3));
+        assert!(
+            four >= 1 && three >= 2,
+            "{name}: {four} four-way and {three} T junctions"
+        );
+        assert!(
+            t.buildings.len() > 40,
+            "{name} has {} buildings",
+            t.buildings.len()
+        );
+        assert!(t.spawn_points().len() > 40, "{name}");
+        assert!(t.network.lane_out.iter().all(|o| !o.is_empty()), "{name}");
+        for sp in t.spawn_points() {
+            let code = t.ground.code_at(sp.pose.position);
+            assert_eq!(
+                Surface::from_code(code),
+                Surface::Lane,
+                "{name} spawn at {:?}",
+                sp.pose
+            );
+            assert!(!opposite(
+                lane_heading(code).unwrap(),
+                quantize_heading(sp.pose.yaw)
+            ));
+        }
+    }
+
     #[test]
-    fn towns_differ_and_have_junctions_of_both_kinds() {
+    fn towns_differ_and_are_drivable() {
         let (a, b) = (Town::get(TownId::Town01), Town::get(TownId::Town02));
         assert!(a.ground.width * a.ground.height > 2 * b.ground.width * b.ground.height);
-        for t in [&a, &b] {
-            let four = t
-                .network
-                .junctions
-                .iter()
-                .filter(|j| j.arms.iter().all(|&x| x))
-                .count();
-            let three = t
-                .network
-                .junctions
-                .iter()
-                .filter(|j| j.arms.iter().filter(|&&x| x).count() == 3)
-                .count();
-            assert!(
-                four >= 1 && three >= 2,
-                "{}: {four} four-way and {three} T junctions",
-                t.id
-            );
-            assert!(
-                t.buildings.len() > 40,
-                "{} has {} buildings",
-                t.id,
-                t.buildings.len()
-            );
-            assert!(t.spawn_points().len() > 40);
-            // Every lane can be left at its end: no dead ends.
-            assert!(t.network.lane_out.iter().all(|o| !o.is_empty()));
-        }
+        assert_drivable(&a);
+        assert_drivable(&b);
         assert_ne!(a.style.lane_width, b.style.lane_width);
     }
 
     #[test]
-    fn spawn_points_sit_in_their_lane() {
-        for id in TownId::ALL {
-            let t = Town::get(id);
-            for sp in t.spawn_points() {
-                let code = t.ground.code_at(sp.pose.position);
-                assert_eq!(
-                    Surface::from_code(code),
-                    Surface::Lane,
-                    "{id} spawn at {:?}",
-                    sp.pose
-                );
-                assert!(!opposite(
-                    lane_heading(code).unwrap(),
-                    quantize_heading(sp.pose.yaw)
-                ));
-            }
+    fn restyled_copies_are_drivable_and_differ() {
+        let base = Town::get(TownId::Town01);
+        assert!(Arc::ptr_eq(&Town::variant(TownId::Town01, 0), &base));
+        let copies: Vec<_> = (1..=6).map(|k| Town::variant(TownId::Town01, k)).collect();
+        for t in &copies {
+            assert_drivable(t);
+            assert_ne!(t.style.lane_width, base.style.lane_width);
+            assert!(
+                (3.0..4.0).contains(&t.style.lane_width)
+                    && (1.8..3.5).contains(&t.style.sidewalk_width),
+                "{:?}",
+                t.style
+            );
         }
+        assert!(Arc::ptr_eq(&Town::variant(TownId::Town01, 3), &copies[2]));
+        // The markings vary, too: some copies have edge lines, some not.
+        assert!(copies.iter().any(|t| t.style.edge_lines));
+        assert!(copies.iter().any(|t| !t.style.edge_lines));
+        assert_drivable(&Town::variant(TownId::Town02, 1));
     }
 
     #[test]

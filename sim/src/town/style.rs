@@ -75,6 +75,37 @@ pub struct TownStyle {
 }
 
 impl TownStyle {
+    /// Restyled copy number `k` of this style (`k` = 0 is the style itself): the same layout
+    /// drawn with its lane, pavement and kerb widths, its buildings' setback, height and lot
+    /// size, and its markings (edge lines or none; a dashed, solid or double centre line) drawn
+    /// from `k`. A V trained on one town's copies learns what a road is rather than how wide
+    /// that town's roads are, or which lines it paints. Colours are left to the material jitter
+    /// ([`crate::EnvConfig::material_jitter`]).
+    pub fn restyled(&self, k: u32) -> TownStyle {
+        use rand::{Rng, SeedableRng};
+        if k == 0 {
+            return self.clone();
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.seed ^ (u64::from(k) << 32));
+        let mut scale = |lo: f32, hi: f32| rng.random_range(lo..=hi);
+        let mut s = self.clone();
+        s.lane_width *= scale(0.85, 1.1);
+        s.sidewalk_width *= scale(0.6, 1.15);
+        s.curb_width *= scale(0.5, 1.2);
+        s.setback *= scale(0.5, 1.5);
+        let h = scale(0.5, 1.1);
+        s.building_height = (s.building_height.0 * h, s.building_height.1 * h);
+        let l = scale(0.7, 1.1);
+        s.lot_size = (s.lot_size.0 * l, s.lot_size.1 * l);
+        s.edge_lines = rng.random_bool(0.5);
+        (s.centre_dashed, s.centre_double) = match rng.random_range(0..3) {
+            0 => (true, false),
+            1 => (false, false),
+            _ => (false, true),
+        };
+        s
+    }
+
     pub fn road_half_width(&self) -> f32 {
         self.lane_width
     }

@@ -87,6 +87,11 @@ struct Cli {
     /// so that V learns the road by its shape (default: the preset's; 0: off).
     #[arg(long, value_name = "J", value_parser = fraction)]
     material_jitter: Option<f32>,
+    /// The training data also drives in N restyled copies of Town01 (other lane, pavement and
+    /// kerb widths, buildings and markings, at most 32), each episode in one of them, so that V
+    /// learns what a road is rather than how wide Town01's are (default: the preset's; 0: off).
+    #[arg(long, value_name = "N")]
+    town_variants: Option<u32>,
     /// Each episode of the evolution draws the surfaces' colours the same way, so that C learns
     /// to drive on what V makes of them; the benchmark keeps the towns' own (default: the
     /// preset's; 0: off).
@@ -178,6 +183,7 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.routes, cli.routes);
     set(&mut preset.camera_height_jitter, cli.camera_height_jitter);
     set(&mut preset.material_jitter, cli.material_jitter);
+    set(&mut preset.town_variants, cli.town_variants);
     set(
         &mut preset.evolve_material_jitter,
         cli.evolve_material_jitter,
