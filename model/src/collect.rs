@@ -58,9 +58,6 @@ impl Default for CollectOptions {
     }
 }
 
-/// The most restyled copies of a town one collection drives in (Town01's map is 15 MB).
-pub const MAX_TOWN_VARIANTS: u32 = 32;
-
 /// Frames in `hours` of simulated driving at the simulator's 10 Hz.
 pub fn frames_for_hours(hours: f64) -> usize {
     (hours * 3600.0 / sim::vehicle::DT as f64).round() as usize
@@ -79,9 +76,10 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
     ensure!(!opts.weathers.is_empty(), "no weather given");
     ensure!(opts.frames > 0, "nothing to collect: 0 frames asked for");
     ensure!(
-        opts.town_variants <= MAX_TOWN_VARIANTS,
-        "{} restyled copies of the town asked for: at most {MAX_TOWN_VARIANTS} (each is a map of its own in memory)",
-        opts.town_variants
+        opts.town_variants <= sim::town::MAX_VARIANTS,
+        "{} restyled copies of the town asked for: at most {} (each is a map of its own in memory)",
+        opts.town_variants,
+        sim::town::MAX_VARIANTS
     );
     let camera = sim::CameraConfig::sized(opts.image_size, opts.image_size);
     let env_config = |town_variant| EnvConfig {

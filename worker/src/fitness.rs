@@ -11,7 +11,7 @@ use anyhow::{Result, bail};
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 use sim::benchmark::{self, Task};
-use sim::{EpisodeSpec, RewardConfig, TownId, Weather};
+use sim::{EpisodeSpec, RewardConfig, Town, TownId, Weather};
 
 /// What the driving fitness is made of: where the training episodes are drawn from.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -42,6 +42,12 @@ pub struct DrivingConfig {
     /// to drive on what V makes of surfaces in colours the benchmark's Town01 never has.
     #[serde(default)]
     pub material_jitter: f32,
+    /// Restyled copies of the town ([`sim::town::TownStyle::restyled`]) that the episodes
+    /// drive in besides the town itself, each episode in one drawn from its seed, on the
+    /// copy's spawn points where the town's would be: C learns to keep lanes of other widths
+    /// and markings (0: the town only).
+    #[serde(default)]
+    pub town_variants: u32,
 }
 
 /// The routes a training episode is drawn from.
@@ -90,6 +96,7 @@ impl Default for DrivingConfig {
             weight_decay: 0.0,
             routes: Routes::Benchmark,
             material_jitter: 0.0,
+            town_variants: 0,
         }
     }
 }
@@ -101,6 +108,10 @@ pub struct EpisodePlan {
     pub weather: Weather,
     pub spec: EpisodeSpec,
     pub seed: u64,
+    /// The restyled copy of the town it drives in ([`sim::EnvConfig::town_variant`]; 0: the
+    /// town itself); `spec` names the copy's spawn points.
+    #[serde(default)]
+    pub town_variant: u32,
 }
 
 impl DrivingConfig {
@@ -135,14 +146,17 @@ impl DrivingConfig {
         if self.material_jitter != 0.0 {
             s += &format!(",material={}", self.material_jitter);
         }
+        if self.town_variants != 0 {
+            s += &format!(",copies={}", self.town_variants);
+        }
         s
     }
 
     /// Reads an objective string written by [`DrivingConfig::objective`]; the reward is eq. 1's,
     /// with the lane term of [`RewardConfig::lane`] where the string has `lane=K`, and the camera
     /// height jitter J where it has `camera_height=J`, the weight decay K where it has `l2=K`,
-    /// every route of the task where it has `routes=all`, and the material jitter J where it
-    /// has `material=J`.
+    /// every route of the task where it has `routes=all`, the material jitter J where it has
+    /// `material=J`, and N restyled copies of the town where it has `copies=N`.
     pub fn from_objective(objective: &str) -> Result<DrivingConfig> {
         let Some(rest) = objective.strip_prefix("driving:") else {
             bail!(
@@ -204,13 +218,22 @@ impl DrivingConfig {
                         ),
                     }
                 }
+                "copies" => {
+                    cfg.town_variants = match value.parse::<u32>() {
+                        Ok(n) if n <= sim::town::MAX_VARIANTS => n,
+                        _ => bail!(
+                            "objective '{objective}': copies '{value}' is not a whole number from 0 to {}",
+                            sim::town::MAX_VARIANTS
+                        ),
+                    }
+                }
                 "routes" => {
                     cfg.routes = value
                         .parse()
                         .map_err(|e| anyhow::anyhow!("objective '{objective}': {e}"))?
                 }
                 _ => bail!(
-                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane, camera_height, l2, routes, material)"
+                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane, camera_height, l2, routes, material, copies)"
                 ),
             }
         }
@@ -245,6 +268,7 @@ impl DrivingConfig {
         };
         let (start, goal) = poses[rng.random_range(0..poses.len())];
         let weather = self.weathers[rng.random_range(0..self.weathers.len())];
+        let (town_variant, start, goal) = self.in_copy(seed, start, goal);
         EpisodePlan {
             town: self.town,
             weather,
@@ -254,6 +278,27 @@ impl DrivingConfig {
                 traffic: self.task.traffic(self.town),
             },
             seed,
+            town_variant,
+        }
+    }
+
+    /// The copy of the town that `seed` drives in and the route's spawn points there, drawn
+    /// from a stream of its own, so that without copies every draw of the seed is as it was.
+    /// A route with no place in the copy stays in the town (the towns' tests show that none
+    /// lacks one in any copy up to [`sim::town::MAX_VARIANTS`]).
+    fn in_copy(&self, seed: u64, start: usize, goal: usize) -> (u32, usize, usize) {
+        if self.town_variants == 0 {
+            return (0, start, goal);
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xc0b1_e500_0000_0001);
+        let k = rng.random_range(0..=self.town_variants);
+        let (town, copy) = (Town::get(self.town), Town::variant(self.town, k));
+        match (
+            town.spawn_in_copy(&copy, start),
+            town.spawn_in_copy(&copy, goal),
+        ) {
+            (Some(s), Some(g)) => (k, s, g),
+            _ => (0, start, goal),
         }
     }
 }
@@ -321,6 +366,13 @@ mod tests {
                 },
                 ",material=0.5",
             ),
+            (
+                DrivingConfig {
+                    town_variants: 8,
+                    ..cfg.clone()
+                },
+                ",copies=8",
+            ),
         ];
         for (variant, key) in &variants {
             let s = variant.objective();
@@ -336,6 +388,8 @@ mod tests {
         assert!(e.to_string().contains("'1.5'"), "{e}");
         let e = DrivingConfig::from_objective("driving:material=1").unwrap_err();
         assert!(e.to_string().contains("material '1'"), "{e}");
+        let e = DrivingConfig::from_objective("driving:copies=33").unwrap_err();
+        assert!(e.to_string().contains("copies '33'"), "{e}");
         let e = DrivingConfig::from_objective("driving:lane=-1").unwrap_err();
         assert!(e.to_string().contains("'-1'"), "{e}");
         let e = DrivingConfig::from_objective("driving:routes=some").unwrap_err();
@@ -377,6 +431,35 @@ mod tests {
                 .iter()
                 .all(|p| poses.contains(&(p.spec.start, p.spec.goal)))
         );
+    }
+
+    #[test]
+    fn copies_drive_the_same_routes_in_restyled_towns() {
+        let town = Town::get(TownId::Town01);
+        let plain = DrivingConfig::default();
+        let cfg = DrivingConfig {
+            town_variants: 4,
+            ..plain.clone()
+        };
+        assert_eq!(cfg.episode(9), cfg.episode(9));
+        let mut copies = std::collections::HashSet::new();
+        for seed in 0..40 {
+            let (p, q) = (cfg.episode(seed), plain.episode(seed));
+            assert_eq!((p.weather, p.seed, q.town_variant), (q.weather, q.seed, 0));
+            copies.insert(p.town_variant);
+            let copy = Town::variant(TownId::Town01, p.town_variant);
+            for (a, b) in [(p.spec.start, q.spec.start), (p.spec.goal, q.spec.goal)] {
+                let (a, b) = (copy.spawn_points()[a], town.spawn_points()[b]);
+                assert!(a.lane == b.lane && a.pose.position.distance(b.pose.position) < 2.0);
+            }
+            let (there, here) = (
+                copy.plan(p.spec.start, p.spec.goal).unwrap(),
+                town.plan(q.spec.start, q.spec.goal).unwrap(),
+            );
+            assert_eq!(there.turns, here.turns);
+            assert!((there.length_m() - here.length_m()).abs() < 5.0);
+        }
+        assert_eq!(copies.len(), 5, "{copies:?}");
     }
 
     #[test]

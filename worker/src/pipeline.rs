@@ -104,6 +104,10 @@ pub struct Preset {
     /// (`CollectOptions::town_variants`): V learns roads of other widths and markings.
     #[serde(default)]
     pub town_variants: u32,
+    /// Restyled copies of Town01 that the evolution's episodes also drive in
+    /// (`DrivingConfig::town_variants`); the benchmark keeps the towns as they are.
+    #[serde(default)]
+    pub evolve_town_variants: u32,
     /// The material jitter of the evolution's episodes (`DrivingConfig::material_jitter`): C
     /// drives on surfaces in colours of their own; the benchmark keeps the towns' own.
     #[serde(default)]
@@ -170,6 +174,7 @@ impl Preset {
             // results table has the seeds.
             material_jitter: 0.5,
             town_variants: 0,
+            evolve_town_variants: 0,
             evolve_material_jitter: 0.0,
             workers: 2,
             eval_tasks: vec![Task::Straight],
@@ -216,6 +221,7 @@ impl Preset {
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
             town_variants: 0,
+            evolve_town_variants: 0,
             evolve_material_jitter: 0.0,
             workers: 2,
             eval_tasks: vec![Task::Straight],
@@ -263,6 +269,7 @@ impl Preset {
             weight_decay: self.weight_decay,
             routes: self.routes,
             material_jitter: self.evolve_material_jitter,
+            town_variants: self.evolve_town_variants,
             ..DrivingConfig::default()
         }
     }

@@ -78,6 +78,7 @@ pub fn drive(
             reward: opts.reward,
             camera_height_jitter: opts.camera_height_jitter,
             material_jitter: opts.material_jitter,
+            town_variant: p.town_variant,
             ..EnvConfig::default()
         };
         let mut env = Env::new(cfg)?;

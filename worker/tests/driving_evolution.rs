@@ -204,17 +204,21 @@ fn one_process_and_separate_worker_processes_end_in_the_same_state() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A controller of `n` parameters that drives on and steers by what it sees: what moves z has
+/// to move the wheel.
+fn steering_controller(n: usize) -> Vec<f32> {
+    let mut params: Vec<f32> = (0..n).map(|i| ((i * 37 % 11) as f32 - 5.0) * 0.2).collect();
+    params[n - 2] = 1.0; // throttle
+    params[n - 1] = -3.0; // brake
+    params
+}
+
 /// Drives three training episodes of `cfg` twice, and once with `off` instead: the same seeds
 /// must give the same trajectories, and what `cfg` changes must change every episode.
 fn assert_named_by_seeds_and_felt(name: &str, cfg: DrivingConfig, off: DrivingConfig) {
     let dir = temp(name);
     let bundle = tiny_bundle(&dir.join("bundle"), 2);
-    // A controller that drives on and steers by what it sees: what moves z has to move the
-    // wheel.
-    let n = bundle.controller_params();
-    let mut params: Vec<f32> = (0..n).map(|i| ((i * 37 % 11) as f32 - 5.0) * 0.2).collect();
-    params[n - 2] = 1.0; // throttle
-    params[n - 1] = -3.0; // brake
+    let params = steering_controller(bundle.controller_params());
     let plans: Vec<_> = (0..3).map(|s| cfg.episode(s)).collect();
     assert_eq!(plans, (0..3).map(|s| off.episode(s)).collect::<Vec<_>>());
     let refs = vec![params.as_slice(); plans.len()];
@@ -258,6 +262,38 @@ fn training_episodes_with_material_jitter_are_named_by_their_seeds() {
         ..cfg.clone()
     };
     assert_named_by_seeds_and_felt("materials", cfg, off);
+}
+
+#[test]
+fn training_episodes_in_restyled_copies_are_named_by_their_seeds() {
+    let cfg = DrivingConfig {
+        max_steps: Some(60),
+        town_variants: 4,
+        ..DrivingConfig::default()
+    };
+    let dir = temp("copies");
+    let bundle = tiny_bundle(&dir.join("bundle"), 2);
+    let params = steering_controller(bundle.controller_params());
+    let plans: Vec<_> = (0..4).map(|s| cfg.episode(s)).collect();
+    assert!(plans.iter().any(|p| p.town_variant != 0), "{plans:?}");
+    let refs = vec![params.as_slice(); plans.len()];
+    let drive = || {
+        let driven =
+            worker::rollout::drive(&bundle, &refs, &plans, cfg.drive_options(), &[]).unwrap();
+        driven.into_iter().map(|d| d.trajectory).collect::<Vec<_>>()
+    };
+    let trajectories = drive();
+    assert_eq!(trajectories, drive(), "same seeds, same episodes");
+    // Each episode starts on its copy's spawn point, which is not the town's.
+    for (p, t) in plans.iter().zip(&trajectories) {
+        let copy = sim::Town::variant(p.town, p.town_variant);
+        assert_eq!(t[0], copy.spawn_points()[p.spec.start].pose.position);
+        if p.town_variant != 0 {
+            let own = sim::Town::get(p.town);
+            assert!(own.spawn_points().iter().all(|sp| sp.pose.position != t[0]));
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]

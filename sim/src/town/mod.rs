@@ -22,6 +22,10 @@ use crate::geom::{Aabb, Vec2};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, OnceLock, PoisonError};
 
+/// The most restyled copies of a town a run asks for (each holds a map of its own in memory:
+/// Town01's is 15 MB).
+pub const MAX_VARIANTS: u32 = 32;
+
 /// A restyled copy of a town, by the town and the copy's number.
 type CopyKey = (TownId, u32);
 
@@ -68,6 +72,23 @@ impl Town {
             .entry((id, k))
             .or_insert_with(|| Arc::new(Town::build(id, k)))
             .clone()
+    }
+
+    /// The spawn point of `copy` (a restyled copy of this town, [`Town::variant`]) that stands
+    /// where this town's spawn point `index` does: on the same lane, the nearest to it. A
+    /// copy's lanes are those of the town, a little shorter or longer, so the same route
+    /// starts there. `None` when `index` is out of range or the copy's lane has no spawn point.
+    pub fn spawn_in_copy(&self, copy: &Town, index: usize) -> Option<usize> {
+        let sp = self.spawn_points().get(index)?;
+        copy.spawn_points()
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| c.lane == sp.lane)
+            .min_by(|(_, a), (_, b)| {
+                let d = |c: &SpawnPoint| c.pose.position.distance(sp.pose.position);
+                d(a).total_cmp(&d(b))
+            })
+            .map(|(i, _)| i)
     }
 
     pub fn by_name(name: &str) -> Result<Arc<Town>, SimError> {
@@ -224,6 +245,34 @@ mod tests {
         assert!(copies.iter().any(|t| t.style.edge_lines));
         assert!(copies.iter().any(|t| !t.style.edge_lines));
         assert_drivable(&Town::variant(TownId::Town02, 1));
+    }
+
+    #[test]
+    fn every_spawn_point_has_its_place_in_every_copy() {
+        for id in TownId::ALL {
+            let town = Town::get(id);
+            // Built outside the cache, so that the test holds one copy at a time.
+            for k in 1..=32 {
+                let copy = Town::build(id, k);
+                for (i, sp) in town.spawn_points().iter().enumerate() {
+                    let j = town
+                        .spawn_in_copy(&copy, i)
+                        .unwrap_or_else(|| panic!("{id} spawn {i} has no place in copy {k}"));
+                    let there = copy.spawn_points()[j];
+                    assert_eq!(there.lane, sp.lane);
+                    assert!(
+                        there.pose.position.distance(sp.pose.position) < 2.0,
+                        "{id} spawn {i} in copy {k}: {:?} against {:?}",
+                        there.pose,
+                        sp.pose
+                    );
+                }
+            }
+        }
+        assert_eq!(
+            Town::get(TownId::Town01).spawn_in_copy(&Town::get(TownId::Town01), 5),
+            Some(5)
+        );
     }
 
     #[test]

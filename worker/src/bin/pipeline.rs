@@ -90,8 +90,13 @@ struct Cli {
     /// The training data also drives in N restyled copies of Town01 (other lane, pavement and
     /// kerb widths, buildings and markings, at most 32), each episode in one of them, so that V
     /// learns what a road is rather than how wide Town01's are (default: the preset's; 0: off).
-    #[arg(long, value_name = "N")]
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(0..=32))]
     town_variants: Option<u32>,
+    /// The evolution's episodes also drive in N restyled copies of Town01, each on the copy's
+    /// spawn points where Town01's would be, so that C learns to keep lanes of other widths
+    /// and markings; the benchmark keeps the towns as they are (default: the preset's; 0: off).
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(0..=32))]
+    evolve_town_variants: Option<u32>,
     /// Each episode of the evolution draws the surfaces' colours the same way, so that C learns
     /// to drive on what V makes of them; the benchmark keeps the towns' own (default: the
     /// preset's; 0: off).
@@ -184,6 +189,7 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.camera_height_jitter, cli.camera_height_jitter);
     set(&mut preset.material_jitter, cli.material_jitter);
     set(&mut preset.town_variants, cli.town_variants);
+    set(&mut preset.evolve_town_variants, cli.evolve_town_variants);
     set(
         &mut preset.evolve_material_jitter,
         cli.evolve_material_jitter,

@@ -144,6 +144,7 @@ pub(crate) fn plan(e: &BenchmarkEpisode) -> EpisodePlan {
         weather: e.weather,
         spec: e.spec,
         seed: e.seed,
+        town_variant: 0,
     }
 }
 
