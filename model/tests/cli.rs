@@ -81,15 +81,20 @@ fn collect_records_expert_driving() {
         !ok && err.contains("shard-00001.frames.npy") && err.contains("corrupt"),
         "{err}"
     );
-    // Unknown names are clear errors.
-    let (ok, _, err) = model(&[
-        "collect",
-        "--out",
-        &root.join("x").display().to_string(),
-        "--town",
-        "Town09",
-    ]);
-    assert!(!ok && err.contains("--town Town09"), "{err}");
+    // Bad options are clear errors, and nothing is written.
+    for (flag, value, says) in [
+        ("--town", "Town09", "--town Town09"),
+        (
+            "--town-variants",
+            "33",
+            "33 restyled copies of the town asked for: at most 32",
+        ),
+    ] {
+        let out = root.join(format!("bad{flag}"));
+        let (ok, _, err) = model(&["collect", "--out", &out.display().to_string(), flag, value]);
+        assert!(!ok && err.contains(says), "{err}");
+        assert!(!out.exists(), "{flag} {value} wrote {}", out.display());
+    }
 }
 
 #[test]
@@ -288,20 +293,5 @@ fn collection_in_restyled_copies_is_named_by_its_seed() {
     assert_ne!(
         copies.1, own.1,
         "the copies' segmentation is the town's own"
-    );
-    let (ok, _, err) = model(&[
-        "collect",
-        "--out",
-        &root.join("many").display().to_string(),
-        "--town-variants",
-        "33",
-    ]);
-    assert!(
-        !ok && err.contains("33 restyled copies") && err.contains("at most 32"),
-        "{err}"
-    );
-    assert!(
-        !root.join("many").exists(),
-        "nothing written on a bad option"
     );
 }
