@@ -48,6 +48,12 @@ pub struct DrivingConfig {
     /// and markings (0: the town only).
     #[serde(default)]
     pub town_variants: u32,
+    /// A disturbance on the steering of every episode, the standard deviation of a slowly
+    /// varying noise added to what C commands ([`DriveOptions::steer_noise`]): C has to bring
+    /// the car back to its lane from wherever the noise pushed it, as it will have to where
+    /// a new town's road misleads it (0: off).
+    #[serde(default)]
+    pub steer_noise: f32,
 }
 
 /// The routes a training episode is drawn from.
@@ -97,6 +103,7 @@ impl Default for DrivingConfig {
             routes: Routes::Benchmark,
             material_jitter: 0.0,
             town_variants: 0,
+            steer_noise: 0.0,
         }
     }
 }
@@ -149,6 +156,9 @@ impl DrivingConfig {
         if self.town_variants != 0 {
             s += &format!(",copies={}", self.town_variants);
         }
+        if self.steer_noise != 0.0 {
+            s += &format!(",steer_noise={}", self.steer_noise);
+        }
         s
     }
 
@@ -156,7 +166,8 @@ impl DrivingConfig {
     /// with the lane term of [`RewardConfig::lane`] where the string has `lane=K`, and the camera
     /// height jitter J where it has `camera_height=J`, the weight decay K where it has `l2=K`,
     /// every route of the task where it has `routes=all`, the material jitter J where it has
-    /// `material=J`, and N restyled copies of the town where it has `copies=N`.
+    /// `material=J`, N restyled copies of the town where it has `copies=N`, and a steering
+    /// disturbance of standard deviation S where it has `steer_noise=S`.
     pub fn from_objective(objective: &str) -> Result<DrivingConfig> {
         let Some(rest) = objective.strip_prefix("driving:") else {
             bail!(
@@ -227,13 +238,21 @@ impl DrivingConfig {
                         ),
                     }
                 }
+                "steer_noise" => {
+                    cfg.steer_noise = match value.parse::<f32>() {
+                        Ok(s) if (0.0..=1.0).contains(&s) => s,
+                        _ => bail!(
+                            "objective '{objective}': steer_noise '{value}' is not a number in [0, 1] (a share of full lock)"
+                        ),
+                    }
+                }
                 "routes" => {
                     cfg.routes = value
                         .parse()
                         .map_err(|e| anyhow::anyhow!("objective '{objective}': {e}"))?
                 }
                 _ => bail!(
-                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane, camera_height, l2, routes, material, copies)"
+                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane, camera_height, l2, routes, material, copies, steer_noise)"
                 ),
             }
         }
@@ -256,6 +275,7 @@ impl DrivingConfig {
             sample_z: self.sample_z,
             camera_height_jitter: self.camera_height_jitter,
             material_jitter: self.material_jitter,
+            steer_noise: self.steer_noise,
         }
     }
 
@@ -373,6 +393,13 @@ mod tests {
                 },
                 ",copies=8",
             ),
+            (
+                DrivingConfig {
+                    steer_noise: 0.1,
+                    ..cfg.clone()
+                },
+                ",steer_noise=0.1",
+            ),
         ];
         for (variant, key) in &variants {
             let s = variant.objective();
@@ -390,6 +417,8 @@ mod tests {
         assert!(e.to_string().contains("material '1'"), "{e}");
         let e = DrivingConfig::from_objective("driving:copies=33").unwrap_err();
         assert!(e.to_string().contains("copies '33'"), "{e}");
+        let e = DrivingConfig::from_objective("driving:steer_noise=1.5").unwrap_err();
+        assert!(e.to_string().contains("steer_noise '1.5'"), "{e}");
         let e = DrivingConfig::from_objective("driving:lane=-1").unwrap_err();
         assert!(e.to_string().contains("'-1'"), "{e}");
         let e = DrivingConfig::from_objective("driving:routes=some").unwrap_err();

@@ -112,6 +112,10 @@ pub struct Preset {
     /// drives on surfaces in colours of their own; the benchmark keeps the towns' own.
     #[serde(default)]
     pub evolve_material_jitter: f32,
+    /// The steering disturbance of the evolution's episodes (`DrivingConfig::steer_noise`): C
+    /// learns to bring the car back to its lane; the benchmark never disturbs it.
+    #[serde(default)]
+    pub evolve_steer_noise: f32,
     /// Local workers during evolution (one thread each).
     pub workers: usize,
     pub eval_tasks: Vec<Task>,
@@ -176,6 +180,7 @@ impl Preset {
             town_variants: 0,
             evolve_town_variants: 0,
             evolve_material_jitter: 0.0,
+            evolve_steer_noise: 0.0,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
@@ -223,6 +228,7 @@ impl Preset {
             town_variants: 0,
             evolve_town_variants: 0,
             evolve_material_jitter: 0.0,
+            evolve_steer_noise: 0.0,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
@@ -270,6 +276,7 @@ impl Preset {
             routes: self.routes,
             material_jitter: self.evolve_material_jitter,
             town_variants: self.evolve_town_variants,
+            steer_noise: self.evolve_steer_noise,
             ..DrivingConfig::default()
         }
     }

@@ -265,6 +265,20 @@ fn training_episodes_with_material_jitter_are_named_by_their_seeds() {
 }
 
 #[test]
+fn training_episodes_with_a_steering_disturbance_are_named_by_their_seeds() {
+    let cfg = DrivingConfig {
+        max_steps: Some(80),
+        steer_noise: 0.2,
+        ..DrivingConfig::default()
+    };
+    let off = DrivingConfig {
+        steer_noise: 0.0,
+        ..cfg.clone()
+    };
+    assert_named_by_seeds_and_felt("steer-noise", cfg, off);
+}
+
+#[test]
 fn training_episodes_in_restyled_copies_are_named_by_their_seeds() {
     let cfg = DrivingConfig {
         max_steps: Some(60),

@@ -102,6 +102,12 @@ struct Cli {
     /// preset's; 0: off).
     #[arg(long, value_name = "J", value_parser = fraction)]
     evolve_material_jitter: Option<f32>,
+    /// Each episode of the evolution adds to C's steering a slowly varying disturbance of
+    /// standard deviation S (a share of full lock, correlation time 1 s), so that C learns to
+    /// bring the car back to its lane; the benchmark never disturbs it (default: the preset's;
+    /// 0: off).
+    #[arg(long, value_name = "S", value_parser = share_of_lock)]
+    evolve_steer_noise: Option<f32>,
     /// The seed of every random draw of the run: data, training, evolution (default: the
     /// preset's).
     #[arg(long)]
@@ -143,6 +149,15 @@ fn fraction(s: &str) -> Result<f32, String> {
     match s.parse::<f32>() {
         Ok(v) if (0.0..1.0).contains(&v) => Ok(v),
         _ => Err(format!("'{s}' is not a number in [0, 1)")),
+    }
+}
+
+fn share_of_lock(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        _ => Err(format!(
+            "'{s}' is not a number in [0, 1] (a share of full lock)"
+        )),
     }
 }
 
@@ -194,6 +209,7 @@ fn run(cli: Cli) -> Result<()> {
         &mut preset.evolve_material_jitter,
         cli.evolve_material_jitter,
     );
+    set(&mut preset.evolve_steer_noise, cli.evolve_steer_noise);
     if cli.max_steps.is_some() {
         preset.max_steps = cli.max_steps;
     }
