@@ -213,9 +213,10 @@ fn steering_controller(n: usize) -> Vec<f32> {
     params
 }
 
-/// Drives three training episodes of `cfg` twice, and once with `off` instead: the same seeds
+/// Drives three training episodes of `cfg` twice, and once as [`plain_episodes`]: the same seeds
 /// must give the same trajectories, and what `cfg` changes must change every episode.
-fn assert_named_by_seeds_and_felt(name: &str, cfg: DrivingConfig, off: DrivingConfig) {
+fn assert_named_by_seeds_and_felt(name: &str, cfg: DrivingConfig) {
+    let off = plain_episodes();
     let dir = temp(name);
     let bundle = tiny_bundle(&dir.join("bundle"), 2);
     let params = steering_controller(bundle.controller_params());
@@ -236,46 +237,39 @@ fn assert_named_by_seeds_and_felt(name: &str, cfg: DrivingConfig, off: DrivingCo
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The training episodes the options of the tests below are felt against: 80 steps, nothing else.
+fn plain_episodes() -> DrivingConfig {
+    DrivingConfig {
+        max_steps: Some(80),
+        ..DrivingConfig::default()
+    }
+}
+
 #[test]
 fn training_episodes_with_sampled_z_are_named_by_their_seeds() {
     let cfg = DrivingConfig {
-        max_steps: Some(80),
         sample_z: true,
-        ..DrivingConfig::default()
+        ..plain_episodes()
     };
-    let off = DrivingConfig {
-        sample_z: false,
-        ..cfg.clone()
-    };
-    assert_named_by_seeds_and_felt("sampled", cfg, off);
+    assert_named_by_seeds_and_felt("sampled", cfg);
 }
 
 #[test]
 fn training_episodes_with_material_jitter_are_named_by_their_seeds() {
     let cfg = DrivingConfig {
-        max_steps: Some(80),
         material_jitter: 0.5,
-        ..DrivingConfig::default()
+        ..plain_episodes()
     };
-    let off = DrivingConfig {
-        material_jitter: 0.0,
-        ..cfg.clone()
-    };
-    assert_named_by_seeds_and_felt("materials", cfg, off);
+    assert_named_by_seeds_and_felt("materials", cfg);
 }
 
 #[test]
 fn training_episodes_with_a_steering_disturbance_are_named_by_their_seeds() {
     let cfg = DrivingConfig {
-        max_steps: Some(80),
         steer_noise: 0.2,
-        ..DrivingConfig::default()
+        ..plain_episodes()
     };
-    let off = DrivingConfig {
-        steer_noise: 0.0,
-        ..cfg.clone()
-    };
-    assert_named_by_seeds_and_felt("steer-noise", cfg, off);
+    assert_named_by_seeds_and_felt("steer-noise", cfg);
 }
 
 #[test]
