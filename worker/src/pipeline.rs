@@ -127,7 +127,7 @@ fn one() -> usize {
 }
 
 impl Preset {
-    /// About 10 to 18 minutes on 2 quiet cores, depending on the machine: 64x64 frames, a narrow
+    /// About 8 to 13 minutes on 2 quiet cores, depending on the machine: 64x64 frames, a narrow
     /// V, small M, a short evolution.
     pub fn quick() -> Preset {
         Preset {
@@ -136,12 +136,8 @@ impl Preset {
             latent: 32,
             channels: [16, 32, 64, 128],
             hidden: 64,
-            // Two hours seen once rather than half an hour seen four times: the same V steps,
-            // four times the driving. With 0.5 h x 4 epochs V fitted its own frames (training
-            // loss 68 against 118 on held-out episodes, seed 3); with 2 h x 1 the held-out loss
-            // is 73, and C drives Town02 in rain. The README's results table has the seeds.
-            data_hours: 2.0,
-            vae_epochs: 1,
+            data_hours: 0.5,
+            vae_epochs: 4,
             vae_batch: 32,
             // V draws the segmentation of what it sees, with buildings and sky as background,
             // from frames whose channels are scaled by gains in [0.5, 1.5]. Straight success

@@ -10,7 +10,7 @@ use worker::pipeline::{self, Preset};
 #[command(
     name = "pipeline",
     about = "Runs the paper end to end: collect expert driving, train V and M, evolve C with an in-process coordinator and local workers, evaluate on CoRL2017 and print the table.",
-    after_help = "Presets: quick (64x64, z 32, LSTM 64, 2 h of data seen once, separable CMA-ES, lambda 32; about 10 to 18 minutes on 2 quiet cores) and paper (128x128, z 128, LSTM 256, 5 h of data, 1155 controller parameters).\nRerunning with the same --dir continues where the last run stopped."
+    after_help = "Presets: quick (64x64, z 32, LSTM 64, 30 min of data, separable CMA-ES, lambda 32; about 8 to 13 minutes on 2 quiet cores) and paper (128x128, z 128, LSTM 256, 5 h of data, 1155 controller parameters).\nRerunning with the same --dir continues where the last run stopped."
 )]
 struct Cli {
     #[arg(long, default_value = "quick")]
