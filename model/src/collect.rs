@@ -28,6 +28,9 @@ pub struct CollectOptions {
     pub camera_height_jitter: f32,
     /// Each episode's material colour gains ([`EnvConfig::material_jitter`]; 0: off).
     pub material_jitter: f32,
+    /// The probability that an episode paints each kind of lane marking yellow
+    /// ([`EnvConfig::yellow_markings`]; 0: off).
+    pub yellow_markings: f32,
     /// Restyled copies of the town ([`sim::town::TownStyle::restyled`]) that the episodes
     /// drive in besides the town itself, each episode in one drawn from its seed (0: the town
     /// only).
@@ -52,6 +55,7 @@ impl Default for CollectOptions {
             noise: NoiseConfig::DATA,
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
+            yellow_markings: 0.0,
             town_variants: 0,
             seed: 0,
         }
@@ -89,6 +93,7 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
         segmentation: true,
         camera_height_jitter: opts.camera_height_jitter,
         material_jitter: opts.material_jitter,
+        yellow_markings: opts.yellow_markings,
         town_variant,
         ..Default::default()
     };
@@ -106,6 +111,7 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
         "noise": opts.noise,
         "camera_height_jitter": opts.camera_height_jitter,
         "material_jitter": opts.material_jitter,
+        "yellow_markings": opts.yellow_markings,
         "town_variants": opts.town_variants,
         "traffic": { "vehicles": opts.traffic.vehicles, "pedestrians": opts.traffic.pedestrians },
         "seed": opts.seed,

@@ -30,6 +30,12 @@ pub struct SegScore {
     /// Of all pixels, those V drew as drivable that are not, by their true class (in the order
     /// of [`SegClass::ALL`]): where V draws road that is not there.
     pub false_road: [f64; 8],
+    /// Intersection over union of the lane markings as V drew them and as they are: whether z
+    /// holds the lines a controller could keep its lane by. `None` for a target that draws
+    /// markings as road (`surface`).
+    pub marking_iou: Option<f64>,
+    /// Of the lane-marking pixels, those V drew as markings (`None` as for `marking_iou`).
+    pub marking_recall: Option<f64>,
 }
 
 /// Pixel counts behind a [`SegScore`].
@@ -42,6 +48,12 @@ struct Counts {
     road_either: u64,
     road_true: u64,
     false_road: [u64; 8],
+    /// Markings drawn as markings, drawn or true, and true; all 0 when the target has no
+    /// marking class of its own.
+    marking_both: u64,
+    marking_either: u64,
+    marking_true: u64,
+    markings_drawn: bool,
 }
 
 impl Counts {
@@ -55,6 +67,10 @@ impl Counts {
         for (a, b) in self.false_road.iter_mut().zip(o.false_road) {
             *a += b;
         }
+        self.marking_both += o.marking_both;
+        self.marking_either += o.marking_either;
+        self.marking_true += o.marking_true;
+        self.markings_drawn |= o.markings_drawn;
     }
     fn score(&self, weather: Option<u8>) -> SegScore {
         let ratio = |a: u64, b: u64| if b == 0 { 0.0 } else { a as f64 / b as f64 };
@@ -65,6 +81,12 @@ impl Counts {
             road_iou: ratio(self.road_both, self.road_either),
             road_recall: ratio(self.road_both, self.road_true),
             false_road: self.false_road.map(|n| ratio(n, self.pixels)),
+            marking_iou: self
+                .markings_drawn
+                .then(|| ratio(self.marking_both, self.marking_either)),
+            marking_recall: self
+                .markings_drawn
+                .then(|| ratio(self.marking_both, self.marking_true)),
         }
     }
 }
@@ -85,8 +107,11 @@ fn count_frame(drawn: &[f32], classes: &[u8], target: VaeTarget) -> Counts {
         c == target.class_colour(SegClass::Road as u8)
             || c == target.class_colour(SegClass::LaneMarking as u8)
     };
+    let marking = target.class_colour(SegClass::LaneMarking as u8);
+    let markings_drawn = marking != target.class_colour(SegClass::Road as u8);
     let mut n = Counts {
         frames: 1,
+        markings_drawn,
         ..Counts::default()
     };
     for (px, &class) in drawn.chunks_exact(3).zip(classes) {
@@ -110,6 +135,12 @@ fn count_frame(drawn: &[f32], classes: &[u8], target: VaeTarget) -> Counts {
         n.road_either += (is || drawn_as) as u64;
         if drawn_as && !is {
             n.false_road[(class as usize).min(7)] += 1;
+        }
+        if markings_drawn {
+            let (is, drawn_as) = (truth == marking, nearest == marking);
+            n.marking_true += is as u64;
+            n.marking_both += (is && drawn_as) as u64;
+            n.marking_either += (is || drawn_as) as u64;
         }
     }
     n
@@ -172,7 +203,7 @@ pub fn score_segmentation(
 /// The scores as a Markdown table, one row per weather and one for all frames.
 pub fn score_table(scores: &[SegScore]) -> String {
     let mut t = String::from(
-        "| weather | frames | pixel accuracy | road IoU | road recall | drawn as road, not road |\n|---|---|---|---|---|---|\n",
+        "| weather | frames | pixel accuracy | road IoU | road recall | marking IoU | marking recall | drawn as road, not road |\n|---|---|---|---|---|---|---|---|\n",
     );
     for s in scores {
         let name = s.weather.map_or_else(
@@ -188,12 +219,15 @@ pub fn score_table(scores: &[SegScore]) -> String {
             .filter(|&(_, share)| share >= 0.001)
             .map(|(c, share)| format!("{:.1} % {c:?}", share * 100.0))
             .collect();
+        let or_dash = |v: Option<f64>| v.map_or_else(|| "-".to_string(), |v| format!("{v:.3}"));
         t += &format!(
-            "| {name} | {} | {:.3} | {:.3} | {:.3} | {} |\n",
+            "| {name} | {} | {:.3} | {:.3} | {:.3} | {} | {} | {} |\n",
             s.frames,
             s.pixel_accuracy,
             s.road_iou,
             s.road_recall,
+            or_dash(s.marking_iou),
+            or_dash(s.marking_recall),
             false_road.join(", ")
         );
     }
@@ -233,6 +267,15 @@ mod tests {
         let s = n.score(None);
         assert!((s.road_iou - 0.5).abs() < 1e-12);
         assert!((s.road_recall - 2.0 / 3.0).abs() < 1e-12);
+        // The one marking pixel was drawn as one, and nothing else was.
+        assert_eq!(s.marking_iou, Some(1.0));
+        assert_eq!(s.marking_recall, Some(1.0));
+        // A marking drawn as road, and road drawn as a marking: recall 0, IoU 0 of 2.
+        let n = count_frame(&drawn(&[road, mark]), &[1, 0], VaeTarget::Road).score(None);
+        assert_eq!((n.marking_iou, n.marking_recall), (Some(0.0), Some(0.0)));
+        // The surface target draws markings as road, so there is no marking class to score.
+        let n = count_frame(&drawn(&[road]), &[1], VaeTarget::Surface).score(None);
+        assert_eq!((n.marking_iou, n.marking_recall), (None, None));
         // With the road target the building's truth is the background, whatever V drew.
         let bg = drawn(&[SegClass::Other.palette()]);
         assert_eq!(count_frame(&bg, &[3], VaeTarget::Road).correct, 1);

@@ -56,6 +56,13 @@ pub struct EnvConfig {
     /// cannot tell road from pavement by their colours alone. The segmentation is unchanged.
     #[serde(default)]
     pub material_jitter: f32,
+    /// Yellow paint: each episode each kind of lane marking (centre line, edge lines) is
+    /// painted yellow with this probability, drawn from the episode's seed: red kept, green
+    /// times [0.6, 0.9], blue times [0.05, 0.4] of the town's own colour (then the material
+    /// jitter's gains). Roads are marked in white and in yellow; a V that has only seen white
+    /// lines draws yellow ones as asphalt, so z holds no line to keep a lane by. 0: off.
+    #[serde(default)]
+    pub yellow_markings: f32,
     /// Which restyled copy of the town to drive in ([`crate::town::TownStyle::restyled`]: its
     /// widths, buildings and markings redrawn; 0: the town itself). Spawn points, and so
     /// episode specs, are the copy's own.
@@ -77,6 +84,7 @@ impl Default for EnvConfig {
             steering_play: 0.02,
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
+            yellow_markings: 0.0,
             town_variant: 0,
         }
     }
@@ -217,6 +225,12 @@ impl Env {
                 value: cfg.material_jitter,
             });
         }
+        if !(0.0..=1.0).contains(&cfg.yellow_markings) {
+            return Err(SimError::BadProbability {
+                what: "yellow lane markings",
+                value: cfg.yellow_markings,
+            });
+        }
         let renderer = cfg.camera.as_ref().map(Renderer::new).transpose()?;
         let (w, h) = cfg.camera.as_ref().map_or((0, 0), |c| (c.width, c.height));
         Ok(Env {
@@ -311,22 +325,41 @@ impl Env {
         Ok(())
     }
 
-    /// Draws this episode's material gains ([`EnvConfig::material_jitter`]), from a stream of
-    /// its own.
+    /// Draws this episode's material gains ([`EnvConfig::material_jitter`]) and yellow paint
+    /// ([`EnvConfig::yellow_markings`]), each from a stream of its own, so that turning one on
+    /// leaves the other's draws as they were.
     fn dress_town(&mut self, seed: u64) {
-        let (Some(renderer), j) = (self.renderer.as_mut(), self.cfg.material_jitter) else {
+        let (j, yellow) = (self.cfg.material_jitter, self.cfg.yellow_markings);
+        let Some(renderer) = self.renderer.as_mut() else {
             return;
         };
-        if j == 0.0 {
+        if j == 0.0 && yellow == 0.0 {
             return;
         }
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7e47_a1e5_0000_0000);
+        use crate::town::Surface;
         let mut gains = crate::render::NO_MATERIAL_GAINS;
-        for g in gains.iter_mut().flatten() {
-            *g = 1.0 + j * rng.random_range(-1.0f32..=1.0);
+        if j > 0.0 {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7e47_a1e5_0000_0000);
+            for g in gains.iter_mut().flatten() {
+                *g = 1.0 + j * rng.random_range(-1.0f32..=1.0);
+            }
+            // Lanes and junctions are one asphalt.
+            gains[Surface::Junction as usize] = gains[Surface::Lane as usize];
         }
-        // Lanes and junctions are one asphalt.
-        gains[crate::town::Surface::Junction as usize] = gains[crate::town::Surface::Lane as usize];
+        if yellow > 0.0 {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x9e11_0a17_0000_0000);
+            for line in [Surface::CentreLine, Surface::EdgeLine] {
+                let (paint, g, b) = (
+                    rng.random_bool(f64::from(yellow)),
+                    rng.random_range(0.6f32..=0.9),
+                    rng.random_range(0.05f32..=0.4),
+                );
+                if paint {
+                    gains[line as usize][1] *= g;
+                    gains[line as usize][2] *= b;
+                }
+            }
+        }
         renderer.set_material_gains(gains);
     }
 

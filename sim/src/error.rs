@@ -30,6 +30,8 @@ pub enum SimError {
     BadCameraSize { width: usize, height: usize },
     #[error("{what} jitter must be in [0, 1), got {value}")]
     BadJitter { what: &'static str, value: f32 },
+    #[error("the probability of {what} must be in [0, 1], got {value}")]
+    BadProbability { what: &'static str, value: f32 },
     #[error("step() called before reset() or after the episode ended")]
     EpisodeNotRunning,
     #[error("unknown {kind} '{value}': expected one of {expected}")]

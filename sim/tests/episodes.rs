@@ -377,6 +377,72 @@ fn material_jitter_recolours_the_town_and_keeps_its_segmentation() {
     assert_eq!(default.frame().rgb, plain.frame().rgb);
 }
 
+#[test]
+fn yellow_markings_paint_only_the_lines_and_leave_the_material_jitter_as_it_was() {
+    let env = |j: f32, yellow: f32| {
+        Env::new(EnvConfig {
+            material_jitter: j,
+            yellow_markings: yellow,
+            segmentation: true,
+            ..camera(64)
+        })
+        .unwrap()
+    };
+    let ep = spec(Task::Straight, TownId::Town01, 2);
+    let marking = sim::SegClass::LaneMarking as u8;
+    for j in [0.0, 0.5] {
+        let (mut white, mut yellow) = (env(j, 0.0), env(j, 1.0));
+        white.reset(ep, 7).unwrap();
+        yellow.reset(ep, 7).unwrap();
+        let classes = &white.segmentation().unwrap().classes;
+        assert_eq!(classes, &yellow.segmentation().unwrap().classes);
+        let (w, y) = (&white.frame().rgb, &yellow.frame().rgb);
+        let (mut lines, mut blue_lost, mut red_kept) = (0, 0.0, 0.0);
+        for (i, &c) in classes.iter().enumerate() {
+            let (pw, py) = (&w[3 * i..3 * i + 3], &y[3 * i..3 * i + 3]);
+            if c == marking {
+                lines += 1;
+                blue_lost += f64::from(pw[2]) - f64::from(py[2]);
+                red_kept += (f64::from(pw[0]) - f64::from(py[0])).abs();
+            } else {
+                assert_eq!(pw, py, "jitter {j}: pixel {i} of class {c} changed");
+            }
+        }
+        assert!(lines > 20, "too few marking pixels in view ({lines})");
+        let (blue_lost, red_kept) = (blue_lost / lines as f64, red_kept / lines as f64);
+        assert!(
+            blue_lost > 40.0,
+            "jitter {j}: lines lost {blue_lost:.1} of blue"
+        );
+        assert!(
+            red_kept < 8.0,
+            "jitter {j}: lines' red moved by {red_kept:.1}"
+        );
+    }
+    // Each kind of line is painted in half the episodes (so 3 in 4 show some yellow), drawn
+    // from the episode's seed.
+    let (mut half, mut again, mut white) = (env(0.0, 0.5), env(0.0, 0.5), env(0.0, 0.0));
+    let mut painted = 0;
+    for seed in 0..16 {
+        half.reset(ep, seed).unwrap();
+        again.reset(ep, seed).unwrap();
+        white.reset(ep, seed).unwrap();
+        assert_eq!(half.frame().rgb, again.frame().rgb, "seed {seed}");
+        painted += usize::from(half.frame().rgb != white.frame().rgb);
+    }
+    assert!(
+        (3..=15).contains(&painted),
+        "{painted} of 16 episodes painted"
+    );
+    let err = Env::new(EnvConfig {
+        yellow_markings: 1.5,
+        ..camera(32)
+    })
+    .err()
+    .unwrap();
+    assert!(err.to_string().contains("got 1.5"), "{err}");
+}
+
 /// Mean absolute difference per channel (0..255) between two frames.
 fn distance(a: &[u8], b: &[u8]) -> f64 {
     a.iter()

@@ -100,6 +100,10 @@ pub struct Preset {
     /// the town's segmentation in other materials' colours.
     #[serde(default)]
     pub material_jitter: f32,
+    /// The probability that an episode of the training data paints each kind of lane marking
+    /// yellow (`sim::EnvConfig::yellow_markings`): V learns lines in either paint.
+    #[serde(default)]
+    pub yellow_markings: f32,
     /// Restyled copies of Town01 that the training data also drives in
     /// (`CollectOptions::town_variants`): V learns roads of other widths and markings.
     #[serde(default)]
@@ -177,6 +181,7 @@ impl Preset {
             // drawn with gains of their own teach V the kerb in any contrast. The README's
             // results table has the seeds.
             material_jitter: 0.5,
+            yellow_markings: 0.0,
             town_variants: 0,
             evolve_town_variants: 0,
             evolve_material_jitter: 0.0,
@@ -225,6 +230,7 @@ impl Preset {
             routes: Routes::Benchmark,
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
+            yellow_markings: 0.0,
             town_variants: 0,
             evolve_town_variants: 0,
             evolve_material_jitter: 0.0,
@@ -449,6 +455,7 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
             shard_rows: (frames / 10).clamp(50, 1000),
             camera_height_jitter: preset.camera_height_jitter,
             material_jitter: preset.material_jitter,
+            yellow_markings: preset.yellow_markings,
             town_variants: preset.town_variants,
             seed: preset.seed,
             ..CollectOptions::default()

@@ -55,6 +55,9 @@ enum Command {
         /// Each episode draws every surface's colour with gains in [1 - J, 1 + J] per channel.
         #[arg(long, value_name = "J", default_value_t = 0.0)]
         material_jitter: f32,
+        /// Each episode paints each kind of lane marking yellow with probability P.
+        #[arg(long, value_name = "P", default_value_t = 0.0)]
+        yellow_markings: f32,
         /// Drive in N restyled copies of the town besides the town itself (other lane,
         /// pavement and kerb widths, buildings and markings), each episode in one of them.
         #[arg(long, value_name = "N", default_value_t = 0)]
@@ -239,6 +242,7 @@ fn run(cli: Cli) -> Result<()> {
             no_noise,
             camera_height_jitter,
             material_jitter,
+            yellow_markings,
             town_variants,
             seed,
         } => {
@@ -253,6 +257,7 @@ fn run(cli: Cli) -> Result<()> {
                 shard_rows,
                 camera_height_jitter,
                 material_jitter,
+                yellow_markings,
                 town_variants,
                 seed,
                 ..CollectOptions::default()

@@ -87,6 +87,11 @@ struct Cli {
     /// so that V learns the road by its shape (default: the preset's; 0: off).
     #[arg(long, value_name = "J", value_parser = fraction)]
     material_jitter: Option<f32>,
+    /// Each episode of the training data paints each kind of lane marking (centre line, edge
+    /// lines) yellow with probability P, so that V learns lines in white and in yellow
+    /// (default: the preset's; 0: off).
+    #[arg(long, value_name = "P", value_parser = probability)]
+    yellow_markings: Option<f32>,
     /// The training data also drives in N restyled copies of Town01 (other lane, pavement and
     /// kerb widths, buildings and markings, at most 32), each episode in one of them, so that V
     /// learns what a road is rather than how wide Town01's are (default: the preset's; 0: off).
@@ -155,6 +160,13 @@ fn fraction(s: &str) -> Result<f32, String> {
     }
 }
 
+fn probability(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        _ => Err(format!("'{s}' is not a probability in [0, 1]")),
+    }
+}
+
 fn share_of_lock(s: &str) -> Result<f32, String> {
     match s.parse::<f32>() {
         Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
@@ -206,6 +218,7 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.routes, cli.routes);
     set(&mut preset.camera_height_jitter, cli.camera_height_jitter);
     set(&mut preset.material_jitter, cli.material_jitter);
+    set(&mut preset.yellow_markings, cli.yellow_markings);
     set(&mut preset.town_variants, cli.town_variants);
     set(&mut preset.evolve_town_variants, cli.evolve_town_variants);
     set(
