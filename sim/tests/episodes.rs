@@ -331,13 +331,11 @@ fn camera_height_jitter_moves_the_camera_and_nothing_else() {
         .reset(spec(Task::Straight, TownId::Town01, 0), 0)
         .unwrap();
     assert_eq!(moved.camera().unwrap().height_m, heights[0]);
-    let err = Env::new(EnvConfig {
+    let err = refused(EnvConfig {
         camera_height_jitter: 1.0,
         ..camera(32)
-    })
-    .err()
-    .unwrap();
-    assert!(err.to_string().contains("got 1"), "{err}");
+    });
+    assert!(err.contains("got 1"), "{err}");
 }
 
 #[test]
@@ -434,13 +432,19 @@ fn yellow_markings_paint_only_the_lines_and_leave_the_material_jitter_as_it_was(
         (3..=15).contains(&painted),
         "{painted} of 16 episodes painted"
     );
-    let err = Env::new(EnvConfig {
+    let err = refused(EnvConfig {
         yellow_markings: 1.5,
         ..camera(32)
-    })
-    .err()
-    .unwrap();
-    assert!(err.to_string().contains("got 1.5"), "{err}");
+    });
+    assert!(err.contains("got 1.5"), "{err}");
+}
+
+/// The message of the error `Env::new` must give for a bad `cfg`.
+fn refused(cfg: EnvConfig) -> String {
+    match Env::new(cfg) {
+        Ok(_) => panic!("a bad configuration was accepted"),
+        Err(e) => e.to_string(),
+    }
 }
 
 /// Mean absolute difference per channel (0..255) between two frames.
