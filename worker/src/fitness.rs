@@ -66,6 +66,12 @@ pub enum Routes {
     /// Every route of the town that fits the task ([`benchmark::route_pool`]: 683 for
     /// Straight in Town01), so that C cannot fit 25 particular stretches of road.
     All,
+    /// Half the episodes on the task's 25 benchmark poses (the very episodes `Benchmark`
+    /// draws), the other half on a route that follows the road round one of the town's corners
+    /// ([`benchmark::corner_pool`]: 357 in Town01). Straight's routes bend by at most 41
+    /// degrees, so without these C never has to finish a bend, and the new town's Straight
+    /// poses start and end inside its tighter corners.
+    Corners,
 }
 
 impl Routes {
@@ -73,6 +79,7 @@ impl Routes {
         match self {
             Routes::Benchmark => "benchmark",
             Routes::All => "all",
+            Routes::Corners => "corners",
         }
     }
 }
@@ -84,7 +91,10 @@ impl std::str::FromStr for Routes {
         match s {
             "benchmark" => Ok(Routes::Benchmark),
             "all" => Ok(Routes::All),
-            _ => Err(format!("routes '{s}' is neither 'benchmark' nor 'all'")),
+            "corners" => Ok(Routes::Corners),
+            _ => Err(format!(
+                "routes '{s}' is not 'benchmark', 'all' or 'corners'"
+            )),
         }
     }
 }
@@ -165,7 +175,8 @@ impl DrivingConfig {
     /// Reads an objective string written by [`DrivingConfig::objective`]; the reward is eq. 1's,
     /// with the lane term of [`RewardConfig::lane`] where the string has `lane=K`, and the camera
     /// height jitter J where it has `camera_height=J`, the weight decay K where it has `l2=K`,
-    /// every route of the task where it has `routes=all`, the material jitter J where it has
+    /// every route of the task where it has `routes=all` (corner routes for half the episodes where
+    /// it has `routes=corners`), the material jitter J where it has
     /// `material=J`, N restyled copies of the town where it has `copies=N`, and a steering
     /// disturbance of standard deviation S where it has `steer_noise=S`.
     pub fn from_objective(objective: &str) -> Result<DrivingConfig> {
@@ -283,11 +294,15 @@ impl DrivingConfig {
     pub fn episode(&self, seed: u64) -> EpisodePlan {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let poses = match self.routes {
-            Routes::Benchmark => benchmark::poses(self.town, self.task),
+            Routes::Benchmark | Routes::Corners => benchmark::poses(self.town, self.task),
             Routes::All => benchmark::route_pool(self.town, self.task),
         };
         let (start, goal) = poses[rng.random_range(0..poses.len())];
         let weather = self.weathers[rng.random_range(0..self.weathers.len())];
+        let (start, goal) = match self.routes {
+            Routes::Corners => self.round_a_corner(seed).unwrap_or((start, goal)),
+            _ => (start, goal),
+        };
         let (town_variant, start, goal) = self.in_copy(seed, start, goal);
         EpisodePlan {
             town: self.town,
@@ -300,6 +315,16 @@ impl DrivingConfig {
             seed,
             town_variant,
         }
+    }
+
+    /// For [`Routes::Corners`], the corner route that `seed` drives instead of its pose, half
+    /// the time, drawn from a stream of its own so that the other half are the very episodes
+    /// of [`Routes::Benchmark`].
+    fn round_a_corner(&self, seed: u64) -> Option<(usize, usize)> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xc0e2_5000_0000_0002);
+        let corners = benchmark::corner_pool(self.town);
+        (rng.random_bool(0.5) && !corners.is_empty())
+            .then(|| corners[rng.random_range(0..corners.len())])
     }
 
     /// The copy of the town that `seed` drives in and the route's spawn points there, drawn
@@ -378,6 +403,13 @@ mod tests {
                     ..cfg.clone()
                 },
                 ",routes=all",
+            ),
+            (
+                DrivingConfig {
+                    routes: Routes::Corners,
+                    ..cfg.clone()
+                },
+                ",routes=corners",
             ),
             (
                 DrivingConfig {
@@ -515,5 +547,34 @@ mod tests {
         );
         let starts: std::collections::HashSet<_> = plans.iter().map(|p| p.spec.start).collect();
         assert!(starts.len() > 80, "{} starts", starts.len());
+    }
+
+    #[test]
+    fn corners_drive_half_the_episodes_round_a_corner_and_the_rest_as_the_benchmark_poses() {
+        let plain = DrivingConfig::default();
+        let cfg = DrivingConfig {
+            routes: Routes::Corners,
+            ..plain.clone()
+        };
+        assert_eq!(cfg.episode(11), cfg.episode(11));
+        let corners = benchmark::corner_pool(TownId::Town01);
+        let mut round = std::collections::HashSet::new();
+        for seed in 0..200 {
+            let (p, q) = (cfg.episode(seed), plain.episode(seed));
+            assert_eq!((p.weather, p.seed), (q.weather, q.seed));
+            let route = (p.spec.start, p.spec.goal);
+            if route != (q.spec.start, q.spec.goal) {
+                assert!(corners.contains(&route), "seed {seed}: {route:?}");
+                round.insert(route);
+            }
+        }
+        let n: usize = (0..200)
+            .filter(|&s| corners.contains(&(cfg.episode(s).spec.start, cfg.episode(s).spec.goal)))
+            .count();
+        assert!(
+            (70..=130).contains(&n),
+            "{n} of 200 episodes round a corner"
+        );
+        assert!(round.len() > 50, "only {} corner routes", round.len());
     }
 }

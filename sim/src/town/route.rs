@@ -19,6 +19,11 @@ pub struct Route {
     /// Turns: junction turns plus the road's bends, one per 90 degrees they add up to, rounded
     /// (so more than 45 degrees of bend is a turn).
     pub turns: usize,
+    /// The turns taken at junctions alone (left or right onto another road).
+    pub junction_turns: usize,
+    /// How far the road itself bends along the route, in radians summed over its curves
+    /// (junction connectors not counted).
+    pub bend_rad: f32,
 }
 
 impl Route {
@@ -146,7 +151,7 @@ impl Town {
     fn assemble(&self, lanes: &[usize], cons: &[usize], s0: f32, s1: f32) -> Route {
         let net = &self.network;
         let mut path = Polyline::default();
-        let mut turns = 0;
+        let mut junction_turns = 0;
         // The road's own bends, summed over the lanes: a corner may span two lanes' ends.
         let mut bend = 0.0;
         for (i, &l) in lanes.iter().enumerate() {
@@ -161,15 +166,16 @@ impl Town {
             path.extend(&lane.slice(from, to));
             if let Some(&c) = cons.get(i) {
                 path.extend(&net.connectors[c].path);
-                turns += (net.connectors[c].turn != Turn::Straight) as usize;
+                junction_turns += (net.connectors[c].turn != Turn::Straight) as usize;
             }
         }
-        turns += bends(bend);
         Route {
             path,
             lanes: lanes.to_vec(),
             connectors: cons.to_vec(),
-            turns,
+            turns: junction_turns + bends(bend),
+            junction_turns,
+            bend_rad: bend,
         }
     }
 }

@@ -73,8 +73,9 @@ struct Cli {
     #[arg(long, value_name = "K", value_parser = non_negative)]
     weight_decay: Option<f32>,
     /// Where the training episodes start: `benchmark` (the task's 25 poses, which the
-    /// benchmark's training condition tests) or `all` (every route of Town01 that fits the
-    /// task) (default: the preset's).
+    /// benchmark's training condition tests), `all` (every route of Town01 that fits the
+    /// task) or `corners` (half the episodes on the 25 poses, half on routes that follow the
+    /// road round one of Town01's corners) (default: the preset's).
     #[arg(long)]
     routes: Option<Routes>,
     /// Each episode of the training data and the evolution puts the camera at its height
