@@ -254,7 +254,18 @@ impl Bundle {
         self.manifest.controller_params
     }
 
-    /// A controller for this bundle from a flat parameter vector.
+    /// Length of the parameter vector of a controller on z alone for this bundle
+    /// ([`Controller::z_only_param_count`]).
+    pub fn z_only_controller_params(&self) -> usize {
+        Controller::z_only_param_count(self.manifest.memory.latent)
+    }
+
+    /// Whether a vector of `n` numbers is a controller for this bundle, of either layout.
+    pub fn accepts_controller_params(&self, n: usize) -> bool {
+        Controller::accepts(n, self.manifest.memory.latent, self.manifest.memory.hidden)
+    }
+
+    /// A controller for this bundle from a flat parameter vector (either layout).
     pub fn controller(&self, params: &[f32]) -> Result<Controller> {
         Controller::from_flat(
             params,

@@ -11,6 +11,14 @@
 //!
 //! At paper sizes (latent 128, hidden 256) that is 3 x (128 + 256) + 3 = 1155 numbers.
 //!
+//! # C on z alone
+//!
+//! A vector of `3 x latent + 3` numbers is a controller that sees z alone, the "V model only"
+//! agent of the World Models ablation: `[W_z[0][..], W_z[1][..], W_z[2][..], b]`. It is the
+//! controller of the full layout whose `h` columns are zero, and [`Controller::from_flat`]
+//! stores it that way, so everything downstream drives either kind alike. Fewer parameters,
+//! and none on M's state, which a new town can take where Town01 never did.
+//!
 //! # From three outputs to the simulator's two commands
 //!
 //! The paper's three outputs are steering, acceleration and brake; the simulator takes steering
@@ -50,22 +58,45 @@ impl Controller {
         OUTPUTS * (latent + hidden) + OUTPUTS
     }
 
-    /// A controller from a flat vector in the layout of this module's docs.
+    /// Length of the flat parameter vector of a controller on z alone: `3 * latent + 3`.
+    pub fn z_only_param_count(latent: usize) -> usize {
+        OUTPUTS * latent + OUTPUTS
+    }
+
+    /// Whether `n` numbers are a controller for these sizes: on `[z, h]`, or on z alone.
+    pub fn accepts(n: usize, latent: usize, hidden: usize) -> bool {
+        n == Self::param_count(latent, hidden) || n == Self::z_only_param_count(latent)
+    }
+
+    /// A controller from a flat vector in either layout of this module's docs.
     pub fn from_flat(params: &[f32], latent: usize, hidden: usize) -> Result<Self> {
         let want = Self::param_count(latent, hidden);
-        if params.len() != want {
+        if !Self::accepts(params.len(), latent, hidden) {
             bail!(
-                "controller parameter vector has {} numbers, expected {want} = 3 x ({latent} + {hidden}) + 3",
-                params.len()
+                "controller parameter vector has {} numbers, expected {want} = 3 x ({latent} + {hidden}) + 3 (or {} = 3 x {latent} + 3 for a controller on z alone)",
+                params.len(),
+                Self::z_only_param_count(latent)
             );
         }
         if let Some(i) = params.iter().position(|v| !v.is_finite()) {
             bail!("controller parameter {i} is {} (not finite)", params[i]);
         }
+        let params = if params.len() == want {
+            params.to_vec()
+        } else {
+            let mut full = vec![0f32; want];
+            for r in 0..OUTPUTS {
+                let row = &params[r * latent..(r + 1) * latent];
+                let at = r * (latent + hidden);
+                full[at..at + latent].copy_from_slice(row);
+            }
+            full[OUTPUTS * (latent + hidden)..].copy_from_slice(&params[OUTPUTS * latent..]);
+            full
+        };
         Ok(Self {
             latent,
             hidden,
-            params: params.to_vec(),
+            params,
         })
     }
 
@@ -135,11 +166,32 @@ mod tests {
     }
 
     #[test]
+    fn a_controller_on_z_alone_is_the_full_one_with_zero_h_columns() {
+        let (l, h) = (2, 3);
+        // W_z rows [1, 2], [3, 4], [5, 6]; b = [7, 8, 9].
+        let z_only: Vec<f32> = (1..=9).map(|v| v as f32).collect();
+        assert_eq!(z_only.len(), Controller::z_only_param_count(l));
+        let c = Controller::from_flat(&z_only, l, h).unwrap();
+        assert_eq!(
+            c.flat(),
+            [
+                1., 2., 0., 0., 0., 3., 4., 0., 0., 0., 5., 6., 0., 0., 0., 7., 8., 9.
+            ]
+        );
+        // The state of M, however large, moves none of its outputs.
+        let z = [1.0, 0.5];
+        assert_eq!(c.outputs(&z, &[0.0; 3]), c.outputs(&z, &[9.0, -9.0, 9.0]));
+        assert_eq!(c.outputs(&z, &[0.0; 3]), [9.0, 13.0, 17.0]);
+        assert!(Controller::accepts(9, l, h) && Controller::accepts(18, l, h));
+        assert!(!Controller::accepts(10, l, h));
+    }
+
+    #[test]
     fn wrong_length_and_nan_are_errors() {
         let e = Controller::from_flat(&[0.0; 10], 128, 256)
             .unwrap_err()
             .to_string();
-        assert!(e.contains("1155"), "{e}");
+        assert!(e.contains("1155") && e.contains("387"), "{e}");
         let mut p = vec![0f32; 1155];
         p[7] = f32::NAN;
         let e = Controller::from_flat(&p, 128, 256).unwrap_err().to_string();

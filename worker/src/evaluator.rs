@@ -64,13 +64,15 @@ impl DrivingEvaluator {
 impl Evaluator for DrivingEvaluator {
     fn prepare(&self, run: &Welcome) -> Result<()> {
         Episodes::of(&run.objective)?;
-        let want = self.bundle.controller_params();
         ensure!(
-            run.dimension as usize == want,
-            "run {} evolves vectors of {} numbers, but this worker's bundle {} takes controllers of {want}",
+            self.bundle
+                .accepts_controller_params(run.dimension as usize),
+            "run {} evolves vectors of {} numbers, but this worker's bundle {} takes controllers of {} (or {} on z alone)",
             run.run_id,
             run.dimension,
-            self.bundle.hash()
+            self.bundle.hash(),
+            self.bundle.controller_params(),
+            self.bundle.z_only_controller_params()
         );
         Ok(())
     }

@@ -120,6 +120,9 @@ pub struct Preset {
     /// learns to bring the car back to its lane; the benchmark never disturbs it.
     #[serde(default)]
     pub evolve_steer_noise: f32,
+    /// What C reads: the paper's `[z, h]`, or z alone.
+    #[serde(default)]
+    pub controller_inputs: ControllerInputs,
     /// Local workers during evolution (one thread each).
     pub workers: usize,
     pub eval_tasks: Vec<Task>,
@@ -128,6 +131,32 @@ pub struct Preset {
 
 fn one() -> usize {
     1
+}
+
+/// What C reads ([`model::controller`]'s two layouts).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControllerInputs {
+    /// The paper's eq. 5: `W [z_t, h_{t-1}] + b`.
+    #[default]
+    ZAndH,
+    /// `W z_t + b`, the World Models ablation's "V model only": no parameter reads M's state,
+    /// which the new town can drive where Town01 never took it.
+    Z,
+}
+
+impl std::str::FromStr for ControllerInputs {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<ControllerInputs, String> {
+        match s {
+            "zh" => Ok(ControllerInputs::ZAndH),
+            "z" => Ok(ControllerInputs::Z),
+            _ => Err(format!(
+                "controller inputs '{s}' are neither 'zh' (z and M's state) nor 'z' (z alone)"
+            )),
+        }
+    }
 }
 
 impl Preset {
@@ -186,6 +215,7 @@ impl Preset {
             evolve_town_variants: 0,
             evolve_material_jitter: 0.0,
             evolve_steer_noise: 0.0,
+            controller_inputs: ControllerInputs::ZAndH,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
@@ -235,6 +265,7 @@ impl Preset {
             evolve_town_variants: 0,
             evolve_material_jitter: 0.0,
             evolve_steer_noise: 0.0,
+            controller_inputs: ControllerInputs::ZAndH,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
@@ -266,6 +297,14 @@ impl Preset {
             "paper" => Ok(Preset::paper()),
             "tiny" => Ok(Preset::tiny()),
             _ => bail!("unknown preset '{name}': expected quick, paper or tiny"),
+        }
+    }
+
+    /// The length of the vectors the evolution searches for `bundle`.
+    pub fn controller_dimension(&self, bundle: &Bundle) -> usize {
+        match self.controller_inputs {
+            ControllerInputs::ZAndH => bundle.controller_params(),
+            ControllerInputs::Z => bundle.z_only_controller_params(),
         }
     }
 
@@ -309,7 +348,7 @@ pub fn serve_command(dir: &Path, preset: &Preset) -> Result<String> {
             "coordinator serve --run-id {} --objective '{}' --dimension {} --x0 0 --sigma0 {} --population {} --selection {}{} \\\n  --maximize --seed {seed} --episodes {} --episode-seed {seed} --max-generations {} \\\n  --bundle {} --checkpoint {} --history {} --plot {} --best {}",
             run_id(preset, &bundle, k),
             preset.driving().objective(),
-            bundle.controller_params(),
+            preset.controller_dimension(&bundle),
             preset.sigma0,
             preset.population,
             if preset.paper_selection {
@@ -348,7 +387,11 @@ fn member_names(k: usize) -> (String, String) {
 
 /// The evolution's run id, which its checkpoints carry.
 fn run_id(preset: &Preset, bundle: &Bundle, k: usize) -> String {
-    let base = format!("{}-{}", preset.name, &bundle.hash()[..12]);
+    let inputs = match preset.controller_inputs {
+        ControllerInputs::ZAndH => "",
+        ControllerInputs::Z => "-z",
+    };
+    let base = format!("{}-{}{inputs}", preset.name, &bundle.hash()[..12]);
     match k {
         0 => base,
         _ => format!("{base}-m{}", k + 1),
@@ -549,7 +592,7 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
     say(&format!(
         "bundle {} ({} controller parameters)",
         bundle.hash(),
-        bundle.controller_params()
+        preset.controller_dimension(&bundle)
     ));
 
     let mut members = Vec::new();
@@ -645,7 +688,7 @@ fn evolve(
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
-    let dimension = bundle.controller_params();
+    let dimension = preset.controller_dimension(&bundle);
     let service = ServiceConfig {
         listen: "127.0.0.1:0".parse()?,
         bundle: Some(bundle_dir.to_path_buf()),

@@ -348,6 +348,77 @@ fn the_weight_decay_lowers_each_return_by_the_parameters_squared_norm() {
 }
 
 #[test]
+fn a_controller_on_z_alone_drives_as_the_full_one_with_zero_h_columns() {
+    use coordinator::client::Evaluator;
+    let dir = temp("z-alone");
+    let bundle = tiny_bundle(&dir.join("bundle"), 3);
+    let (latent, hidden) = (bundle.manifest.memory.latent, bundle.manifest.memory.hidden);
+    let evaluator = DrivingEvaluator::new(bundle.clone());
+    let objective = DrivingConfig {
+        max_steps: Some(60),
+        ..DrivingConfig::default()
+    }
+    .objective();
+    let drive = |parameters: Vec<f64>| {
+        let welcome = proto::Welcome {
+            run_id: "z-alone".into(),
+            objective: objective.clone(),
+            dimension: parameters.len() as u32,
+            ..proto::Welcome::default()
+        };
+        evaluator.prepare(&welcome).unwrap();
+        let task = proto::Task {
+            task_id: 1,
+            run_id: "z-alone".into(),
+            parameters,
+            episode_seeds: vec![4, 5],
+            ..proto::Task::default()
+        };
+        let stats = evaluator.evaluate(&welcome, &task).unwrap();
+        stats
+            .iter()
+            .map(|s| (s.steps, s.episode_return))
+            .collect::<Vec<_>>()
+    };
+    // Steer by z, throttle by its bias: W_z rows, then b.
+    let z_only: Vec<f64> = (0..3 * latent)
+        .map(|i| {
+            if i < latent {
+                ((i % 5) as f64 - 2.0) * 0.3
+            } else {
+                0.0
+            }
+        })
+        .chain([0.0, 1.5, -3.0])
+        .collect();
+    assert_eq!(z_only.len(), bundle.z_only_controller_params());
+    let mut full = vec![0.0; bundle.controller_params()];
+    for r in 0..3 {
+        let at = r * (latent + hidden);
+        full[at..at + latent].copy_from_slice(&z_only[r * latent..(r + 1) * latent]);
+    }
+    full[3 * (latent + hidden)..].copy_from_slice(&z_only[3 * latent..]);
+    let on_z = drive(z_only);
+    assert_eq!(on_z, drive(full.clone()));
+    // The same controller reading M's state as well drives otherwise.
+    for r in 0..3 {
+        let at = r * (latent + hidden) + latent;
+        full[at..at + hidden].fill(0.5);
+    }
+    assert_ne!(drive(full), on_z);
+    // Any other length is refused, with both lengths named.
+    let welcome = proto::Welcome {
+        run_id: "z-alone".into(),
+        objective,
+        dimension: bundle.z_only_controller_params() as u32 + 1,
+        ..proto::Welcome::default()
+    };
+    let e = evaluator.prepare(&welcome).unwrap_err().to_string();
+    assert!(e.contains("on z alone"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn evaluation_tables_are_computed_from_the_episodes() {
     // A scripted controller: W = 0 and a bias for gentle throttle, straight wheels. Its action
     // is the same every step, so the benchmark's outcomes can be driven independently.

@@ -1,7 +1,7 @@
 //! The one-command pipeline end to end on the tiny preset: every stage, its outputs, a rerun
 //! that skips what is done, and an ensemble grown on the same run.
 
-use worker::pipeline::{self, Preset};
+use worker::pipeline::{self, ControllerInputs, Preset};
 
 #[test]
 fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
@@ -102,6 +102,20 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
         "{commands}"
     );
     assert!(commands.contains("worker average --out"), "{commands}");
+    // C on z alone: the services search 3 x latent + 3 numbers, under run ids of their own.
+    let on_z = Preset {
+        controller_inputs: ControllerInputs::Z,
+        ..two.clone()
+    };
+    let z_commands = pipeline::serve_command(&dir, &on_z).unwrap();
+    let dimension = format!("--dimension {} ", 3 * two.latent + 3);
+    assert_eq!(z_commands.matches(&dimension).count(), 2, "{z_commands}");
+    assert_eq!(
+        z_commands.matches("-z --objective").count(),
+        1,
+        "{z_commands}"
+    );
+    assert!(!commands.contains(&dimension) && !commands.contains("-z "));
     for ((x, y), m) in a.iter().zip(&b).zip(&mean) {
         assert!((m - (x + y) / 2.0).abs() < 1e-12);
     }

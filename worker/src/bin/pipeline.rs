@@ -4,7 +4,7 @@ use anyhow::Result;
 use clap::Parser;
 use std::path::PathBuf;
 use worker::fitness::Routes;
-use worker::pipeline::{self, Preset};
+use worker::pipeline::{self, ControllerInputs, Preset};
 
 #[derive(Parser)]
 #[command(
@@ -78,6 +78,11 @@ struct Cli {
     /// road round one of Town01's corners) (default: the preset's).
     #[arg(long)]
     routes: Option<Routes>,
+    /// What C reads: `zh` (the paper's [z, h]: V's latent and M's state) or `z` (V's latent
+    /// alone, the World Models ablation's "V model only": 3 x latent + 3 parameters)
+    /// (default: the preset's).
+    #[arg(long, value_name = "INPUTS")]
+    controller_inputs: Option<ControllerInputs>,
     /// Each episode of the training data and the evolution puts the camera at its height
     /// times a factor in [1 - J, 1 + J], so that lanes and pavements look narrower and wider
     /// than Town01's; the benchmark keeps the camera where it is (default: the preset's; 0: off).
@@ -217,6 +222,7 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.lane_penalty, cli.lane_penalty);
     set(&mut preset.weight_decay, cli.weight_decay);
     set(&mut preset.routes, cli.routes);
+    set(&mut preset.controller_inputs, cli.controller_inputs);
     set(&mut preset.camera_height_jitter, cli.camera_height_jitter);
     set(&mut preset.material_jitter, cli.material_jitter);
     set(&mut preset.yellow_markings, cli.yellow_markings);
