@@ -253,12 +253,12 @@ impl Preset {
             max_steps: None,
             sample_z: false,
             lane_penalty: 0.0,
-            // The quick preset's decay. Scaled as in the README (15 minutes of data, 3 V
-            // epochs, 40 generations of lambda 16), on the same bundle: 84/73/68/48 % against
-            // 71/56/52/42 % without: one run each, better in all four conditions, and on the
-            // quick preset five seeds chose it. With the material jitter as well (a V of its
-            // own): 82/42/48/26 %, so the jitter stays off.
-            weight_decay: 1.0,
+            // The quick preset's decay and material jitter, scaled as in the README (15 minutes
+            // of data, 3 V epochs, 40 generations of lambda 16), gave 82/42/48/26 % against
+            // 71/56/52/42 % without: one run each, with V still learning, so neither is on.
+            // The decay alone on the same bundle: 84/73/68/48 % with evolution seed 1, but
+            // 90/34/58/4 % with seed 1001, so it is not on either.
+            weight_decay: 0.0,
             routes: Routes::Benchmark,
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
