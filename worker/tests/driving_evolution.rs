@@ -304,9 +304,37 @@ fn training_episodes_in_restyled_copies_are_named_by_their_seeds() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// What a coordinator tells a worker of a run: its objective and the length of its vectors.
+fn welcome(run_id: &str, objective: &str, dimension: usize) -> proto::Welcome {
+    proto::Welcome {
+        run_id: run_id.into(),
+        objective: objective.into(),
+        dimension: dimension as u32,
+        ..proto::Welcome::default()
+    }
+}
+
+/// One task of `parameters` on episodes 4 and 5, through the worker's own prepare and evaluate.
+fn evaluate_task(
+    evaluator: &DrivingEvaluator,
+    objective: &str,
+    parameters: Vec<f64>,
+) -> Vec<proto::EpisodeStats> {
+    use coordinator::client::Evaluator;
+    let run = welcome("direct", objective, parameters.len());
+    evaluator.prepare(&run).unwrap();
+    let task = proto::Task {
+        task_id: 1,
+        run_id: run.run_id.clone(),
+        parameters,
+        episode_seeds: vec![4, 5],
+        ..proto::Task::default()
+    };
+    evaluator.evaluate(&run, &task).unwrap()
+}
+
 #[test]
 fn the_weight_decay_lowers_each_return_by_the_parameters_squared_norm() {
-    use coordinator::client::Evaluator;
     let dir = temp("decay");
     let bundle = tiny_bundle(&dir.join("bundle"), 3);
     let evaluator = DrivingEvaluator::new(bundle.clone());
@@ -314,13 +342,6 @@ fn the_weight_decay_lowers_each_return_by_the_parameters_squared_norm() {
         .map(|i| ((i * 13 % 7) as f64 - 3.0) * 0.1)
         .collect();
     let norm2: f64 = parameters.iter().map(|v| v * v).sum();
-    let task = proto::Task {
-        task_id: 1,
-        run_id: "decay".into(),
-        parameters,
-        episode_seeds: vec![4, 5],
-        ..proto::Task::default()
-    };
     let returns = |weight_decay: f32| {
         let objective = DrivingConfig {
             max_steps: Some(40),
@@ -328,14 +349,7 @@ fn the_weight_decay_lowers_each_return_by_the_parameters_squared_norm() {
             ..DrivingConfig::default()
         }
         .objective();
-        let welcome = proto::Welcome {
-            run_id: "decay".into(),
-            objective,
-            dimension: bundle.controller_params() as u32,
-            ..proto::Welcome::default()
-        };
-        evaluator.prepare(&welcome).unwrap();
-        evaluator.evaluate(&welcome, &task).unwrap()
+        evaluate_task(&evaluator, &objective, parameters.clone())
     };
     let (plain, decayed) = (returns(0.0), returns(0.5));
     for (p, d) in plain.iter().zip(&decayed) {
@@ -360,22 +374,7 @@ fn a_controller_on_z_alone_drives_as_the_full_one_with_zero_h_columns() {
     }
     .objective();
     let drive = |parameters: Vec<f64>| {
-        let welcome = proto::Welcome {
-            run_id: "z-alone".into(),
-            objective: objective.clone(),
-            dimension: parameters.len() as u32,
-            ..proto::Welcome::default()
-        };
-        evaluator.prepare(&welcome).unwrap();
-        let task = proto::Task {
-            task_id: 1,
-            run_id: "z-alone".into(),
-            parameters,
-            episode_seeds: vec![4, 5],
-            ..proto::Task::default()
-        };
-        let stats = evaluator.evaluate(&welcome, &task).unwrap();
-        stats
+        evaluate_task(&evaluator, &objective, parameters)
             .iter()
             .map(|s| (s.steps, s.episode_return))
             .collect::<Vec<_>>()
@@ -407,13 +406,8 @@ fn a_controller_on_z_alone_drives_as_the_full_one_with_zero_h_columns() {
     }
     assert_ne!(drive(full), on_z);
     // Any other length is refused, with both lengths named.
-    let welcome = proto::Welcome {
-        run_id: "z-alone".into(),
-        objective,
-        dimension: bundle.z_only_controller_params() as u32 + 1,
-        ..proto::Welcome::default()
-    };
-    let e = evaluator.prepare(&welcome).unwrap_err().to_string();
+    let run = welcome("z-alone", &objective, bundle.z_only_controller_params() + 1);
+    let e = evaluator.prepare(&run).unwrap_err().to_string();
     assert!(e.contains("on z alone"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
