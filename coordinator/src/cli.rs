@@ -393,6 +393,9 @@ async fn serve(a: ServeArgs) -> Result<()> {
         "finished: {} after {} generations, {} evaluations, best fitness {best}",
         summary.termination, summary.generations, summary.evaluations
     );
+    if let Some(d) = summary.state.drift() {
+        println!("drift: {d}");
+    }
     Ok(())
 }
 
@@ -408,6 +411,7 @@ fn write_best(path: &std::path::Path, summary: &coordinator::RunSummary) -> Resu
         "fitness": fitness,
         "best_sample": best_sample,
         "generations": summary.generations,
+        "drift": summary.state.drift(),
     });
     let bytes = serde_json::to_vec_pretty(&json)?;
     coordinator::service::checkpoint::write_atomic(path, &bytes)

@@ -141,6 +141,13 @@ fn sigterm_checkpoints_and_resume_finishes_the_run() {
     assert_eq!(best["best_sample"].as_array().unwrap().len(), 20);
     // Sphere from x0 = 1 in 20 dimensions starts at f = 20; 60 generations get well below.
     assert!(best["fitness"].as_f64().unwrap() < 1.0, "{best}");
+    // The mean went from x0 = 1 to near the optimum at 0, sqrt(20) away, and the blind walk
+    // went on from the checkpoint.
+    assert!(out.contains("drift: the mean moved"), "{out}");
+    let moved = best["drift"]["moved"].as_f64().unwrap();
+    let blind = best["drift"]["blind"].as_f64().unwrap();
+    assert!((moved - 20f64.sqrt()).abs() < 0.5, "{best}");
+    assert!(blind > 0.0 && blind.is_finite(), "{best}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

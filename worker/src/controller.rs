@@ -12,6 +12,7 @@
 //! what they agree on.
 
 use anyhow::{Context, Result, ensure};
+use coordinator::cmaes::Drift;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -29,6 +30,10 @@ pub struct BestController {
     /// the bundle only by the SHA-256 of its files.
     #[serde(default)]
     pub bundle_hash: String,
+    /// How much of the final mean is drift rather than selection; absent in files written
+    /// before it was measured.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drift: Option<Drift>,
 }
 
 /// The average of several evolutions' controllers (see the module docs).
@@ -133,6 +138,7 @@ mod tests {
             best_sample: Vec::new(),
             generations: 3,
             bundle_hash: bundle_hash.into(),
+            drift: None,
         }
     }
 

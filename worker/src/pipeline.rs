@@ -28,6 +28,7 @@ use crate::evaluator::spawn_local_workers;
 use crate::fitness::{DrivingConfig, Routes};
 use anyhow::{Context, Result, bail, ensure};
 use coordinator::client::ConnectOptions;
+use coordinator::cmaes::Drift;
 use coordinator::{
     Coordinator, Direction, Options, RunConfig, Selection, ServiceConfig, StopCriteria,
 };
@@ -623,7 +624,9 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
         run.path("evolution").join("best.json")
     } else {
         let path = run.path("ensemble.json");
-        model::write_json(&path, &Ensemble::average(&members)?)?;
+        let average = Ensemble::average(&members)?;
+        say_ensemble_drift(&members, &average.parameters, &mut say);
+        model::write_json(&path, &average)?;
         path
     };
 
@@ -648,6 +651,30 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
         paper_table: eval.paper_table(),
         timings: model::read_json(&timings_path)?,
     })
+}
+
+/// Below this `moved / blind`, the selected part of the mean's move is shorter than its drift.
+const DRIFT_WARNING_RATIO: f64 = std::f64::consts::SQRT_2;
+
+/// The average's drift beside its members' (every evolution starts at the origin).
+fn say_ensemble_drift(
+    members: &[(String, BestController)],
+    average: &[f64],
+    say: &mut impl FnMut(&str),
+) {
+    let Some(drifts) = members
+        .iter()
+        .map(|(_, m)| m.drift)
+        .collect::<Option<Vec<_>>>()
+    else {
+        return;
+    };
+    let moved = average.iter().map(|a| a * a).sum::<f64>().sqrt();
+    say(&format!(
+        "average of {} evolutions: {}",
+        members.len(),
+        Drift::of_average(&drifts, moved)
+    ));
 }
 
 fn say_progress(done: usize, all: usize) {
@@ -761,11 +788,24 @@ fn evolve(
         summary.generations,
         summary.termination.name()
     ));
+    let drift = summary.state.drift();
+    if let Some(d) = &drift {
+        say(&format!("  {d}"));
+        if d.ratio() < DRIFT_WARNING_RATIO {
+            // A thousand weights scored on a few episodes per candidate: what the training runs
+            // did not select steers at random in another town or weather.
+            say(
+                "  more of C's move is drift than selection: a larger --population (more samples \
+                 per step) or --ensemble K (an average of K seeds) shrinks the drift",
+            );
+        }
+    }
     Ok(BestController {
         parameters: summary.state.mean().to_vec(),
         fitness,
         best_sample,
         generations: summary.generations,
         bundle_hash: bundle.hash().to_string(),
+        drift,
     })
 }

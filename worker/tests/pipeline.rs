@@ -41,6 +41,19 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
         assert!(dir.join(file).exists(), "{file} missing");
     }
     assert!(report.paper_table.contains("| new-town-weather |"));
+    // The controller file says how far its mean moved from the origin and how far a blind
+    // selection would have moved it.
+    let best: worker::controller::BestController =
+        model::read_json(&dir.join("evolution/best.json")).unwrap();
+    let drift = best.drift.expect("best.json measures the drift");
+    let norm = best.parameters.iter().map(|p| p * p).sum::<f64>().sqrt();
+    assert!((drift.moved - norm).abs() < 1e-9 * norm.max(1.0), "{drift}");
+    assert!(drift.blind > 0.0, "{drift}");
+    assert!(
+        said.iter()
+            .any(|l| l.contains("a blind selection would have moved it")),
+        "{said:?}"
+    );
 
     let mut again = Vec::new();
     let rerun = pipeline::run(&dir, &preset, |l| again.push(l.to_string())).unwrap();
@@ -76,6 +89,12 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
     );
     assert!(grown.contains(&"[evolve-2] ...".to_string()), "{grown:?}");
     assert!(grown.contains(&"[evaluate] ...".to_string()), "{grown:?}");
+    assert!(
+        grown
+            .iter()
+            .any(|l| l.starts_with("average of 2 evolutions: the mean moved")),
+        "{grown:?}"
+    );
     assert_eq!(ensemble.evolutions.len(), 2);
     let read = |f: &str| -> Vec<f64> {
         let v: serde_json::Value =

@@ -17,6 +17,7 @@
 //! ```
 
 mod deferred;
+mod drift;
 mod eigen;
 mod linalg;
 pub mod options;
@@ -24,6 +25,7 @@ mod params;
 mod sampling;
 mod termination;
 
+pub use drift::Drift;
 pub use options::{Direction, Options, Selection, StopCriteria};
 pub use params::{Params, default_lambda};
 pub use termination::Termination;
@@ -106,6 +108,11 @@ pub struct CmaEs {
     stopped: Option<Termination>,
     /// Every criterion that fired and led to an IPOP restart, in order.
     restart_reasons: Vec<Termination>,
+    /// Since the last (re)start, the squared distance a blind selection would have moved the
+    /// mean: the sum of sigma^2 tr(C) / mu_eff over the mean's steps (see [`Drift`]). `None` in
+    /// a state read from a checkpoint written before it was kept.
+    #[serde(default)]
+    blind_walk_sq: Option<f64>,
 }
 
 impl CmaEs {
@@ -167,6 +174,7 @@ impl CmaEs {
             best: None,
             stopped: None,
             restart_reasons: Vec::new(),
+            blind_walk_sq: Some(0.0),
         };
         es.reset_distribution();
         Ok(es)
@@ -180,6 +188,7 @@ impl CmaEs {
         self.pc = DVector::zeros(n);
         self.ps = DVector::zeros(n);
         self.local_generation = 0;
+        self.blind_walk_sq = Some(0.0);
         self.recent = Recent::new(n, self.params.lambda);
         self.ahead = None;
         self.cov = if self.options.separable {
@@ -252,6 +261,29 @@ impl CmaEs {
             Covariance::Diagonal { c } => c.map(f64::sqrt),
         };
         (d.max() / d.min()).powi(2)
+    }
+
+    /// How far the mean moved since the last (re)start, beside how far a blind selection would
+    /// have moved it with the same step sizes; `None` for a state from an older checkpoint.
+    pub fn drift(&self) -> Option<Drift> {
+        let moved = self
+            .mean
+            .iter()
+            .zip(&self.x0)
+            .map(|(m, x)| (m - x) * (m - x))
+            .sum::<f64>()
+            .sqrt();
+        Some(Drift {
+            moved,
+            blind: self.blind_walk_sq?.sqrt(),
+        })
+    }
+
+    fn trace_c(&self) -> f64 {
+        match &self.cov {
+            Covariance::Full { diag, .. } => diag.sum(),
+            Covariance::Diagonal { c } => c.sum(),
+        }
     }
 
     fn diag_c(&self) -> DVector<f64> {
@@ -432,6 +464,9 @@ impl CmaEs {
             let whitened = if full { &pending.bz } else { &pending.z };
             c_inv_sqrt_yw.axpy(p.weights[rank], &whitened.column(k), 1.0);
         }
+        // Blind selection makes y_w the mean of mu_eff draws of N(0, C): E|y_w|^2 = tr C / mu_eff.
+        let blind_step_sq = self.sigma * self.sigma * self.trace_c() / p.mueff;
+        self.blind_walk_sq = self.blind_walk_sq.map(|s| s + blind_step_sq);
         self.mean.axpy(self.sigma, &y_w, 1.0);
 
         // Step-size path: ps <- (1-cs) ps + sqrt(cs (2-cs) mueff) C^-1/2 y_w.
