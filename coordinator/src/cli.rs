@@ -393,9 +393,7 @@ async fn serve(a: ServeArgs) -> Result<()> {
         "finished: {} after {} generations, {} evaluations, best fitness {best}",
         summary.termination, summary.generations, summary.evaluations
     );
-    if let Some(d) = summary.state.drift() {
-        println!("drift: {d}");
-    }
+    println!("drift: {}", summary.state.drift());
     Ok(())
 }
 

@@ -789,16 +789,14 @@ fn evolve(
         summary.termination.name()
     ));
     let drift = summary.state.drift();
-    if let Some(d) = &drift {
-        say(&format!("  {d}"));
-        if d.ratio() < DRIFT_WARNING_RATIO {
-            // A thousand weights scored on a few episodes per candidate: what the training runs
-            // did not select steers at random in another town or weather.
-            say(
-                "  more of C's move is drift than selection: a larger --population (more samples \
+    say(&format!("  {drift}"));
+    if drift.ratio() < DRIFT_WARNING_RATIO {
+        // A thousand weights scored on a few episodes per candidate: what the training runs
+        // did not select steers at random in another town or weather.
+        say(
+            "  more of C's move is drift than selection: a larger --population (more samples \
                  per step) or --ensemble K (an average of K seeds) shrinks the drift",
-            );
-        }
+        );
     }
     Ok(BestController {
         parameters: summary.state.mean().to_vec(),
@@ -806,6 +804,6 @@ fn evolve(
         best_sample,
         generations: summary.generations,
         bundle_hash: bundle.hash().to_string(),
-        drift,
+        drift: Some(drift),
     })
 }

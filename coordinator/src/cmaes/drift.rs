@@ -99,7 +99,7 @@ mod tests {
         };
         let mut es = CmaEs::new(vec![0.0; n], 0.1, options).unwrap();
         es.optimize(|x| fitness(x)).unwrap();
-        (es.drift().unwrap(), es.mean().to_vec())
+        (es.drift(), es.mean().to_vec())
     }
 
     #[test]

@@ -109,10 +109,8 @@ pub struct CmaEs {
     /// Every criterion that fired and led to an IPOP restart, in order.
     restart_reasons: Vec<Termination>,
     /// Since the last (re)start, the squared distance a blind selection would have moved the
-    /// mean: the sum of sigma^2 tr(C) / mu_eff over the mean's steps (see [`Drift`]). `None` in
-    /// a state read from a checkpoint written before it was kept.
-    #[serde(default)]
-    blind_walk_sq: Option<f64>,
+    /// mean: the sum of sigma^2 tr(C) / mu_eff over the mean's steps (see [`Drift`]).
+    blind_walk_sq: f64,
 }
 
 impl CmaEs {
@@ -174,7 +172,7 @@ impl CmaEs {
             best: None,
             stopped: None,
             restart_reasons: Vec::new(),
-            blind_walk_sq: Some(0.0),
+            blind_walk_sq: 0.0,
         };
         es.reset_distribution();
         Ok(es)
@@ -188,7 +186,7 @@ impl CmaEs {
         self.pc = DVector::zeros(n);
         self.ps = DVector::zeros(n);
         self.local_generation = 0;
-        self.blind_walk_sq = Some(0.0);
+        self.blind_walk_sq = 0.0;
         self.recent = Recent::new(n, self.params.lambda);
         self.ahead = None;
         self.cov = if self.options.separable {
@@ -264,8 +262,8 @@ impl CmaEs {
     }
 
     /// How far the mean moved since the last (re)start, beside how far a blind selection would
-    /// have moved it with the same step sizes; `None` for a state from an older checkpoint.
-    pub fn drift(&self) -> Option<Drift> {
+    /// have moved it with the same step sizes.
+    pub fn drift(&self) -> Drift {
         let moved = self
             .mean
             .iter()
@@ -273,10 +271,10 @@ impl CmaEs {
             .map(|(m, x)| (m - x) * (m - x))
             .sum::<f64>()
             .sqrt();
-        Some(Drift {
+        Drift {
             moved,
-            blind: self.blind_walk_sq?.sqrt(),
-        })
+            blind: self.blind_walk_sq.sqrt(),
+        }
     }
 
     fn trace_c(&self) -> f64 {
@@ -466,7 +464,7 @@ impl CmaEs {
         }
         // Blind selection makes y_w the mean of mu_eff draws of N(0, C): E|y_w|^2 = tr C / mu_eff.
         let blind_step_sq = self.sigma * self.sigma * self.trace_c() / p.mueff;
-        self.blind_walk_sq = self.blind_walk_sq.map(|s| s + blind_step_sq);
+        self.blind_walk_sq += blind_step_sq;
         self.mean.axpy(self.sigma, &y_w, 1.0);
 
         // Step-size path: ps <- (1-cs) ps + sqrt(cs (2-cs) mueff) C^-1/2 y_w.

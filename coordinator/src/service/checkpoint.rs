@@ -11,7 +11,16 @@ use std::io::Write;
 use std::path::Path;
 
 const MAGIC: &str = "cma-coordinator-checkpoint";
-const FORMAT_VERSION: u32 = 2;
+/// 3: the optimiser keeps its blind-walk length (`CmaEs::drift`).
+const FORMAT_VERSION: u32 = 3;
+
+/// The first two fields of every format, read alone so that a checkpoint of another format is
+/// named as such rather than failing to parse.
+#[derive(Deserialize)]
+struct Header {
+    magic: String,
+    format_version: u32,
+}
 
 /// Everything a resumed run needs to continue exactly where the checkpoint was taken.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -41,21 +50,23 @@ impl Checkpoint {
     }
 
     pub fn from_bytes(bytes: &[u8], origin: &Path) -> Result<Checkpoint> {
-        let cp: Checkpoint = postcard::from_bytes(bytes).with_context(|| {
+        let unreadable = || {
             format!(
                 "{} is not a readable coordinator checkpoint",
                 origin.display()
             )
-        })?;
-        if cp.magic != MAGIC || cp.format_version != FORMAT_VERSION {
+        };
+        let (header, _) = postcard::take_from_bytes::<Header>(bytes).with_context(unreadable)?;
+        if header.magic != MAGIC || header.format_version != FORMAT_VERSION {
             bail!(
-                "{}: not a coordinator checkpoint of format {FORMAT_VERSION} (found {:?} v{})",
+                "{}: not a coordinator checkpoint of format {FORMAT_VERSION} (found {:?} v{}); \
+                 a run checkpointed by another version of the coordinator resumes with that version",
                 origin.display(),
-                cp.magic,
-                cp.format_version
+                header.magic,
+                header.format_version
             );
         }
-        Ok(cp)
+        postcard::from_bytes(bytes).with_context(unreadable)
     }
 
     pub fn load(path: &Path) -> Result<Checkpoint> {
@@ -190,5 +201,25 @@ impl Drop for CheckpointWriter {
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_checkpoint_of_another_format_is_named_as_such() {
+        // postcard writes a struct's fields in order, as it writes a tuple's.
+        let old = postcard::to_stdvec(&(MAGIC, 2u32, "the rest of a format-2 state")).unwrap();
+        let err = Checkpoint::from_bytes(&old, Path::new("old.ckpt")).unwrap_err();
+        let msg = format!("{err:#}");
+        assert!(
+            msg.contains("old.ckpt: not a coordinator checkpoint of format 3"),
+            "{msg}"
+        );
+        assert!(msg.contains("v2"), "{msg}");
+        let err = Checkpoint::from_bytes(b"\x01", Path::new("junk")).unwrap_err();
+        assert!(format!("{err:#}").contains("junk is not a readable coordinator checkpoint"));
     }
 }
