@@ -377,7 +377,7 @@ async fn serve(a: ServeArgs) -> Result<()> {
     }
     let (summary, finished) = tokio::select! {
         _ = coordinator.finished() => (coordinator.wait().await?, true),
-        reason = shutdown_signal() => (coordinator.shutdown(reason).await?, false),
+        reason = coordinator::signal::shutdown() => (coordinator.shutdown(reason).await?, false),
     };
     for l in locals {
         l.abort();
@@ -414,29 +414,6 @@ fn write_best(path: &std::path::Path, summary: &coordinator::RunSummary) -> Resu
     let bytes = serde_json::to_vec_pretty(&json)?;
     coordinator::service::checkpoint::write_atomic(path, &bytes)
         .with_context(|| format!("writing --best {}", path.display()))
-}
-
-/// Resolves on SIGTERM or Ctrl-C, naming which.
-async fn shutdown_signal() -> &'static str {
-    #[cfg(unix)]
-    {
-        use tokio::signal::unix::{SignalKind, signal};
-        match signal(SignalKind::terminate()) {
-            Ok(mut term) => tokio::select! {
-                _ = term.recv() => "SIGTERM",
-                _ = tokio::signal::ctrl_c() => "Ctrl-C",
-            },
-            Err(_) => {
-                let _ = tokio::signal::ctrl_c().await;
-                "Ctrl-C"
-            }
-        }
-    }
-    #[cfg(not(unix))]
-    {
-        let _ = tokio::signal::ctrl_c().await;
-        "Ctrl-C"
-    }
 }
 
 async fn worker(a: WorkerArgs) -> Result<()> {

@@ -9,5 +9,6 @@ pub mod objectives;
 pub use cmaes::{CmaError, CmaEs, Direction, Options, Selection, StopCriteria, Termination};
 pub use objectives::Objective;
 pub mod service;
+pub mod signal;
 
 pub use service::{Coordinator, RunConfig, RunSummary, ServiceConfig};

@@ -175,7 +175,7 @@ fn run(cli: Cli) -> Result<()> {
                         let r = report?;
                         tracing::info!(tasks = r.tasks_done, reason = %r.finish_reason, "run finished");
                     }
-                    signal = shutdown_signal() => {
+                    signal = coordinator::signal::shutdown() => {
                         // In-flight tasks are abandoned: the coordinator re-issues them when the
                         // stream closes, so nothing is lost.
                         tracing::info!(%signal, "stopping; in-flight tasks go back to the coordinator");
@@ -292,19 +292,4 @@ fn hostname() -> String {
     std::fs::read_to_string("/etc/hostname")
         .map(|s| s.trim().to_string())
         .unwrap_or_else(|_| "worker".into())
-}
-
-/// Resolves on SIGTERM or Ctrl-C, naming which.
-async fn shutdown_signal() -> &'static str {
-    use tokio::signal::unix::{SignalKind, signal};
-    match signal(SignalKind::terminate()) {
-        Ok(mut term) => tokio::select! {
-            _ = term.recv() => "SIGTERM",
-            _ = tokio::signal::ctrl_c() => "Ctrl-C",
-        },
-        Err(_) => {
-            let _ = tokio::signal::ctrl_c().await;
-            "Ctrl-C"
-        }
-    }
 }
