@@ -41,6 +41,10 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
         assert!(dir.join(file).exists(), "{file} missing");
     }
     assert!(report.paper_table.contains("| new-town-weather |"));
+    let single_run: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("report/results.json")).unwrap())
+            .unwrap();
+    let single_run_episodes = single_run["episodes"].clone();
     // The controller file says how far its mean moved from the origin and how far a blind
     // selection would have moved it.
     let best: worker::controller::BestController =
@@ -89,6 +93,30 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
     );
     assert!(grown.contains(&"[evolve-2] ...".to_string()), "{grown:?}");
     assert!(grown.contains(&"[evaluate] ...".to_string()), "{grown:?}");
+    // Each member is then scored alone; the first is the controller the single run evaluated,
+    // so its episodes come out as they did then.
+    for k in 1..=2 {
+        let line = format!("[evaluate-member-{k}] ...");
+        assert!(grown.contains(&line), "{grown:?}");
+    }
+    let episodes = |f: &str| -> serde_json::Value {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join(f)).unwrap()).unwrap();
+        v["episodes"].clone()
+    };
+    assert_eq!(
+        episodes("evolution/report/results.json"),
+        single_run_episodes
+    );
+    let table = ensemble.members_table.as_deref().expect("a members table");
+    assert!(
+        table.starts_with(
+            "| condition | paper | evolution | evolution-2 | members' mean | average |"
+        ),
+        "{table}"
+    );
+    assert_eq!(table.lines().count(), 6, "{table}");
+    assert!(report.members_table.is_none());
     assert!(
         grown
             .iter()

@@ -247,6 +247,10 @@ fn run(cli: Cli) -> Result<()> {
     let report = pipeline::run(&dir, &preset, |line| eprintln!("{line}"))?;
     println!("\nSuccess rate (%), Straight task, CoRL2017 benchmark in the embedded simulator:\n");
     println!("{}", report.paper_table);
+    if let Some(table) = &report.members_table {
+        println!("Each member alone, their mean and their average (%, Straight):\n");
+        println!("{table}");
+    }
     println!("bundle {}", report.bundle_hash);
     if report.evolutions.len() > 1 {
         println!(

@@ -189,6 +189,14 @@ impl Evaluation {
         Evaluation { results, episodes }
     }
 
+    /// `task`'s success rate (0 to 1) in `condition`, if that pair was evaluated.
+    pub fn success_rate(&self, task: Task, condition: Condition) -> Option<f32> {
+        self.results
+            .iter()
+            .find(|r| r.task == task && r.condition == condition)
+            .map(|r| r.all.success_rate)
+    }
+
     /// The paper's table for the Straight task: its baselines and its result beside ours.
     pub fn paper_table(&self) -> String {
         let mut s = String::from(

@@ -15,12 +15,14 @@
 //!   evolution/           checkpoint.json, history.jsonl, fitness.png, best.json (the controller)
 //!   evolution-2/ ...     with `ensemble` K > 1: members 2..K, as evolution/
 //!   ensemble.json        with K > 1: the average of the members' controllers, the one evaluated
+//!   evolution*/report/   with K > 1: each member evaluated alone (results.json, results.md, birdseye_*.png)
 //!   report/              results.json, results.md, reconstructions.png, birdseye_*.png, episode_*.gif
 //! ```
 //!
 //! A stage whose output is complete (its `<stage>.done` marker is there) is skipped, so a rerun
 //! continues where the last one stopped; training and evolution resume from their checkpoints.
 
+mod members;
 mod preset;
 
 pub use crate::controller::BestController;
@@ -125,6 +127,9 @@ pub struct PipelineReport {
     /// The evolutions whose controller (or average of controllers) was evaluated.
     pub evolutions: Vec<EnsembleMember>,
     pub paper_table: String,
+    /// With an ensemble: Straight's success for each member alone, their mean and the average.
+    #[serde(default)]
+    pub members_table: Option<String>,
     pub timings: Vec<(String, f64)>,
 }
 
@@ -348,26 +353,59 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
     };
 
     stage("evaluate", &mut say, &mut |_say| {
-        let opts = EvaluationOptions {
-            tasks: preset.eval_tasks.clone(),
-            conditions: Condition::ALL.to_vec(),
-            batch: 25,
-            threads: preset.workers.max(1),
-            ..EvaluationOptions::default()
-        };
-        let params = crate::controller::read_parameters(&controller, bundle.hash())?;
-        let eval = evaluate::evaluate(&bundle, &params, &opts, say_progress)?;
-        let report = run.path("report");
-        eval.write(&report)?;
-        evaluate::write_gifs(&bundle, &params, &eval, opts.drive_options(), &report)
+        evaluate_into(&bundle, &controller, preset, &run.path("report"), true)
     })?;
+    // Each member alone, after the average: whether averaging beat what it averaged.
+    let mut scored = Vec::new();
+    if members.len() > 1 {
+        for k in 0..members.len() {
+            let evo = run.path(&member_names(k).1);
+            stage(
+                &format!("evaluate-member-{}", k + 1),
+                &mut say,
+                &mut |_say| {
+                    let best = evo.join("best.json");
+                    evaluate_into(&bundle, &best, preset, &evo.join("report"), false)
+                },
+            )?;
+            let eval: evaluate::Evaluation =
+                model::read_json(&evo.join("report").join("results.json"))?;
+            scored.push((member_names(k).1, eval));
+        }
+    }
     let eval: evaluate::Evaluation = model::read_json(&run.path("report").join("results.json"))?;
     Ok(PipelineReport {
         bundle_hash: bundle.hash().to_string(),
         evolutions: Ensemble::average(&members)?.members,
         paper_table: eval.paper_table(),
+        members_table: (!scored.is_empty()).then(|| members::members_table(&scored, &eval)),
         timings: model::read_json(&timings_path)?,
     })
+}
+
+/// Evaluates the controller at `controller` on the preset's tasks in every condition and writes
+/// the tables and bird's-eye pictures to `report` (and, with `gifs`, a GIF per condition).
+fn evaluate_into(
+    bundle: &Arc<Bundle>,
+    controller: &Path,
+    preset: &Preset,
+    report: &Path,
+    gifs: bool,
+) -> Result<()> {
+    let opts = EvaluationOptions {
+        tasks: preset.eval_tasks.clone(),
+        conditions: Condition::ALL.to_vec(),
+        batch: 25,
+        threads: preset.workers.max(1),
+        ..EvaluationOptions::default()
+    };
+    let params = crate::controller::read_parameters(controller, bundle.hash())?;
+    let eval = evaluate::evaluate(bundle, &params, &opts, say_progress)?;
+    eval.write(report)?;
+    if gifs {
+        evaluate::write_gifs(bundle, &params, &eval, opts.drive_options(), report)?;
+    }
+    Ok(())
 }
 
 /// Below this `moved / blind`, the selected part of the mean's move is shorter than its drift.

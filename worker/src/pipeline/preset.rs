@@ -125,6 +125,50 @@ impl std::str::FromStr for ControllerInputs {
 }
 
 impl Preset {
+    /// The paper's sizes and method with none of our levers on: 128x128 frames, z = 128, LSTM
+    /// 256, 5 hours of data, the paper's VAE drawing the frame, full CMA-ES with its "best 20%"
+    /// parents, episodes never capped. Every preset starts here and names what it changes, so
+    /// that a lever one preset turns on stays off in the others.
+    fn base() -> Preset {
+        Preset {
+            name: String::new(),
+            image_size: 128,
+            latent: 128,
+            channels: [32, 64, 128, 256],
+            hidden: 256,
+            data_hours: 5.0,
+            vae_epochs: 10,
+            vae_batch: 32,
+            vae_colour_jitter: 0.0,
+            vae_target: VaeTarget::Frame,
+            memory_epochs: 20,
+            memory_seq: 100,
+            population: 64,
+            generations: 300,
+            episodes_per_candidate: 8,
+            sigma0: 0.1,
+            paper_selection: true,
+            separable: false,
+            ensemble: 1,
+            max_steps: None,
+            sample_z: false,
+            lane_penalty: 0.0,
+            weight_decay: 0.0,
+            routes: Routes::Benchmark,
+            camera_height_jitter: 0.0,
+            material_jitter: 0.0,
+            yellow_markings: 0.0,
+            town_variants: 0,
+            evolve_town_variants: 0,
+            evolve_material_jitter: 0.0,
+            evolve_steer_noise: 0.0,
+            controller_inputs: ControllerInputs::ZAndH,
+            workers: 2,
+            eval_tasks: vec![Task::Straight],
+            seed: 1,
+        }
+    }
+
     /// About 8 to 13 minutes on 2 quiet cores, depending on the machine: 64x64 frames, a narrow
     /// V, small M, a short evolution.
     pub fn quick() -> Preset {
@@ -136,7 +180,6 @@ impl Preset {
             hidden: 64,
             data_hours: 0.5,
             vae_epochs: 4,
-            vae_batch: 32,
             // V draws the segmentation of what it sees, with buildings and sky as background,
             // from frames whose channels are scaled by gains in [0.5, 1.5]. Straight success
             // over seeds 1-5: 95.6/55.6/94.4/56.8 %, against 90.4/54.6/89.2/53.6 % with the whole
@@ -152,38 +195,24 @@ impl Preset {
             population: 32,
             generations: 100,
             episodes_per_candidate: 6,
-            sigma0: 0.1,
             paper_selection: false,
             // 291 parameters and 1,600 evaluations: full CMA-ES barely adapts its covariance
             // in that budget (c_mu ~ 1e-4), the diagonal one does. Measured on the same bundle
             // and seeds: Straight success 82/31/82/22% against 75/9/64/2% with the full one.
             separable: true,
-            ensemble: 1,
             max_steps: Some(300),
-            sample_z: false,
-            lane_penalty: 0.0,
             // Evolutions from different seeds end nearly orthogonal (cosines 0.09-0.20 on seed
             // 3's bundle): most of each controller is drift along directions Town01 never
             // tests, which steer at random in Town02. The decay pulls them to zero. Seeds 1-5:
             // 98.6/61.8/98.8/70.0 % against 95.6/55.6/94.4/56.8 % without.
             weight_decay: 1.0,
-            routes: Routes::Benchmark,
-            camera_height_jitter: 0.0,
             // Town02 at sunset is dark, and its asphalt and red paving differ by a third of
             // the brightness Town01's do: V trained on Town01's own materials loses the kerb
             // there (seed 1: 0 of 50 sunset episodes in Town02, 69 of 75 at noon). Surfaces
             // drawn with gains of their own teach V the kerb in any contrast. The README's
             // results table has the seeds.
             material_jitter: 0.5,
-            yellow_markings: 0.0,
-            town_variants: 0,
-            evolve_town_variants: 0,
-            evolve_material_jitter: 0.0,
-            evolve_steer_noise: 0.0,
-            controller_inputs: ControllerInputs::ZAndH,
-            workers: 2,
-            eval_tasks: vec![Task::Straight],
-            seed: 1,
+            ..Preset::base()
         }
     }
 
@@ -192,13 +221,6 @@ impl Preset {
     pub fn paper() -> Preset {
         Preset {
             name: "paper".into(),
-            image_size: 128,
-            latent: 128,
-            channels: [32, 64, 128, 256],
-            hidden: 256,
-            data_hours: 5.0,
-            vae_epochs: 10,
-            vae_batch: 32,
             // The whole segmentation, not the quick preset's road one: at these sizes, scaled
             // to 15 minutes of data, 3 V epochs and 40 generations of lambda 32, Straight
             // success was 81/53/64/18 % with it against 73/24/74/22 % with the road target
@@ -206,36 +228,14 @@ impl Preset {
             // paper's V drawing the frame (`--vae-target frame --vae-colour-jitter 0`).
             vae_colour_jitter: 0.5,
             vae_target: VaeTarget::Segmentation,
-            memory_epochs: 20,
-            memory_seq: 100,
-            population: 64,
-            generations: 300,
-            episodes_per_candidate: 8,
-            sigma0: 0.1,
-            paper_selection: true,
-            separable: false,
-            ensemble: 1,
-            max_steps: None,
-            sample_z: false,
-            lane_penalty: 0.0,
             // The quick preset's decay and material jitter, scaled as in the README (15 minutes
             // of data, 3 V epochs, 40 generations of lambda 16), gave 82/42/48/26 % against
             // 71/56/52/42 % without: one run each, with V still learning, so neither is on.
             // The decay alone on the same bundle: 84/73/68/48 % with evolution seed 1, but
             // 90/34/58/4 % with seed 1001, so it is not on either.
             weight_decay: 0.0,
-            routes: Routes::Benchmark,
-            camera_height_jitter: 0.0,
             material_jitter: 0.0,
-            yellow_markings: 0.0,
-            town_variants: 0,
-            evolve_town_variants: 0,
-            evolve_material_jitter: 0.0,
-            evolve_steer_noise: 0.0,
-            controller_inputs: ControllerInputs::ZAndH,
-            workers: 2,
-            eval_tasks: vec![Task::Straight],
-            seed: 1,
+            ..Preset::base()
         }
     }
 
