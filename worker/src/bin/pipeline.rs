@@ -264,8 +264,14 @@ fn run(cli: Cli) -> Result<()> {
             m.source, m.fitness, m.generations
         );
     }
+    let width = report
+        .timings
+        .iter()
+        .map(|(s, _)| s.len())
+        .max()
+        .unwrap_or(0);
     for (stage, secs) in &report.timings {
-        println!("  {stage:<13} {secs:>8.1} s");
+        println!("  {stage:<width$} {secs:>8.1} s");
     }
     println!("run directory: {}", dir.display());
     Ok(())
