@@ -116,6 +116,10 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
         "{table}"
     );
     assert_eq!(table.lines().count(), 6, "{table}");
+    assert_eq!(
+        std::fs::read_to_string(dir.join("report/members.md")).unwrap(),
+        table
+    );
     assert!(report.members_table.is_none());
     assert!(
         grown

@@ -16,7 +16,8 @@
 //!   evolution-2/ ...     with `ensemble` K > 1: members 2..K, as evolution/
 //!   ensemble.json        with K > 1: the average of the members' controllers, the one evaluated
 //!   evolution*/report/   with K > 1: each member evaluated alone (results.json, results.md, birdseye_*.png)
-//!   report/              results.json, results.md, reconstructions.png, birdseye_*.png, episode_*.gif
+//!   report/              results.json, results.md, reconstructions.png, birdseye_*.png, episode_*.gif,
+//!                        and with K > 1 members.md (each member, their mean, the average)
 //! ```
 //!
 //! A stage whose output is complete (its `<stage>.done` marker is there) is skipped, so a rerun
@@ -374,11 +375,16 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
         }
     }
     let eval: evaluate::Evaluation = model::read_json(&run.path("report").join("results.json"))?;
+    let members_table = (!scored.is_empty()).then(|| members::members_table(&scored, &eval));
+    if let Some(table) = &members_table {
+        let path = run.path("report").join("members.md");
+        std::fs::write(&path, table).with_context(|| format!("writing {}", path.display()))?;
+    }
     Ok(PipelineReport {
         bundle_hash: bundle.hash().to_string(),
         evolutions: Ensemble::average(&members)?.members,
         paper_table: eval.paper_table(),
-        members_table: (!scored.is_empty()).then(|| members::members_table(&scored, &eval)),
+        members_table,
         timings: model::read_json(&timings_path)?,
     })
 }
