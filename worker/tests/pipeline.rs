@@ -116,11 +116,22 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
         "{table}"
     );
     assert_eq!(table.lines().count(), 6, "{table}");
+    // Each condition's weathers, one row each: 4 + 4 + 2 + 2 and the header's two.
+    let weathers = ensemble
+        .weathers_table
+        .as_deref()
+        .expect("a weathers table");
+    assert!(
+        weathers.starts_with("| condition | weather | evolution | evolution-2 | average |"),
+        "{weathers}"
+    );
+    assert_eq!(weathers.lines().count(), 14, "{weathers}");
     assert_eq!(
         std::fs::read_to_string(dir.join("report/members.md")).unwrap(),
-        table
+        format!("{table}\n{weathers}")
     );
     assert!(report.members_table.is_none());
+    assert!(report.weathers_table.is_none());
     assert!(
         grown
             .iter()

@@ -251,6 +251,10 @@ fn run(cli: Cli) -> Result<()> {
         println!("Each member alone, their mean and their average (%, Straight):\n");
         println!("{table}");
     }
+    if let Some(table) = &report.weathers_table {
+        println!("Their successes per weather (Straight):\n");
+        println!("{table}");
+    }
     println!("bundle {}", report.bundle_hash);
     if report.evolutions.len() > 1 {
         println!(

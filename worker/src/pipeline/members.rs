@@ -2,6 +2,7 @@
 //! averaging the controllers beat the controllers it averaged.
 
 use crate::evaluate::{Evaluation, PAPER_STRAIGHT};
+use sim::Weather;
 use sim::benchmark::{Condition, Task};
 use std::fmt::Write;
 
@@ -48,6 +49,38 @@ pub fn members_table(members: &[(String, Evaluation)], average: &Evaluation) -> 
     s
 }
 
+/// Straight's successes per condition and weather, as Markdown: `successes/episodes` for each
+/// member and the average, so that a run shows where in the new town its members part ways
+/// (Town02's sunsets, on the paper preset scaled). Rows follow the average's evaluation.
+pub fn weathers_table(members: &[(String, Evaluation)], average: &Evaluation) -> String {
+    let mut s = String::from("| condition | weather |");
+    for (name, _) in members {
+        let _ = write!(s, " {name} |");
+    }
+    s += " average |\n|---|---|";
+    s += &"---|".repeat(members.len() + 1);
+    s.push('\n');
+    let counts = |e: &Evaluation, c: Condition, w: Weather| {
+        e.results
+            .iter()
+            .find(|r| r.task == Task::Straight && r.condition == c)
+            .and_then(|r| r.per_weather.iter().find(|(rw, _)| *rw == w))
+            .map_or("-".to_string(), |(_, a)| {
+                format!("{}/{}", a.successes, a.episodes)
+            })
+    };
+    for r in average.results.iter().filter(|r| r.task == Task::Straight) {
+        for (w, _) in &r.per_weather {
+            let _ = write!(s, "| {} | {w} |", r.condition.name());
+            for (_, e) in members {
+                let _ = write!(s, " {} |", counts(e, r.condition, *w));
+            }
+            let _ = writeln!(s, " {} |", counts(average, r.condition, *w));
+        }
+    }
+    s
+}
+
 fn percent(rate: f32) -> String {
     format!("{:.0}", 100.0 * rate)
 }
@@ -56,6 +89,52 @@ fn percent(rate: f32) -> String {
 mod tests {
     use super::*;
     use sim::benchmark::{Aggregate, ConditionResult};
+
+    /// An evaluation of Straight in the new town whose ClearNoon and ClearSunset episodes
+    /// succeeded this many times of 25.
+    fn by_weather(noon: usize, sunset: usize) -> Evaluation {
+        let of_25 = |successes| Aggregate {
+            episodes: 25,
+            successes,
+            ..Aggregate::default()
+        };
+        Evaluation {
+            results: vec![ConditionResult {
+                task: Task::Straight,
+                condition: Condition::NewTown,
+                per_weather: vec![
+                    (Weather::CLEAR_NOON, of_25(noon)),
+                    (Weather::CLEAR_SUNSET, of_25(sunset)),
+                ],
+                all: of_25(noon + sunset),
+            }],
+            episodes: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn the_weathers_table_counts_each_weathers_successes() {
+        let members = [
+            ("evolution".to_string(), by_weather(23, 20)),
+            ("evolution-2".to_string(), by_weather(25, 1)),
+        ];
+        let table = weathers_table(&members, &by_weather(24, 7));
+        let lines: Vec<&str> = table.lines().collect();
+        assert_eq!(
+            lines[0],
+            "| condition | weather | evolution | evolution-2 | average |"
+        );
+        assert_eq!(lines[1], "|---|---|---|---|---|");
+        assert_eq!(
+            lines[2],
+            "| new-town | ClearNoon (1) | 23/25 | 25/25 | 24/25 |"
+        );
+        assert_eq!(
+            lines[3],
+            "| new-town | ClearSunset (8) | 20/25 | 1/25 | 7/25 |"
+        );
+        assert_eq!(lines.len(), 4, "{table}");
+    }
 
     /// An evaluation of Straight in training and the new town with these success rates.
     fn scored(training: f32, new_town: f32) -> Evaluation {

@@ -17,7 +17,8 @@
 //!   ensemble.json        with K > 1: the average of the members' controllers, the one evaluated
 //!   evolution*/report/   with K > 1: each member evaluated alone (results.json, results.md, birdseye_*.png)
 //!   report/              results.json, results.md, reconstructions.png, birdseye_*.png, episode_*.gif,
-//!                        and with K > 1 members.md (each member, their mean, the average)
+//!                        and with K > 1 members.md (each member, their mean, the average;
+//!                        then each one's successes per weather)
 //! ```
 //!
 //! A stage whose output is complete (its `<stage>.done` marker is there) is skipped, so a rerun
@@ -131,6 +132,10 @@ pub struct PipelineReport {
     /// With an ensemble: Straight's success for each member alone, their mean and the average.
     #[serde(default)]
     pub members_table: Option<String>,
+    /// With an ensemble: Straight's successes per condition and weather, each member's and
+    /// the average's.
+    #[serde(default)]
+    pub weathers_table: Option<String>,
     pub timings: Vec<(String, f64)>,
 }
 
@@ -376,15 +381,18 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
     }
     let eval: evaluate::Evaluation = model::read_json(&run.path("report").join("results.json"))?;
     let members_table = (!scored.is_empty()).then(|| members::members_table(&scored, &eval));
-    if let Some(table) = &members_table {
+    let weathers_table = (!scored.is_empty()).then(|| members::weathers_table(&scored, &eval));
+    if let (Some(rates), Some(weathers)) = (&members_table, &weathers_table) {
         let path = run.path("report").join("members.md");
-        std::fs::write(&path, table).with_context(|| format!("writing {}", path.display()))?;
+        std::fs::write(&path, format!("{rates}\n{weathers}"))
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(PipelineReport {
         bundle_hash: bundle.hash().to_string(),
         evolutions: Ensemble::average(&members)?.members,
         paper_table: eval.paper_table(),
         members_table,
+        weathers_table,
         timings: model::read_json(&timings_path)?,
     })
 }
