@@ -9,13 +9,11 @@ use std::fmt::Write;
 /// Straight's success (%) per condition, as Markdown: the paper's, each member's, the members'
 /// mean and the average controller's. Conditions the average was not evaluated in are left out.
 pub fn members_table(members: &[(String, Evaluation)], average: &Evaluation) -> String {
-    let mut s = String::from("| condition | paper |");
-    for (name, _) in members {
-        let _ = write!(s, " {name} |");
-    }
-    s += " members' mean | average |\n|---|---|";
-    s += &"---|".repeat(members.len() + 2);
-    s.push('\n');
+    let mut s = header(
+        &["condition", "paper"],
+        members,
+        &["members' mean", "average"],
+    );
     // The paper table's order: training, then the paper's three conditions.
     let rows = std::iter::once((Condition::Training, "-".to_string())).chain(
         PAPER_STRAIGHT
@@ -53,13 +51,7 @@ pub fn members_table(members: &[(String, Evaluation)], average: &Evaluation) -> 
 /// member and the average, so that a run shows where in the new town its members part ways
 /// (Town02's sunsets, on the paper preset scaled). Rows follow the average's evaluation.
 pub fn weathers_table(members: &[(String, Evaluation)], average: &Evaluation) -> String {
-    let mut s = String::from("| condition | weather |");
-    for (name, _) in members {
-        let _ = write!(s, " {name} |");
-    }
-    s += " average |\n|---|---|";
-    s += &"---|".repeat(members.len() + 1);
-    s.push('\n');
+    let mut s = header(&["condition", "weather"], members, &["average"]);
     let counts = |e: &Evaluation, c: Condition, w: Weather| {
         e.results
             .iter()
@@ -81,6 +73,21 @@ pub fn weathers_table(members: &[(String, Evaluation)], average: &Evaluation) ->
     s
 }
 
+/// A Markdown table's header and rule: the `first` columns, one per member, then the `last`.
+fn header(first: &[&str], members: &[(String, Evaluation)], last: &[&str]) -> String {
+    let names: Vec<&str> = first
+        .iter()
+        .copied()
+        .chain(members.iter().map(|(name, _)| name.as_str()))
+        .chain(last.iter().copied())
+        .collect();
+    format!(
+        "| {} |\n|{}\n",
+        names.join(" | "),
+        "---|".repeat(names.len())
+    )
+}
+
 fn percent(rate: f32) -> String {
     format!("{:.0}", 100.0 * rate)
 }
@@ -90,70 +97,61 @@ mod tests {
     use super::*;
     use sim::benchmark::{Aggregate, ConditionResult};
 
-    /// An evaluation of Straight in the new town whose ClearNoon and ClearSunset episodes
-    /// succeeded this many times of 25.
-    fn by_weather(noon: usize, sunset: usize) -> Evaluation {
-        let of_25 = |successes| Aggregate {
+    /// Straight's result in `condition`: `all` over it, and its weathers' counts.
+    fn result(
+        condition: Condition,
+        all: Aggregate,
+        per_weather: Vec<(Weather, Aggregate)>,
+    ) -> ConditionResult {
+        ConditionResult {
+            task: Task::Straight,
+            condition,
+            per_weather,
+            all,
+        }
+    }
+
+    fn straight(results: Vec<ConditionResult>) -> Evaluation {
+        Evaluation {
+            results,
+            episodes: Vec::new(),
+        }
+    }
+
+    fn rate(success_rate: f32) -> Aggregate {
+        Aggregate {
+            success_rate,
+            ..Aggregate::default()
+        }
+    }
+
+    fn of_25(successes: usize) -> Aggregate {
+        Aggregate {
             episodes: 25,
             successes,
             ..Aggregate::default()
-        };
-        Evaluation {
-            results: vec![ConditionResult {
-                task: Task::Straight,
-                condition: Condition::NewTown,
-                per_weather: vec![
-                    (Weather::CLEAR_NOON, of_25(noon)),
-                    (Weather::CLEAR_SUNSET, of_25(sunset)),
-                ],
-                all: of_25(noon + sunset),
-            }],
-            episodes: Vec::new(),
         }
     }
 
-    #[test]
-    fn the_weathers_table_counts_each_weathers_successes() {
-        let members = [
-            ("evolution".to_string(), by_weather(23, 20)),
-            ("evolution-2".to_string(), by_weather(25, 1)),
-        ];
-        let table = weathers_table(&members, &by_weather(24, 7));
-        let lines: Vec<&str> = table.lines().collect();
-        assert_eq!(
-            lines[0],
-            "| condition | weather | evolution | evolution-2 | average |"
-        );
-        assert_eq!(lines[1], "|---|---|---|---|---|");
-        assert_eq!(
-            lines[2],
-            "| new-town | ClearNoon (1) | 23/25 | 25/25 | 24/25 |"
-        );
-        assert_eq!(
-            lines[3],
-            "| new-town | ClearSunset (8) | 20/25 | 1/25 | 7/25 |"
-        );
-        assert_eq!(lines.len(), 4, "{table}");
-    }
-
-    /// An evaluation of Straight in training and the new town with these success rates.
+    /// Straight in training and the new town with these success rates, no weathers.
     fn scored(training: f32, new_town: f32) -> Evaluation {
-        let result = |condition, success_rate| ConditionResult {
-            task: Task::Straight,
-            condition,
-            per_weather: Vec::new(),
-            all: Aggregate {
-                success_rate,
-                ..Aggregate::default()
-            },
-        };
-        Evaluation {
-            results: vec![
-                result(Condition::Training, training),
-                result(Condition::NewTown, new_town),
-            ],
-            episodes: Vec::new(),
-        }
+        straight(vec![
+            result(Condition::Training, rate(training), Vec::new()),
+            result(Condition::NewTown, rate(new_town), Vec::new()),
+        ])
+    }
+
+    /// Straight in the new town, its ClearNoon and ClearSunset succeeding this often of 25.
+    fn by_weather(noon: usize, sunset: usize) -> Evaluation {
+        let weathers = vec![
+            (Weather::CLEAR_NOON, of_25(noon)),
+            (Weather::CLEAR_SUNSET, of_25(sunset)),
+        ];
+        straight(vec![result(
+            Condition::NewTown,
+            of_25(noon + sunset),
+            weathers,
+        )])
     }
 
     #[test]
@@ -162,16 +160,28 @@ mod tests {
             ("evolution".to_string(), scored(0.92, 0.68)),
             ("evolution-2".to_string(), scored(0.84, 0.57)),
         ];
-        let table = members_table(&members, &scored(0.88, 0.60));
-        let lines: Vec<&str> = table.lines().collect();
-        assert_eq!(
-            lines[0],
-            "| condition | paper | evolution | evolution-2 | members' mean | average |"
-        );
-        assert_eq!(lines[1], "|---|---|---|---|---|---|");
-        assert_eq!(lines[2], "| training | - | 92 | 84 | 88.0 | 88 |");
-        assert_eq!(lines[3], "| new-town | 98 | 68 | 57 | 62.5 | 60 |");
         // The weathers were not evaluated: no rows of dashes for them.
-        assert_eq!(lines.len(), 4, "{table}");
+        assert_eq!(
+            members_table(&members, &scored(0.88, 0.60)),
+            "| condition | paper | evolution | evolution-2 | members' mean | average |\n\
+             |---|---|---|---|---|---|\n\
+             | training | - | 92 | 84 | 88.0 | 88 |\n\
+             | new-town | 98 | 68 | 57 | 62.5 | 60 |\n"
+        );
+    }
+
+    #[test]
+    fn the_weathers_table_counts_each_weathers_successes() {
+        let members = [
+            ("evolution".to_string(), by_weather(23, 20)),
+            ("evolution-2".to_string(), by_weather(25, 1)),
+        ];
+        assert_eq!(
+            weathers_table(&members, &by_weather(24, 7)),
+            "| condition | weather | evolution | evolution-2 | average |\n\
+             |---|---|---|---|---|\n\
+             | new-town | ClearNoon (1) | 23/25 | 25/25 | 24/25 |\n\
+             | new-town | ClearSunset (8) | 20/25 | 1/25 | 7/25 |\n"
+        );
     }
 }
