@@ -396,3 +396,59 @@ async fn ipop_restarts_change_the_population_mid_run_and_stay_deterministic() {
     assert_eq!(summary.state.population_size(), reference.population_size());
     assert!(state_bytes(&summary.state) == state_bytes(&reference));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_run_in_a_subspace_sends_full_vectors_and_ends_as_the_run_in_its_coordinates() {
+    // Coordinates 0, 2 and 4 of 6: the sphere of B theta sums the squares of theta in the same
+    // order (and zeros), so the service must end bit for bit where a 3-dimensional run of the
+    // sphere ends.
+    let small = run_config(Objective::Sphere, 3, 25, 2);
+    let expected = state_bytes(&reference_state(&small));
+    let unit = |i: usize| (0..6).map(|j| f64::from(i == j)).collect::<Vec<f64>>();
+    let subspace = coordinator::subspace::Subspace::new(vec![unit(0), unit(2), unit(4)]).unwrap();
+    let run = coordinator::RunConfig {
+        subspace: Some(subspace.clone()),
+        ..small
+    };
+    let c = Coordinator::start(run, service_config()).await.unwrap();
+    assert_eq!(
+        c.status().dimension,
+        6,
+        "workers are told the full dimension"
+    );
+    let mut raw = RawWorker::connect(&c, 4).await;
+    for _ in 0..4 {
+        let task = raw.task().await;
+        assert_eq!(task.parameters.len(), 6);
+        for j in [1, 3, 5] {
+            assert_eq!(
+                task.parameters[j], 0.0,
+                "coordinate {j} is outside the subspace"
+            );
+        }
+        raw.send(sphere_result(&task)).await;
+    }
+    let workers = spawn_workers(&c, 2, 2);
+    let summary = c.wait().await.unwrap();
+    join_all(workers).await;
+    drop(raw);
+    assert!(state_bytes(&summary.state) == expected);
+    assert_eq!(summary.mean, subspace.expand(summary.state.mean()));
+    let (best, fitness) = summary.best.unwrap();
+    assert_eq!(best.len(), 6);
+    assert_eq!(Objective::Sphere.evaluate(&best), fitness);
+}
+
+#[test]
+fn a_run_whose_start_does_not_fit_its_subspace_is_refused() {
+    let unit = |i: usize| (0..4).map(|j| f64::from(i == j)).collect::<Vec<f64>>();
+    let run = coordinator::RunConfig {
+        subspace: Some(coordinator::subspace::Subspace::new(vec![unit(0), unit(1)]).unwrap()),
+        ..run_config(Objective::Sphere, 4, 5, 1)
+    };
+    let e = run.validate().unwrap_err().to_string();
+    assert!(
+        e.contains("x0 has 4 numbers but the subspace searched has 2"),
+        "{e}"
+    );
+}

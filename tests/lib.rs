@@ -27,6 +27,7 @@ pub fn run_config(objective: Objective, n: usize, generations: u64, episodes: us
         x0: vec![1.5; n],
         sigma0: 0.8,
         cma,
+        subspace: None,
     }
 }
 

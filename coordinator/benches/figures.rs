@@ -82,6 +82,7 @@ fn cmaes_generation() {
         x0: vec![0.0; n],
         sigma0: 0.1,
         cma: options_n1155(),
+        subspace: None,
     };
     let path = std::env::temp_dir().join(format!("coordinator-bench-{}.ckpt", std::process::id()));
     let t = Instant::now();
@@ -159,6 +160,7 @@ fn run_config(generations: u64) -> RunConfig {
         x0: vec![0.0; 1155],
         sigma0: 0.1,
         cma,
+        subspace: None,
     }
 }
 

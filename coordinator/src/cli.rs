@@ -8,6 +8,7 @@ use coordinator::client::{
 };
 use coordinator::service::auth::load_token;
 use coordinator::service::{ServerTls, ServiceConfig};
+use coordinator::subspace::Subspace;
 use coordinator::{Coordinator, Direction, Options, RunConfig, Selection};
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -60,15 +61,21 @@ pub struct ServeArgs {
     /// What workers compute; built-in workers know sphere, ellipsoid, rosenbrock, rastrigin.
     #[arg(long, required_unless_present = "resume")]
     pub objective: Option<String>,
-    /// Length of the parameter vector (ignored with --x0-file).
-    #[arg(long, required_unless_present_any = ["x0_file", "resume"])]
+    /// Length of the parameter vector (ignored with --x0-file or --subspace).
+    #[arg(long, required_unless_present_any = ["x0_file", "resume", "subspace"])]
     pub dimension: Option<usize>,
     /// Start point: every coordinate set to this value.
     #[arg(long, default_value_t = 0.0)]
     pub x0: f64,
-    /// Start point from a JSON array of numbers.
+    /// Start point from a JSON array of numbers (in the subspace's coordinates with
+    /// --subspace).
     #[arg(long)]
     pub x0_file: Option<PathBuf>,
+    /// Search only a subspace: a JSON file with "columns", orthonormal vectors of the workers'
+    /// dimension (the pipeline's subspace.json). CMA-ES evolves one number per column and
+    /// workers receive the combination.
+    #[arg(long)]
+    pub subspace: Option<PathBuf>,
     #[arg(long, default_value_t = 0.5)]
     pub sigma0: f64,
     /// lambda (default 4 + 3 ln n).
@@ -245,6 +252,22 @@ pub async fn run(cli: Cli) -> Result<()> {
 }
 
 fn run_config(a: &ServeArgs) -> Result<RunConfig> {
+    let subspace = match &a.subspace {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading --subspace {}", path.display()))?;
+            let s: Subspace = serde_json::from_str(&text).with_context(|| {
+                format!(
+                    "{}: expected a JSON object with \"columns\"",
+                    path.display()
+                )
+            })?;
+            s.validate()
+                .with_context(|| format!("--subspace {}", path.display()))?;
+            Some(s)
+        }
+        None => None,
+    };
     let x0 = match &a.x0_file {
         Some(path) => {
             let text = std::fs::read_to_string(path)
@@ -252,7 +275,10 @@ fn run_config(a: &ServeArgs) -> Result<RunConfig> {
             serde_json::from_str::<Vec<f64>>(&text)
                 .with_context(|| format!("{}: expected a JSON array of numbers", path.display()))?
         }
-        None => vec![a.x0; a.dimension.context("--dimension is required")?],
+        None => match &subspace {
+            Some(s) => vec![a.x0; s.search_dimension()],
+            None => vec![a.x0; a.dimension.context("--dimension is required")?],
+        },
     };
     let mut cma = Options {
         population: a.population,
@@ -291,6 +317,7 @@ fn run_config(a: &ServeArgs) -> Result<RunConfig> {
         x0,
         sigma0: a.sigma0,
         cma,
+        subspace,
     })
 }
 
@@ -405,7 +432,7 @@ fn write_best(path: &std::path::Path, summary: &coordinator::RunSummary) -> Resu
         .clone()
         .context("the run evaluated no candidate, so there is no best one to write")?;
     let json = serde_json::json!({
-        "parameters": summary.state.mean(),
+        "parameters": summary.mean,
         "fitness": fitness,
         "best_sample": best_sample,
         "generations": summary.generations,
@@ -496,4 +523,47 @@ async fn status(a: StatusArgs) -> Result<()> {
     );
     println!("restarts       {}", s.restarts);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn serve_args(extra: &[&str]) -> ServeArgs {
+        let mut argv = vec!["coordinator", "serve", "--objective", "sphere"];
+        argv.extend_from_slice(extra);
+        match Cli::try_parse_from(argv).unwrap().command {
+            Command::Serve(a) => *a,
+            other => panic!("parsed {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_subspace_file_sets_the_searched_and_the_workers_dimensions() {
+        let dir = std::env::temp_dir().join(format!("cli-subspace-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let good = dir.join("good.json");
+        // A file as the pipeline writes it: other fields beside the columns are ignored.
+        std::fs::write(
+            &good,
+            r#"{"directions": 1, "columns": [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]}"#,
+        )
+        .unwrap();
+        let run = run_config(&serve_args(&["--subspace", good.to_str().unwrap()])).unwrap();
+        assert_eq!((run.x0.len(), run.dimension()), (2, 3));
+        assert_eq!(run.candidate(&[2.0, 3.0]), vec![2.0, 0.0, 3.0]);
+
+        let skewed = dir.join("skewed.json");
+        std::fs::write(&skewed, r#"{"columns": [[1.0, 1.0]]}"#).unwrap();
+        let e = run_config(&serve_args(&["--subspace", skewed.to_str().unwrap()])).unwrap_err();
+        let e = format!("{e:#}");
+        assert!(
+            e.contains("skewed.json") && e.contains("not orthonormal"),
+            "{e}"
+        );
+        let missing = dir.join("missing.json");
+        let e = run_config(&serve_args(&["--subspace", missing.to_str().unwrap()])).unwrap_err();
+        assert!(format!("{e:#}").contains("reading --subspace"), "{e:#}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -10,5 +10,6 @@ pub use cmaes::{CmaError, CmaEs, Direction, Options, Selection, StopCriteria, Te
 pub use objectives::Objective;
 pub mod service;
 pub mod signal;
+pub mod subspace;
 
 pub use service::{Coordinator, RunConfig, RunSummary, ServiceConfig};

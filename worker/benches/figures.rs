@@ -153,6 +153,7 @@ fn generation_seconds(b: Arc<Bundle>, dir: &Path, workers: usize) -> f64 {
                 },
                 ..Options::default()
             },
+            subspace: None,
         };
         let service = ServiceConfig {
             listen: "127.0.0.1:0".parse().unwrap(),

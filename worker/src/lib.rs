@@ -8,6 +8,7 @@ pub mod evaluator;
 pub mod fitness;
 pub mod pipeline;
 pub mod rollout;
+pub mod subspace;
 
 pub use evaluator::DrivingEvaluator;
 pub use fitness::{DrivingConfig, EpisodePlan};

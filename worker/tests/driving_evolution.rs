@@ -57,6 +57,7 @@ fn run_config(dimension: usize, generations: u64) -> RunConfig {
             },
             ..Options::default()
         },
+        subspace: None,
     }
 }
 

@@ -183,3 +183,59 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_pipeline_in_a_controller_subspace_evolves_there_and_hands_workers_full_controllers() {
+    let dir = std::env::temp_dir().join(format!("pipeline-subspace-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let preset = Preset {
+        controller_subspace: Some(3),
+        ..Preset::tiny()
+    };
+    let mut said = Vec::new();
+    pipeline::run(&dir, &preset, |l| said.push(l.to_string())).unwrap();
+    assert!(dir.join("subspace.done").exists());
+    let found: worker::subspace::ControllerSubspace =
+        model::read_json(&dir.join("subspace.json")).unwrap();
+    let bundle = model::Bundle::load(&dir.join("bundle")).unwrap();
+    let space = &found.subspace;
+    assert_eq!(found.directions, 3);
+    assert_eq!(space.search_dimension(), 3 * 3 + 3);
+    assert_eq!(space.full_dimension(), bundle.controller_params());
+    assert!(found.explained > 0.0 && found.explained < 1.0, "{found:?}");
+    assert!(
+        said.iter()
+            .any(|l| l.starts_with("C searched in 12 numbers")),
+        "{said:?}"
+    );
+    // The evolved controller is a full one that lies in the subspace, and it moved.
+    let best: worker::controller::BestController =
+        model::read_json(&dir.join("evolution/best.json")).unwrap();
+    assert_eq!(best.parameters.len(), bundle.controller_params());
+    let back = space.expand(&space.project(&best.parameters));
+    for (a, b) in back.iter().zip(&best.parameters) {
+        assert!((a - b).abs() < 1e-9, "best.json leaves the subspace");
+    }
+    assert!(best.parameters.iter().any(|v| *v != 0.0));
+    assert_eq!(best.best_sample.len(), bundle.controller_params());
+    // Every direction kept holds all of the variance; none is refused with a reason.
+    let latents = model::dataset::Dataset::open(&dir.join("latents")).unwrap();
+    let n = bundle.manifest.memory.latent + bundle.manifest.memory.hidden;
+    let all = worker::subspace::controller_subspace(&bundle, &latents, n).unwrap();
+    assert!((all.explained - 1.0).abs() < 1e-9, "{}", all.explained);
+    assert!(found.explained < all.explained);
+    let e = worker::subspace::controller_subspace(&bundle, &latents, 0)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains(&format!("1 to {n} directions")), "{e}");
+    // The services read the same file, under run ids of their own.
+    let commands = pipeline::serve_command(&dir, &preset).unwrap();
+    let file = dir.join("subspace.json");
+    assert!(
+        commands.contains(&format!("--subspace {} ", file.display())),
+        "{commands}"
+    );
+    assert!(commands.contains("-s3 --objective"), "{commands}");
+    assert!(!commands.contains("--dimension"), "{commands}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -19,7 +19,7 @@
 mod deferred;
 mod drift;
 mod eigen;
-mod linalg;
+pub(crate) mod linalg;
 pub mod options;
 mod params;
 mod sampling;

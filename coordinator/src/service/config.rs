@@ -2,6 +2,8 @@
 //! (ServiceConfig, chosen per process).
 
 use crate::cmaes::Options;
+use crate::subspace::Subspace;
+use anyhow::{Result, ensure};
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -18,14 +20,44 @@ pub struct RunConfig {
     pub episodes_per_candidate: usize,
     /// Seed of the episode seeds (common random numbers per generation).
     pub episode_seed: u64,
+    /// Where CMA-ES starts: in the subspace's coordinates when there is one.
     pub x0: Vec<f64>,
     pub sigma0: f64,
     pub cma: Options,
+    /// Search only `x = B theta` (see [`crate::subspace`]); workers still get full vectors.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub subspace: Option<Subspace>,
 }
 
 impl RunConfig {
+    /// The length of the vectors workers evaluate.
     pub fn dimension(&self) -> usize {
-        self.x0.len()
+        self.subspace
+            .as_ref()
+            .map_or(self.x0.len(), Subspace::full_dimension)
+    }
+
+    /// The vector workers evaluate for CMA-ES's point `theta`.
+    pub fn candidate(&self, theta: &[f64]) -> Vec<f64> {
+        match &self.subspace {
+            Some(s) => s.expand(theta),
+            None => theta.to_vec(),
+        }
+    }
+
+    /// Checks that x0 fits the subspace (a config from a file or a checkpoint may not).
+    pub fn validate(&self) -> Result<()> {
+        if let Some(s) = &self.subspace {
+            s.validate()?;
+            ensure!(
+                self.x0.len() == s.search_dimension(),
+                "run {}: x0 has {} numbers but the subspace searched has {} dimensions",
+                self.run_id,
+                self.x0.len(),
+                s.search_dimension()
+            );
+        }
+        Ok(())
     }
 }
 

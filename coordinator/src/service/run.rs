@@ -75,6 +75,7 @@ impl Run {
             config.episodes_per_candidate >= 1,
             "a run needs at least one episode per candidate"
         );
+        config.validate()?;
         let es = CmaEs::new(config.x0.clone(), config.sigma0, config.cma.clone())
             .context("creating CMA-ES")?;
         if let Some(path) = &service.history {
@@ -103,6 +104,7 @@ impl Run {
     }
 
     pub fn resume(checkpoint: Checkpoint, service: ServiceConfig) -> Result<Run> {
+        checkpoint.run.validate().context("the checkpoint's run")?;
         if let Some(path) = &service.history {
             history::truncate_after(path, checkpoint.es.generation())?;
         }
@@ -153,6 +155,11 @@ impl Run {
                 self.generation = None;
             }
         }
+    }
+
+    /// An evolution's configuration (None for a batch).
+    pub fn run_config(&self) -> Option<&RunConfig> {
+        self.search.run_config()
     }
 
     /// The optimiser (None for a batch).
@@ -615,6 +622,7 @@ mod tests {
                 population: Some(lambda),
                 ..Options::default()
             },
+            subspace: None,
         };
         Run::new(config, ServiceConfig::default()).unwrap()
     }

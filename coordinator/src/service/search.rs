@@ -110,6 +110,14 @@ impl Search {
         }
     }
 
+    /// An evolution's configuration (None for a batch).
+    pub fn run_config(&self) -> Option<&RunConfig> {
+        match self {
+            Search::Evolve { config, .. } => Some(config),
+            Search::Batch { .. } => None,
+        }
+    }
+
     /// Generations completed (a batch is one).
     pub fn generation(&self) -> u64 {
         match self {
@@ -147,9 +155,12 @@ impl Search {
     pub fn next_generation(&mut self) -> Result<Generation, Termination> {
         match self {
             Search::Evolve { config, es } => {
-                let candidates = es
+                let candidates: Vec<Vec<f64>> = es
                     .ask()
-                    .map_err(|e| Termination::External(format!("ask failed: {e}")))?;
+                    .map_err(|e| Termination::External(format!("ask failed: {e}")))?
+                    .iter()
+                    .map(|theta| config.candidate(theta))
+                    .collect();
                 let index = es.generation();
                 let seeds =
                     episode_seeds(config.episode_seed, index, config.episodes_per_candidate);

@@ -314,8 +314,11 @@ pub struct RunSummary {
     pub termination: Termination,
     pub generations: u64,
     pub evaluations: u64,
-    /// The best candidate ever evaluated and its fitness.
+    /// The best candidate ever evaluated, as the workers received it, and its fitness.
     pub best: Option<(Vec<f64>, f64)>,
+    /// The final mean, as a vector the workers would receive (the state's own mean is in the
+    /// subspace's coordinates when the run searched one).
+    pub mean: Vec<f64>,
     /// The final optimiser state (compare two runs bit for bit with `postcard::to_stdvec`).
     pub state: CmaEs,
 }
@@ -540,6 +543,9 @@ fn summary(shared: &Shared) -> Result<RunSummary> {
         .es()
         .cloned()
         .context("a batch has no evolution summary (use wait_batch)")?;
+    let config = run
+        .run_config()
+        .context("a batch has no evolution summary (use wait_batch)")?;
     Ok(RunSummary {
         termination: run
             .finished()
@@ -547,7 +553,8 @@ fn summary(shared: &Shared) -> Result<RunSummary> {
             .unwrap_or_else(|| Termination::External("stopped".into())),
         generations: es.generation(),
         evaluations: es.evaluations(),
-        best: es.best().map(|(x, f)| (x.to_vec(), f)),
+        best: es.best().map(|(x, f)| (config.candidate(x), f)),
+        mean: config.candidate(es.mean()),
         state: es,
     })
 }

@@ -83,6 +83,12 @@ struct Cli {
     /// (default: the preset's).
     #[arg(long, value_name = "INPUTS")]
     controller_inputs: Option<ControllerInputs>,
+    /// Evolve C only in the span of the K principal directions its inputs [z, h] vary most
+    /// along while the expert drives Town01 (per output: 3 K + 3 numbers), leaving the
+    /// directions Town01 does not vary along at zero instead of to the evolution's drift
+    /// (default: the preset's, the whole space).
+    #[arg(long, value_name = "K")]
+    controller_subspace: Option<usize>,
     /// Each episode of the training data and the evolution puts the camera at its height
     /// times a factor in [1 - J, 1 + J], so that lanes and pavements look narrower and wider
     /// than Town01's; the benchmark keeps the camera where it is (default: the preset's; 0: off).
@@ -223,6 +229,9 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.weight_decay, cli.weight_decay);
     set(&mut preset.routes, cli.routes);
     set(&mut preset.controller_inputs, cli.controller_inputs);
+    if cli.controller_subspace.is_some() {
+        preset.controller_subspace = cli.controller_subspace;
+    }
     set(&mut preset.camera_height_jitter, cli.camera_height_jitter);
     set(&mut preset.material_jitter, cli.material_jitter);
     set(&mut preset.yellow_markings, cli.yellow_markings);

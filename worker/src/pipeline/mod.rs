@@ -12,6 +12,7 @@
 //!   heldout/             a few frames in the test town and weathers, for the reconstruction picture
 //!   vae/ latents/ memory/  V, the encoded data set, M
 //!   bundle/              frozen V + M, named by its hash
+//!   subspace.json        with `controller_subspace` K: the directions C is searched in
 //!   evolution/           checkpoint.json, history.jsonl, fitness.png, best.json (the controller)
 //!   evolution-2/ ...     with `ensemble` K > 1: members 2..K, as evolution/
 //!   ensemble.json        with K > 1: the average of the members' controllers, the one evaluated
@@ -33,9 +34,11 @@ pub use preset::{ControllerInputs, Preset};
 use crate::controller::{Ensemble, EnsembleMember, member_seed};
 use crate::evaluate::{self, EvaluationOptions};
 use crate::evaluator::spawn_local_workers;
+use crate::subspace::ControllerSubspace;
 use anyhow::{Context, Result, ensure};
 use coordinator::client::ConnectOptions;
 use coordinator::cmaes::Drift;
+use coordinator::subspace::Subspace;
 use coordinator::{
     Coordinator, Direction, Options, RunConfig, Selection, ServiceConfig, StopCriteria,
 };
@@ -69,10 +72,13 @@ pub fn serve_command(dir: &Path, preset: &Preset) -> Result<String> {
         let evo = dir.join(evo.replace("evolution", "evolution-distributed"));
         let seed = member_seed(preset.seed, k);
         commands.push(format!(
-            "coordinator serve --run-id {} --objective '{}' --dimension {} --x0 0 --sigma0 {} --population {} --selection {}{} \\\n  --maximize --seed {seed} --episodes {} --episode-seed {seed} --max-generations {} \\\n  --bundle {} --checkpoint {} --history {} --plot {} --best {}",
+            "coordinator serve --run-id {} --objective '{}' {} --x0 0 --sigma0 {} --population {} --selection {}{} \\\n  --maximize --seed {seed} --episodes {} --episode-seed {seed} --max-generations {} \\\n  --bundle {} --checkpoint {} --history {} --plot {} --best {}",
             run_id(preset, &bundle, k),
             preset.driving().objective(),
-            preset.controller_dimension(&bundle),
+            match preset.controller_subspace {
+                Some(_) => format!("--subspace {}", dir.join(SUBSPACE_FILE).display()),
+                None => format!("--dimension {}", preset.controller_dimension(&bundle)),
+            },
             preset.sigma0,
             preset.population,
             if preset.paper_selection {
@@ -101,6 +107,9 @@ pub fn serve_command(dir: &Path, preset: &Preset) -> Result<String> {
     Ok(commands.join("\n"))
 }
 
+/// The run directory's file of C's search subspace (with `controller_subspace`).
+const SUBSPACE_FILE: &str = "subspace.json";
+
 /// The stage and the directory of ensemble member `k`: member 0 is the single evolution's.
 fn member_names(k: usize) -> (String, String) {
     match k {
@@ -115,7 +124,10 @@ fn run_id(preset: &Preset, bundle: &Bundle, k: usize) -> String {
         ControllerInputs::ZAndH => "",
         ControllerInputs::Z => "-z",
     };
-    let base = format!("{}-{}{inputs}", preset.name, &bundle.hash()[..12]);
+    let subspace = preset
+        .controller_subspace
+        .map_or(String::new(), |k| format!("-s{k}"));
+    let base = format!("{}-{}{inputs}{subspace}", preset.name, &bundle.hash()[..12]);
     match k {
         0 => base,
         _ => format!("{base}-m{}", k + 1),
@@ -325,6 +337,41 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
         bundle.hash(),
         preset.controller_dimension(&bundle)
     ));
+    let subspace = match preset.controller_subspace {
+        None => None,
+        Some(k) => {
+            ensure!(
+                preset.controller_inputs == ControllerInputs::ZAndH,
+                "a controller subspace is measured on C's inputs [z, h]: it needs --controller-inputs zh"
+            );
+            stage("subspace", &mut say, &mut |_say| {
+                let found = crate::subspace::controller_subspace(
+                    &bundle,
+                    &Dataset::open(&run.path("latents"))?,
+                    k,
+                )?;
+                model::write_json(&run.path(SUBSPACE_FILE), &found)
+            })?;
+            let found: ControllerSubspace = model::read_json(&run.path(SUBSPACE_FILE))?;
+            found.subspace.validate()?;
+            ensure!(
+                found.directions == k
+                    && found.subspace.full_dimension() == preset.controller_dimension(&bundle),
+                "{} holds {} directions for {} parameters, the run asks for {k} for {}: remove it and its subspace.done to measure it again",
+                run.path(SUBSPACE_FILE).display(),
+                found.directions,
+                found.subspace.full_dimension(),
+                preset.controller_dimension(&bundle)
+            );
+            say(&format!(
+                "C searched in {} numbers: {k} principal directions of [z, h] per output, {:.1} % of the inputs' variance over {} Town01 frames",
+                found.subspace.search_dimension(),
+                100.0 * found.explained,
+                found.frames
+            ));
+            Some(found.subspace)
+        }
+    };
 
     let mut members = Vec::new();
     for k in 0..preset.ensemble.max(1) {
@@ -339,6 +386,7 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
                 &run.path("bundle"),
                 bundle.clone(),
                 preset,
+                subspace.clone(),
                 &id,
                 seed,
                 say,
@@ -473,12 +521,15 @@ fn pick(dir: &Path, config: &VaeConfig, n: usize) -> Result<Vec<Vec<u8>>> {
 }
 
 /// Evolves C: an in-process coordinator on 127.0.0.1 and `preset.workers` local driving
-/// workers, over real gRPC. Resumes from `evo/checkpoint.json` when one is there.
+/// workers, over real gRPC, in `subspace` when there is one. Resumes from
+/// `evo/checkpoint.json` when one is there.
+#[allow(clippy::too_many_arguments)]
 fn evolve(
     evo: &Path,
     bundle_dir: &Path,
     bundle: Arc<Bundle>,
     preset: &Preset,
+    subspace: Option<Subspace>,
     run_id: &str,
     seed: u64,
     say: &mut dyn FnMut(&str),
@@ -486,7 +537,11 @@ fn evolve(
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
-    let dimension = preset.controller_dimension(&bundle);
+    let dimension = subspace
+        .as_ref()
+        .map_or(preset.controller_dimension(&bundle), |s| {
+            s.search_dimension()
+        });
     let service = ServiceConfig {
         listen: "127.0.0.1:0".parse()?,
         bundle: Some(bundle_dir.to_path_buf()),
@@ -518,6 +573,7 @@ fn evolve(
             },
             ..Options::default()
         },
+        subspace,
     };
     let bundle_sha = coordinator::service::bundle::hash_path(bundle_dir)?;
     let summary = rt.block_on(async {
@@ -568,7 +624,7 @@ fn evolve(
         );
     }
     Ok(BestController {
-        parameters: summary.state.mean().to_vec(),
+        parameters: summary.mean,
         fitness,
         best_sample,
         generations: summary.generations,

@@ -88,6 +88,10 @@ pub struct Preset {
     /// What C reads: the paper's `[z, h]`, or z alone.
     #[serde(default)]
     pub controller_inputs: ControllerInputs,
+    /// Search C only in the span of the top K principal directions of its inputs in Town01,
+    /// per output (`crate::subspace`): 3 K + 3 numbers instead of 3 (latent + hidden) + 3.
+    #[serde(default)]
+    pub controller_subspace: Option<usize>,
     /// Local workers during evolution (one thread each).
     pub workers: usize,
     pub eval_tasks: Vec<Task>,
@@ -163,6 +167,7 @@ impl Preset {
             evolve_material_jitter: 0.0,
             evolve_steer_noise: 0.0,
             controller_inputs: ControllerInputs::ZAndH,
+            controller_subspace: None,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
