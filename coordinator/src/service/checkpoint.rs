@@ -11,8 +11,9 @@ use std::io::Write;
 use std::path::Path;
 
 const MAGIC: &str = "cma-coordinator-checkpoint";
-/// 3: the optimiser keeps its blind-walk length (`CmaEs::drift`).
-const FORMAT_VERSION: u32 = 3;
+/// 3: the optimiser keeps its blind-walk length (`CmaEs::drift`). 4: the run may search a
+/// subspace (`RunConfig::subspace`).
+const FORMAT_VERSION: u32 = 4;
 
 /// The first two fields of every format, read alone so that a checkpoint of another format is
 /// named as such rather than failing to parse.
@@ -215,11 +216,39 @@ mod tests {
         let err = Checkpoint::from_bytes(&old, Path::new("old.ckpt")).unwrap_err();
         let msg = format!("{err:#}");
         assert!(
-            msg.contains("old.ckpt: not a coordinator checkpoint of format 3"),
+            msg.contains("old.ckpt: not a coordinator checkpoint of format 4"),
             "{msg}"
         );
         assert!(msg.contains("v2"), "{msg}");
         let err = Checkpoint::from_bytes(b"\x01", Path::new("junk")).unwrap_err();
         assert!(format!("{err:#}").contains("junk is not a readable coordinator checkpoint"));
+    }
+
+    #[test]
+    fn runs_with_and_without_a_subspace_read_back_as_written() {
+        // postcard is not self-describing: an optional field must be written even when empty.
+        let run = RunConfig {
+            run_id: "r".into(),
+            objective: "sphere".into(),
+            episodes_per_candidate: 1,
+            episode_seed: 1,
+            x0: vec![0.0; 2],
+            sigma0: 0.5,
+            cma: crate::cmaes::Options::default(),
+            subspace: None,
+        };
+        let within = RunConfig {
+            subspace: Some(
+                crate::subspace::Subspace::new(vec![vec![1.0, 0.0, 0.0], vec![0.0, 1.0, 0.0]])
+                    .unwrap(),
+            ),
+            ..run.clone()
+        };
+        for run in [run, within] {
+            let es = CmaEs::new(run.x0.clone(), run.sigma0, run.cma.clone()).unwrap();
+            let c = Checkpoint::new(run, es, vec![1.0]);
+            let back = Checkpoint::from_bytes(&c.to_bytes().unwrap(), Path::new("c")).unwrap();
+            assert_eq!(back, c);
+        }
     }
 }

@@ -25,7 +25,8 @@ pub struct RunConfig {
     pub sigma0: f64,
     pub cma: Options,
     /// Search only `x = B theta` (see [`crate::subspace`]); workers still get full vectors.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// (Always written: checkpoints are postcard, which cannot skip a field.)
+    #[serde(default)]
     pub subspace: Option<Subspace>,
 }
 
