@@ -227,16 +227,7 @@ mod tests {
     #[test]
     fn runs_with_and_without_a_subspace_read_back_as_written() {
         // postcard is not self-describing: an optional field must be written even when empty.
-        let run = RunConfig {
-            run_id: "r".into(),
-            objective: "sphere".into(),
-            episodes_per_candidate: 1,
-            episode_seed: 1,
-            x0: vec![0.0; 2],
-            sigma0: 0.5,
-            cma: crate::cmaes::Options::default(),
-            subspace: None,
-        };
+        let run = RunConfig::sphere(2);
         let within = RunConfig {
             subspace: Some(
                 crate::subspace::Subspace::new(vec![vec![1.0, 0.0, 0.0], vec![0.0, 1.0, 0.0]])

@@ -62,6 +62,24 @@ impl RunConfig {
     }
 }
 
+#[cfg(test)]
+impl RunConfig {
+    /// A sphere run of one episode per candidate from the origin of `n` dimensions, for unit
+    /// tests to adjust.
+    pub(crate) fn sphere(n: usize) -> RunConfig {
+        RunConfig {
+            run_id: "t".into(),
+            objective: "sphere".into(),
+            episodes_per_candidate: 1,
+            episode_seed: 1,
+            x0: vec![0.0; n],
+            sigma0: 0.5,
+            cma: Options::default(),
+            subspace: None,
+        }
+    }
+}
+
 /// Server-side TLS material (PEM files).
 #[derive(Clone, Debug)]
 pub struct ServerTls {

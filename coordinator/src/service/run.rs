@@ -612,17 +612,12 @@ mod tests {
 
     fn run(lambda: usize) -> Run {
         let config = RunConfig {
-            run_id: "t".into(),
-            objective: "sphere".into(),
-            episodes_per_candidate: 1,
-            episode_seed: 1,
-            x0: vec![0.0; 3],
             sigma0: 1.0,
             cma: Options {
                 population: Some(lambda),
                 ..Options::default()
             },
-            subspace: None,
+            ..RunConfig::sphere(3)
         };
         Run::new(config, ServiceConfig::default()).unwrap()
     }
