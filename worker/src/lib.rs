@@ -1,6 +1,7 @@
 //! Driving workers: the driving fitness, lockstep rollouts with the frozen V + M, the worker side
 //! of the evolution service, the evolved controllers' files, the CoRL2017 evaluation with the
-//! paper's tables, and the one-process pipeline that runs the whole paper.
+//! paper's tables, a validation town for choosing among evolutions, and the one-process
+//! pipeline that runs the whole paper.
 
 pub mod controller;
 pub mod evaluate;
@@ -9,6 +10,7 @@ pub mod fitness;
 pub mod pipeline;
 pub mod rollout;
 pub mod subspace;
+pub mod validation;
 
 pub use evaluator::DrivingEvaluator;
 pub use fitness::{DrivingConfig, EpisodePlan};

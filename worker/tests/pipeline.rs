@@ -96,9 +96,18 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
     // Each member is then scored alone; the first is the controller the single run evaluated,
     // so its episodes come out as they did then.
     for k in 1..=2 {
-        let line = format!("[evaluate-member-{k}] ...");
-        assert!(grown.contains(&line), "{grown:?}");
+        for stage in ["validate-member", "evaluate-member"] {
+            let line = format!("[{stage}-{k}] ...");
+            assert!(grown.contains(&line), "{grown:?}");
+        }
+        let name = if k == 1 {
+            "evolution".to_string()
+        } else {
+            format!("evolution-{k}")
+        };
+        assert!(dir.join(name).join("validation.json").exists());
     }
+    assert!(dir.join("report/validation.json").exists());
     let episodes = |f: &str| -> serde_json::Value {
         let v: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(dir.join(f)).unwrap()).unwrap();
@@ -115,7 +124,12 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
         ),
         "{table}"
     );
-    assert_eq!(table.lines().count(), 6, "{table}");
+    // Training, the validation town, the paper's three conditions, under the header's two.
+    assert_eq!(table.lines().count(), 7, "{table}");
+    assert!(
+        table.contains("| validation (Town01 copies) | - |"),
+        "{table}"
+    );
     // Each condition's weathers, one row each: 4 + 4 + 2 + 2 and the header's two.
     let weathers = ensemble
         .weathers_table
@@ -150,6 +164,56 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
         read("ensemble.json"),
     );
     assert_ne!(a, b, "the second member drew nothing of its own");
+    // Keeping the best member of the two by the validation town: the same members, a new
+    // average (the one that drove the copies better), evaluated again.
+    let best_one = Preset {
+        select_members: Some(1),
+        ..two.clone()
+    };
+    let mut kept = Vec::new();
+    let one = pipeline::run(&dir, &best_one, |l| kept.push(l.to_string())).unwrap();
+    assert!(kept.contains(&"[evaluate] ...".to_string()), "{kept:?}");
+    assert!(
+        kept.contains(&"[validate-member-2] done already, skipped".to_string()),
+        "{kept:?}"
+    );
+    let success = |f: &str| -> f64 {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join(f)).unwrap()).unwrap();
+        let c = v["copies"].as_array().unwrap();
+        c.iter()
+            .map(|r| r["successes"].as_f64().unwrap())
+            .sum::<f64>()
+    };
+    let (va, vb) = (
+        success("evolution/validation.json"),
+        success("evolution-2/validation.json"),
+    );
+    let average = read("ensemble.json");
+    let (chosen, other) = if average == a { (va, vb) } else { (vb, va) };
+    assert!(average == a || average == b, "{kept:?}");
+    assert!(
+        chosen >= other,
+        "kept the member with {chosen} successes, not {other}"
+    );
+    assert_eq!(one.evolutions.len(), 1);
+    let table = one.members_table.as_deref().unwrap();
+    assert!(
+        table.ends_with("members that drove the validation copies best\n"),
+        "{table}"
+    );
+    assert_eq!(table.matches(" * |").count(), 1, "{table}");
+    let e = pipeline::run(
+        &dir,
+        &Preset {
+            select_members: Some(3),
+            ..two.clone()
+        },
+        |_| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("the count must be 1 to 2"), "{e}");
     // The same members as services: one command per member with its seed, then the average.
     let commands = pipeline::serve_command(&dir, &two).unwrap();
     let seed2 = worker::controller::member_seed(two.seed, 1);
@@ -164,6 +228,14 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
         "{commands}"
     );
     assert!(commands.contains("worker average --out"), "{commands}");
+    // Keeping the best by validation: each member validated, then the average keeps one.
+    let keeping = pipeline::serve_command(&dir, &best_one).unwrap();
+    assert_eq!(
+        keeping.matches("worker validate --bundle").count(),
+        2,
+        "{keeping}"
+    );
+    assert!(keeping.contains(" --keep-best 1 "), "{keeping}");
     // C on z alone: the services search 3 x latent + 3 numbers, under run ids of their own.
     let on_z = Preset {
         controller_inputs: ControllerInputs::Z,

@@ -40,6 +40,11 @@ struct Cli {
     /// average of their controllers (default: the preset's).
     #[arg(long, value_name = "K", value_parser = at_least_one)]
     ensemble: Option<usize>,
+    /// With --ensemble: average only the N members that drove restyled copies of Town01 (a
+    /// validation town no training run drives in) best, never looking at the benchmark
+    /// (default: all of them).
+    #[arg(long, value_name = "N", value_parser = at_least_one)]
+    select_members: Option<usize>,
     /// Simulated hours of expert driving to collect (default: the preset's).
     #[arg(long, value_parser = positive)]
     data_hours: Option<f64>,
@@ -229,6 +234,9 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.weight_decay, cli.weight_decay);
     set(&mut preset.routes, cli.routes);
     set(&mut preset.controller_inputs, cli.controller_inputs);
+    if cli.select_members.is_some() {
+        preset.select_members = cli.select_members;
+    }
     if cli.controller_subspace.is_some() {
         preset.controller_subspace = cli.controller_subspace;
     }

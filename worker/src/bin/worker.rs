@@ -10,6 +10,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use worker::controller::{BestController, Ensemble};
 use worker::evaluate::{self, EvaluationOptions};
+use worker::validation::ValidationOptions;
 
 #[derive(Parser)]
 #[command(
@@ -100,12 +101,38 @@ enum Command {
         #[arg(long, default_value = "report")]
         out: PathBuf,
     },
+    /// Drive a controller in restyled copies of Town01 that no training run drives in, in the
+    /// training weathers: a validation town for choosing among evolutions without Town02.
+    Validate {
+        #[arg(long)]
+        bundle: PathBuf,
+        /// best.json from an evolution, or an ensemble's average.
+        #[arg(long)]
+        controller: PathBuf,
+        /// Task whose poses are driven (default: straight).
+        #[arg(long, default_value = "straight")]
+        task: Task,
+        /// Copies of Town01 driven, 25 episodes each.
+        #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..=64))]
+        copies: u32,
+        /// Episode-driving threads.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Where the validation's JSON goes.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Average several evolutions' controllers (best.json files of one bundle) into one: C is
     /// linear on the shared [z, h], so this averages the members' decisions.
     Average {
         /// Where the ensemble's file goes; `worker evaluate --controller` reads it.
         #[arg(long)]
         out: PathBuf,
+        /// Average only the N members that drove the validation copies best, as the pipeline's
+        /// --select-members does: each member's `worker validate --out` file must lie beside its
+        /// best.json, as validation.json.
+        #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
+        keep_best: Option<u32>,
         /// The members' best.json files.
         #[arg(required = true, num_args = 1..)]
         members: Vec<PathBuf>,
@@ -260,14 +287,67 @@ fn run(cli: Cli) -> Result<()> {
             println!("wrote {}", out.display());
             Ok(())
         }
-        Command::Average { out, members } => {
-            let members = members
+        Command::Validate {
+            bundle,
+            controller,
+            task,
+            copies,
+            threads,
+            out,
+        } => {
+            let bundle = Arc::new(Bundle::load(&bundle)?);
+            let params = worker::controller::read_parameters(&controller, bundle.hash())?;
+            let opts = ValidationOptions {
+                task,
+                copies,
+                threads,
+                ..ValidationOptions::default()
+            };
+            let v = worker::validation::validate(&bundle, &params, &opts)?;
+            println!("{}", v.markdown());
+            if let Some(out) = out {
+                model::write_json(&out, &v)?;
+                println!("wrote {}", out.display());
+            }
+            Ok(())
+        }
+        Command::Average {
+            out,
+            keep_best,
+            members,
+        } => {
+            let mut members = members
                 .iter()
                 .map(|p| {
                     let best: BestController = model::read_json(p)?;
                     Ok((p.display().to_string(), best))
                 })
                 .collect::<Result<Vec<_>>>()?;
+            if let Some(n) = keep_best {
+                anyhow::ensure!(
+                    n as usize <= members.len(),
+                    "--keep-best {n} of {} members: there are not that many",
+                    members.len()
+                );
+                let validations = members
+                    .iter()
+                    .map(|(p, _)| {
+                        let v = std::path::Path::new(p).with_file_name("validation.json");
+                        model::read_json::<worker::validation::Validation>(&v).with_context(|| {
+                            format!("--keep-best reads {}: write it with `worker validate --controller {p} --out {}`", v.display(), v.display())
+                        })
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                let kept = worker::validation::keep_best(&validations, Some(n as usize));
+                for &k in &kept {
+                    println!(
+                        "keeping {}: {:.0} % in the validation copies",
+                        members[k].0,
+                        100.0 * validations[k].success_rate()
+                    );
+                }
+                members = kept.into_iter().map(|k| members[k].clone()).collect();
+            }
             let ensemble = Ensemble::average(&members)?;
             model::write_json(&out, &ensemble)?;
             println!(

@@ -73,22 +73,49 @@ pub fn evaluate(
     bundle: &Arc<Bundle>,
     params: &[f32],
     opts: &EvaluationOptions,
-    mut progress: impl FnMut(usize, usize),
+    progress: impl FnMut(usize, usize),
 ) -> Result<Evaluation> {
     let all = opts.episodes();
-    let chunks: Vec<&[BenchmarkEpisode]> = all.chunks(opts.batch.max(1)).collect();
+    let plans: Vec<EpisodePlan> = all.iter().map(plan).collect();
+    let driven = drive_plans(
+        bundle,
+        params,
+        &plans,
+        opts.batch,
+        opts.threads,
+        opts.drive_options(),
+        progress,
+    )?
+    .into_iter()
+    .map(|d| (d.summary, d.trajectory));
+    Ok(Evaluation::from_driven(opts, &all, driven))
+}
+
+/// Drives `plans` with one controller, in lockstep batches of `batch` episodes on `threads`
+/// threads, and returns them as driven, in order. `progress` hears (done, all) after each
+/// wave of batches.
+pub(crate) fn drive_plans(
+    bundle: &Arc<Bundle>,
+    params: &[f32],
+    plans: &[EpisodePlan],
+    batch: usize,
+    threads: usize,
+    drive: DriveOptions,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<Vec<Driven>> {
+    let chunks: Vec<&[EpisodePlan]> = plans.chunks(batch.max(1)).collect();
     let mut driven: Vec<Option<Vec<Driven>>> = vec![None; chunks.len()];
     let mut done = 0;
-    for wave in (0..chunks.len())
-        .collect::<Vec<_>>()
-        .chunks(opts.threads.max(1))
-    {
+    for wave in (0..chunks.len()).collect::<Vec<_>>().chunks(threads.max(1)) {
         let outs: Vec<Result<Vec<Driven>>> = std::thread::scope(|s| {
             let handles: Vec<_> = wave
                 .iter()
                 .map(|&k| {
                     let chunk = chunks[k];
-                    s.spawn(move || drive_chunk(bundle, params, chunk, opts.drive_options()))
+                    s.spawn(move || {
+                        let per: Vec<&[f32]> = chunk.iter().map(|_| params).collect();
+                        rollout::drive(bundle, &per, chunk, drive, &[])
+                    })
                 })
                 .collect();
             handles
@@ -100,14 +127,9 @@ pub fn evaluate(
             done += chunks[k].len();
             driven[k] = Some(out?);
         }
-        progress(done, all.len());
+        progress(done, plans.len());
     }
-    let driven = driven
-        .into_iter()
-        .flatten()
-        .flatten()
-        .map(|d| (d.summary, d.trajectory));
-    Ok(Evaluation::from_driven(opts, &all, driven))
+    Ok(driven.into_iter().flatten().flatten().collect())
 }
 
 impl EvaluationOptions {
@@ -146,17 +168,6 @@ pub(crate) fn plan(e: &BenchmarkEpisode) -> EpisodePlan {
         seed: e.seed,
         town_variant: 0,
     }
-}
-
-fn drive_chunk(
-    bundle: &Arc<Bundle>,
-    params: &[f32],
-    eps: &[BenchmarkEpisode],
-    drive: DriveOptions,
-) -> Result<Vec<Driven>> {
-    let plans: Vec<EpisodePlan> = eps.iter().map(plan).collect();
-    let per: Vec<&[f32]> = plans.iter().map(|_| params).collect();
-    rollout::drive(bundle, &per, &plans, drive, &[])
 }
 
 impl Evaluation {

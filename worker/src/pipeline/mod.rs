@@ -15,11 +15,15 @@
 //!   subspace.json        with `controller_subspace` K: the directions C is searched in
 //!   evolution/           checkpoint.json, history.jsonl, fitness.png, best.json (the controller)
 //!   evolution-2/ ...     with `ensemble` K > 1: members 2..K, as evolution/
-//!   ensemble.json        with K > 1: the average of the members' controllers, the one evaluated
+//!   evolution*/validation.json  with K > 1: each member in the validation town (Town01's copies)
+//!   ensemble.json        with K > 1: the average of the members' controllers (with
+//!                        `select_members` N, of the N that drove the validation town best),
+//!                        the one evaluated
 //!   evolution*/report/   with K > 1: each member evaluated alone (results.json, results.md, birdseye_*.png)
 //!   report/              results.json, results.md, reconstructions.png, birdseye_*.png, episode_*.gif,
-//!                        and with K > 1 members.md (each member, their mean, the average;
-//!                        then each one's successes per weather)
+//!                        and with K > 1 validation.json (the average in the validation town)
+//!                        and members.md (each member, their mean, the average, with the
+//!                        validation town's row; then each one's successes per weather)
 //! ```
 //!
 //! A stage whose output is complete (its `<stage>.done` marker is there) is skipped, so a rerun
@@ -35,6 +39,7 @@ use crate::controller::{Ensemble, EnsembleMember, member_seed};
 use crate::evaluate::{self, EvaluationOptions};
 use crate::evaluator::spawn_local_workers;
 use crate::subspace::ControllerSubspace;
+use crate::validation::{Validation, ValidationOptions};
 use anyhow::{Context, Result, ensure};
 use coordinator::client::ConnectOptions;
 use coordinator::cmaes::Drift;
@@ -56,7 +61,8 @@ use std::time::Instant;
 
 /// The `coordinator serve` commands that run this preset's evolutions as services, for worker
 /// processes started by hand (`worker run --connect ...`): same run, same seeds, same result.
-/// An ensemble's members are served one after the other, then averaged by `worker average`.
+/// An ensemble's members are served one after the other, then averaged by `worker average`
+/// (with `select_members`, after `worker validate` has driven each in the validation town).
 pub fn serve_command(dir: &Path, preset: &Preset) -> Result<String> {
     let bundle_dir = dir.join("bundle");
     let bundle = Bundle::load(&bundle_dir).with_context(|| {
@@ -98,8 +104,22 @@ pub fn serve_command(dir: &Path, preset: &Preset) -> Result<String> {
         bests.push(evo.join("best.json").display().to_string());
     }
     if bests.len() > 1 {
+        let keep = match preset.select_members {
+            Some(n) => {
+                for best in &bests {
+                    let v = Path::new(best).with_file_name(VALIDATION_FILE);
+                    commands.push(format!(
+                        "worker validate --bundle {} --controller {best} --out {}",
+                        bundle_dir.display(),
+                        v.display()
+                    ));
+                }
+                format!(" --keep-best {n}")
+            }
+            None => String::new(),
+        };
         commands.push(format!(
-            "worker average --out {} {}",
+            "worker average --out {}{keep} {}",
             dir.join("ensemble-distributed.json").display(),
             bests.join(" ")
         ));
@@ -109,6 +129,8 @@ pub fn serve_command(dir: &Path, preset: &Preset) -> Result<String> {
 
 /// The run directory's file of C's search subspace (with `controller_subspace`).
 const SUBSPACE_FILE: &str = "subspace.json";
+/// A controller's file of its drive in the validation town, beside its best.json or report.
+const VALIDATION_FILE: &str = "validation.json";
 
 /// The stage and the directory of ensemble member `k`: member 0 is the single evolution's.
 fn member_names(k: usize) -> (String, String) {
@@ -151,6 +173,11 @@ pub struct PipelineReport {
     pub timings: Vec<(String, f64)>,
 }
 
+/// How many members an ensemble keeps, as a phrase after "ensemble of K evolutions".
+fn kept(select_members: Option<usize>) -> String {
+    select_members.map_or(String::new(), |n| format!(" keeping the best {n}"))
+}
+
 /// A stage's work; it reports through the `say` it is given.
 type StageFn<'a> = dyn FnMut(&mut dyn FnMut(&str)) -> Result<()> + 'a;
 
@@ -172,6 +199,14 @@ impl RunDir {
 
 /// Runs (or continues) the whole pipeline in `dir`. `say` receives one line per event.
 pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<PipelineReport> {
+    if let Some(n) = preset.select_members {
+        ensure!(
+            (1..=preset.ensemble).contains(&n),
+            "keeping the best {n} members of an ensemble of {}: the count must be 1 to {}",
+            preset.ensemble,
+            preset.ensemble
+        );
+    }
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let run = RunDir(dir.to_path_buf());
     let preset_path = run.path("preset.json");
@@ -179,6 +214,7 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
         let old: Preset = model::read_json(&preset_path)?;
         let same_but_ensemble = Preset {
             ensemble: preset.ensemble,
+            select_members: preset.select_members,
             ..old.clone()
         } == *preset;
         ensure!(
@@ -187,17 +223,22 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
             dir.display(),
             old.name
         );
-        if old.ensemble != preset.ensemble {
+        if (old.ensemble, old.select_members) != (preset.ensemble, preset.select_members) {
             // The members already evolved stay valid (each has its own seed and directory);
             // only the average, and so the evaluation, changes.
             say(&format!(
-                "ensemble of {} evolutions instead of {}: evolving what is missing and evaluating again",
-                preset.ensemble, old.ensemble
+                "ensemble of {} evolutions{} instead of {}{}: evolving what is missing and evaluating again",
+                preset.ensemble,
+                kept(preset.select_members),
+                old.ensemble,
+                kept(old.select_members)
             ));
-            let evaluated = run.path("evaluate.done");
-            if evaluated.exists() {
-                std::fs::remove_file(&evaluated)
-                    .with_context(|| format!("removing {}", evaluated.display()))?;
+            for stage in ["evaluate", "validate"] {
+                let marker = run.path(&format!("{stage}.done"));
+                if marker.exists() {
+                    std::fs::remove_file(&marker)
+                        .with_context(|| format!("removing {}", marker.display()))?;
+                }
             }
             model::write_json(&preset_path, preset)?;
         }
@@ -396,12 +437,55 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
         let best: BestController = model::read_json(&evo.join("best.json"))?;
         members.push((format!("{}/best.json", member_names(k).1), best));
     }
+    // Each member in the validation town, to choose the ones the average keeps without
+    // looking at the benchmark.
+    let mut validations = Vec::new();
+    if members.len() > 1 {
+        for k in 0..members.len() {
+            let evo = run.path(&member_names(k).1);
+            stage(
+                &format!("validate-member-{}", k + 1),
+                &mut say,
+                &mut |_say| {
+                    validate_into(
+                        &bundle,
+                        &evo.join("best.json"),
+                        preset,
+                        &evo.join(VALIDATION_FILE),
+                    )
+                },
+            )?;
+            let v: Validation = model::read_json(&evo.join(VALIDATION_FILE))?;
+            validations.push(v);
+        }
+    }
+    let chosen = match members.len() {
+        1 => vec![0],
+        _ => crate::validation::keep_best(&validations, preset.select_members),
+    };
+    let kept: Vec<_> = chosen.iter().map(|&k| members[k].clone()).collect();
     let controller = if members.len() == 1 {
         run.path("evolution").join("best.json")
     } else {
+        if chosen.len() < members.len() {
+            say(&format!(
+                "averaging the {} of {} members that drove the validation copies best: {}",
+                chosen.len(),
+                members.len(),
+                chosen
+                    .iter()
+                    .map(|&k| format!(
+                        "{} ({:.0} %)",
+                        member_names(k).1,
+                        100.0 * validations[k].success_rate()
+                    ))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ));
+        }
         let path = run.path("ensemble.json");
-        let average = Ensemble::average(&members)?;
-        say_ensemble_drift(&members, &average.parameters, &mut say);
+        let average = Ensemble::average(&kept)?;
+        say_ensemble_drift(&kept, &average.parameters, &mut say);
         model::write_json(&path, &average)?;
         path
     };
@@ -409,10 +493,16 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
     stage("evaluate", &mut say, &mut |_say| {
         evaluate_into(&bundle, &controller, preset, &run.path("report"), true)
     })?;
+    if members.len() > 1 {
+        stage("validate", &mut say, &mut |_say| {
+            let out = run.path("report").join(VALIDATION_FILE);
+            validate_into(&bundle, &controller, preset, &out)
+        })?;
+    }
     // Each member alone, after the average: whether averaging beat what it averaged.
     let mut scored = Vec::new();
     if members.len() > 1 {
-        for k in 0..members.len() {
+        for (k, validation) in validations.into_iter().enumerate() {
             let evo = run.path(&member_names(k).1);
             stage(
                 &format!("evaluate-member-{}", k + 1),
@@ -422,22 +512,29 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
                     evaluate_into(&bundle, &best, preset, &evo.join("report"), false)
                 },
             )?;
-            let eval: evaluate::Evaluation =
-                model::read_json(&evo.join("report").join("results.json"))?;
-            scored.push((member_names(k).1, eval));
+            scored.push(members::Member {
+                name: member_names(k).1,
+                eval: model::read_json(&evo.join("report").join("results.json"))?,
+                validation,
+                chosen: chosen.contains(&k),
+            });
         }
     }
     let eval: evaluate::Evaluation = model::read_json(&run.path("report").join("results.json"))?;
-    let members_table = (!scored.is_empty()).then(|| members::members_table(&scored, &eval));
-    let weathers_table = (!scored.is_empty()).then(|| members::weathers_table(&scored, &eval));
-    if let (Some(rates), Some(weathers)) = (&members_table, &weathers_table) {
+    let (members_table, weathers_table) = if scored.is_empty() {
+        (None, None)
+    } else {
+        let validation: Validation = model::read_json(&run.path("report").join(VALIDATION_FILE))?;
+        let rates = members::members_table(&scored, &eval, &validation);
+        let weathers = members::weathers_table(&scored, &eval);
         let path = run.path("report").join("members.md");
         std::fs::write(&path, format!("{rates}\n{weathers}"))
             .with_context(|| format!("writing {}", path.display()))?;
-    }
+        (Some(rates), Some(weathers))
+    };
     Ok(PipelineReport {
         bundle_hash: bundle.hash().to_string(),
-        evolutions: Ensemble::average(&members)?.members,
+        evolutions: Ensemble::average(&kept)?.members,
         paper_table: eval.paper_table(),
         members_table,
         weathers_table,
@@ -468,6 +565,22 @@ fn evaluate_into(
         evaluate::write_gifs(bundle, &params, &eval, opts.drive_options(), report)?;
     }
     Ok(())
+}
+
+/// Drives the controller at `controller` in the validation copies of Town01 and writes what it
+/// did to `out`.
+fn validate_into(
+    bundle: &Arc<Bundle>,
+    controller: &Path,
+    preset: &Preset,
+    out: &Path,
+) -> Result<()> {
+    let opts = ValidationOptions {
+        threads: preset.workers.max(1),
+        ..ValidationOptions::default()
+    };
+    let params = crate::controller::read_parameters(controller, bundle.hash())?;
+    model::write_json(out, &crate::validation::validate(bundle, &params, &opts)?)
 }
 
 /// Below this `moved / blind`, the selected part of the mean's move is shorter than its drift.

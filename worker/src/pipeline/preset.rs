@@ -44,6 +44,10 @@ pub struct Preset {
     /// evaluated is the average of their final means (`crate::controller`). 1: one evolution.
     #[serde(default = "one")]
     pub ensemble: usize,
+    /// With an ensemble: average only the N members that drove Town01's validation copies
+    /// best (`crate::validation`), never looking at the benchmark. None: all of them.
+    #[serde(default)]
+    pub select_members: Option<usize>,
     pub max_steps: Option<u32>,
     /// C sees z drawn from V's posterior while it evolves (`DrivingConfig::sample_z`).
     #[serde(default)]
@@ -154,6 +158,7 @@ impl Preset {
             paper_selection: true,
             separable: false,
             ensemble: 1,
+            select_members: None,
             max_steps: None,
             sample_z: false,
             lane_penalty: 0.0,
