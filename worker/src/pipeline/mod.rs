@@ -698,7 +698,12 @@ fn evolve(
         };
         let connect = ConnectOptions::new(coord.url());
         let workers = spawn_local_workers(&connect, &bundle_sha, &bundle, preset.workers.max(1));
-        let mut last = 0;
+        // A resumed run's status has no figures for the generation it restored: say where it
+        // resumed instead of printing them as NaN.
+        let mut last = coord.status().generation;
+        if last > 0 {
+            say(&format!("  resumed after generation {last}"));
+        }
         loop {
             tokio::select! {
                 _ = coord.finished() => break,
