@@ -228,8 +228,7 @@ fn run(cli: Cli) -> Result<()> {
             material_jitter,
             out,
         } => {
-            let bundle = Arc::new(Bundle::load(&bundle_dir)?);
-            let params = worker::controller::read_parameters(&controller, bundle.hash())?;
+            let (bundle, params) = load_controller(&bundle_dir, &controller)?;
             let conditions = if conditions.is_empty() {
                 Condition::ALL.to_vec()
             } else {
@@ -295,8 +294,7 @@ fn run(cli: Cli) -> Result<()> {
             threads,
             out,
         } => {
-            let bundle = Arc::new(Bundle::load(&bundle)?);
-            let params = worker::controller::read_parameters(&controller, bundle.hash())?;
+            let (bundle, params) = load_controller(&bundle, &controller)?;
             let opts = ValidationOptions {
                 task,
                 copies,
@@ -358,6 +356,17 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// The frozen bundle at `bundle_dir` and the parameters of the controller file at
+/// `controller`, refused when the file names another bundle.
+fn load_controller(
+    bundle_dir: &std::path::Path,
+    controller: &std::path::Path,
+) -> Result<(Arc<Bundle>, Vec<f32>)> {
+    let bundle = Arc::new(Bundle::load(bundle_dir)?);
+    let params = worker::controller::read_parameters(controller, bundle.hash())?;
+    Ok((bundle, params))
 }
 
 /// Sizes rayon's global pool, which the model's encoder runs its batches on.
