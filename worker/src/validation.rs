@@ -12,6 +12,14 @@
 //! used here are numbered above [`MAX_VARIANTS`], past every copy that the training data or
 //! the evolution can drive in (`--town-variants`, `--evolve-town-variants`), so they stay
 //! unseen whatever the preset.
+//!
+//! # Other light
+//!
+//! Copies in the training weathers say nothing of the benchmark's new weathers. Further copies
+//! can each drive under one of the [`other_weathers`]: presets that neither the training
+//! data, the evolution nor the benchmark use, so the benchmark's two test weathers stay
+//! unseen. With both kinds, a controller's [`Validation::score`] weighs the two alike, as the
+//! benchmark's new town and new town & weather are two columns of one table.
 
 use crate::evaluate::{drive_plans, plan};
 use crate::rollout::DriveOptions;
@@ -27,12 +35,23 @@ use std::sync::Arc;
 /// The first copy of Town01 that validation drives in.
 pub const FIRST_COPY: u32 = MAX_VARIANTS + 1;
 
+/// The weather presets that no stage trains in and the benchmark does not test in, by id
+/// (`Default` left out: it is ClearNoon's light).
+pub fn other_weathers() -> Vec<Weather> {
+    Weather::all()
+        .filter(|w| w.id() != 0 && !Weather::TRAIN.contains(w) && !Weather::TEST.contains(w))
+        .collect()
+}
+
 #[derive(Clone, Debug)]
 pub struct ValidationOptions {
     pub task: Task,
     /// Copies of Town01 driven, [`FIRST_COPY`] onwards; copy `j` in the `j`-th training
     /// weather (round robin), each on the task's 25 poses.
     pub copies: u32,
+    /// Further copies, after those: copy `j` of them in the `j`-th of [`other_weathers`]
+    /// (round robin), on the poses of the `j`-th training weather's copy.
+    pub other_weather_copies: u32,
     /// Episodes driven in lockstep.
     pub batch: usize,
     /// Threads, each driving its own batch.
@@ -44,6 +63,7 @@ impl Default for ValidationOptions {
         ValidationOptions {
             task: Task::Straight,
             copies: 4,
+            other_weather_copies: 0,
             batch: 25,
             threads: 1,
         }
@@ -73,13 +93,25 @@ pub fn plans(opts: &ValidationOptions) -> Result<Vec<crate::EpisodePlan>> {
     ensure!(opts.copies >= 1, "validation needs at least one copy");
     let training = benchmark::episodes(opts.task, Condition::Training);
     let weathers = Condition::Training.weathers();
+    let others = other_weathers();
     let town = Town::get(TownId::Town01);
+    // (copy, the training weather whose episodes it drives, the weather it drives them in)
+    let trained = (0..opts.copies).map(|j| {
+        let w = weathers[j as usize % weathers.len()];
+        (FIRST_COPY + j, w, w)
+    });
+    let other = (0..opts.other_weather_copies).map(|j| {
+        let poses = weathers[j as usize % weathers.len()];
+        (
+            FIRST_COPY + opts.copies + j,
+            poses,
+            others[j as usize % others.len()],
+        )
+    });
     let mut out = Vec::new();
-    for j in 0..opts.copies {
-        let k = FIRST_COPY + j;
-        let weather = weathers[j as usize % weathers.len()];
+    for (k, poses, weather) in trained.chain(other) {
         let copy = Town::variant(TownId::Town01, k);
-        for e in training.iter().filter(|e| e.weather == weather) {
+        for e in training.iter().filter(|e| e.weather == poses) {
             let (start, goal) = (e.spec.start, e.spec.goal);
             let (Some(s), Some(g)) = (
                 town.spawn_in_copy(&copy, start),
@@ -95,6 +127,7 @@ pub fn plans(opts: &ValidationOptions) -> Result<Vec<crate::EpisodePlan>> {
             p.spec.start = s;
             p.spec.goal = g;
             p.town_variant = k;
+            p.weather = weather;
             out.push(p);
         }
     }
@@ -150,11 +183,29 @@ pub fn validate(
 impl Validation {
     /// The share of validation episodes that reached their goal (0 to 1).
     pub fn success_rate(&self) -> f32 {
-        let (s, n) = self
+        rate(self.copies.iter())
+    }
+
+    /// The share of successes in the copies driven in the training weathers (`true`) or in
+    /// [`other_weathers`] (`false`); None where no copy was.
+    pub fn weathers_rate(&self, training: bool) -> Option<f32> {
+        let mut group = self
             .copies
             .iter()
-            .fold((0, 0), |(s, n), c| (s + c.successes, n + c.episodes));
-        if n == 0 { 0.0 } else { s as f32 / n as f32 }
+            .filter(|c| Weather::TRAIN.contains(&c.weather) == training)
+            .peekable();
+        group.peek()?;
+        Some(rate(group))
+    }
+
+    /// What the members are ranked by: the mean of the training weathers' and the other
+    /// weathers' success rates, or the one of them that was driven.
+    pub fn score(&self) -> f32 {
+        match (self.weathers_rate(true), self.weathers_rate(false)) {
+            (Some(a), Some(b)) => (a + b) / 2.0,
+            (Some(r), None) | (None, Some(r)) => r,
+            (None, None) => 0.0,
+        }
     }
 
     /// The mean distance of the car from its route's centreline over every episode, metres.
@@ -194,20 +245,34 @@ impl Validation {
             );
         }
         let _ = writeln!(s, "| all | - | {:.0} % | - |", 100.0 * self.success_rate());
+        if let (Some(a), Some(b)) = (self.weathers_rate(true), self.weathers_rate(false)) {
+            let _ = writeln!(
+                s,
+                "\ntraining weathers {:.0} %, other weathers {:.0} %: score {:.1} %",
+                100.0 * a,
+                100.0 * b,
+                100.0 * self.score()
+            );
+        }
         s
     }
 }
 
+fn rate<'a>(copies: impl Iterator<Item = &'a CopyResult>) -> f32 {
+    let (s, n) = copies.fold((0, 0), |(s, n), c| (s + c.successes, n + c.episodes));
+    if n == 0 { 0.0 } else { s as f32 / n as f32 }
+}
+
 /// The members an ensemble averages, by index in ascending order: all of them, or the `n` that
-/// drove the validation copies best: the most successes, then the smaller mean lane
-/// offset, then the earlier member, so that the choice never looks at the benchmark.
+/// drove the validation copies best: the highest [`Validation::score`], then the smaller mean
+/// lane offset, then the earlier member, so that the choice never looks at the benchmark.
 pub fn keep_best(validations: &[Validation], n: Option<usize>) -> Vec<usize> {
     let mut order: Vec<usize> = (0..validations.len()).collect();
     if let Some(n) = n {
         order.sort_by(|&a, &b| {
             let (va, vb) = (&validations[a], &validations[b]);
-            vb.success_rate()
-                .total_cmp(&va.success_rate())
+            vb.score()
+                .total_cmp(&va.score())
                 .then(va.mean_lane_offset_m().total_cmp(&vb.mean_lane_offset_m()))
                 .then(a.cmp(&b))
         });
@@ -269,6 +334,81 @@ mod tests {
                 .contains("| 34 | ClearNoon (1) | 5/25 | 0.30 |")
         );
         assert!(v.markdown().contains("| all | - | 60 % | - |"));
+    }
+
+    #[test]
+    fn other_weather_copies_drive_the_weathers_no_stage_and_no_test_uses() {
+        let others = other_weathers();
+        assert_eq!(others.len(), 8);
+        for w in &others {
+            assert!(w.id() != 0 && !Weather::TRAIN.contains(w) && !Weather::TEST.contains(w));
+        }
+        let opts = ValidationOptions {
+            copies: 4,
+            other_weather_copies: 9,
+            ..ValidationOptions::default()
+        };
+        let all = plans(&opts).unwrap();
+        let poses = benchmark::poses(TownId::Town01, Task::Straight).len();
+        assert_eq!(all.len(), 13 * poses);
+        let trained = plans(&ValidationOptions {
+            other_weather_copies: 0,
+            ..opts.clone()
+        })
+        .unwrap();
+        // The copies in the training weathers are driven as without the others.
+        assert_eq!(all[..4 * poses], trained[..]);
+        for (j, copy) in all[4 * poses..].chunks(poses).enumerate() {
+            let k = FIRST_COPY + 4 + j as u32;
+            // Round robin over the other weathers, each copy on a training weather's poses
+            // and seeds, in a copy of its own.
+            let same_poses = &trained[(j % 4) * poses..(j % 4 + 1) * poses];
+            for (p, q) in copy.iter().zip(same_poses) {
+                assert_eq!((p.town_variant, p.weather), (k, others[j % others.len()]));
+                assert_eq!(p.seed, q.seed);
+            }
+        }
+    }
+
+    #[test]
+    fn the_score_weighs_training_and_other_weathers_alike() {
+        let c = |copy, weather, successes| CopyResult {
+            copy,
+            weather,
+            successes,
+            episodes: 25,
+            mean_lane_offset_m: 0.3,
+        };
+        let other = other_weathers()[0];
+        // a: 25 of 25 in the training weather, 24 of 50 in the others: 65 % pooled, score 74 %.
+        let a = Validation {
+            task: Task::Straight,
+            copies: vec![
+                c(33, Weather::CLEAR_NOON, 25),
+                c(34, other, 12),
+                c(35, other, 12),
+            ],
+        };
+        // b: 15 of 25 and 40 of 50: 73 % pooled, score 70 %.
+        let b = Validation {
+            task: Task::Straight,
+            copies: vec![
+                c(33, Weather::CLEAR_NOON, 15),
+                c(34, other, 20),
+                c(35, other, 20),
+            ],
+        };
+        assert!(b.success_rate() > a.success_rate());
+        assert_eq!(a.weathers_rate(true), Some(1.0));
+        assert_eq!(a.weathers_rate(false), Some(0.48));
+        assert!((a.score() - 0.74).abs() < 1e-6);
+        assert!((b.score() - 0.70).abs() < 1e-6);
+        assert_eq!(keep_best(&[b.clone(), a.clone()], Some(1)), [1]);
+        assert!(a.markdown().contains("score 74.0 %"));
+        // Without other weathers the score is the success rate.
+        let plain = Validation::of_25(20, 0.2);
+        assert_eq!(plain.weathers_rate(false), None);
+        assert_eq!(plain.score(), plain.success_rate());
     }
 
     fn validated(successes: usize, offset: f32) -> Validation {

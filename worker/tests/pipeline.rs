@@ -203,6 +203,33 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
         "{table}"
     );
     assert_eq!(table.matches(" * |").count(), 1, "{table}");
+    // Validating in other weathers too: each member is driven in the validation town again,
+    // with the further copies, and the average chosen and evaluated again.
+    let other_light = Preset {
+        validation_other_weather_copies: 1,
+        ..best_one.clone()
+    };
+    let mut again = Vec::new();
+    pipeline::run(&dir, &other_light, |l| again.push(l.to_string())).unwrap();
+    for stage in ["validate-member-1", "validate-member-2", "evaluate"] {
+        assert!(again.contains(&format!("[{stage}] ...")), "{again:?}");
+    }
+    assert!(
+        again.contains(&"[evolve-2] done already, skipped".to_string()),
+        "{again:?}"
+    );
+    let v: worker::validation::Validation = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("evolution-2/validation.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(v.copies.len(), 5);
+    assert!(v.weathers_rate(false).is_some());
+    let served = pipeline::serve_command(&dir, &other_light).unwrap();
+    assert_eq!(
+        served.matches(" --other-weather-copies 1 ").count(),
+        2,
+        "{served}"
+    );
     let e = pipeline::run(
         &dir,
         &Preset {

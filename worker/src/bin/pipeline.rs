@@ -45,6 +45,11 @@ struct Cli {
     /// (default: all of them).
     #[arg(long, value_name = "N", value_parser = at_least_one)]
     select_members: Option<usize>,
+    /// With --select-members: also drive N copies of the validation town, each in a weather
+    /// that neither training nor the benchmark uses, and rank the members on both kinds of
+    /// copy alike (default: the preset's).
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(0..=64))]
+    validation_other_weather_copies: Option<u32>,
     /// Simulated hours of expert driving to collect (default: the preset's).
     #[arg(long, value_parser = positive)]
     data_hours: Option<f64>,
@@ -237,6 +242,10 @@ fn run(cli: Cli) -> Result<()> {
     if cli.select_members.is_some() {
         preset.select_members = cli.select_members;
     }
+    set(
+        &mut preset.validation_other_weather_copies,
+        cli.validation_other_weather_copies,
+    );
     if cli.controller_subspace.is_some() {
         preset.controller_subspace = cli.controller_subspace;
     }

@@ -115,6 +115,10 @@ enum Command {
         /// Copies of Town01 driven, 25 episodes each.
         #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..=64))]
         copies: u32,
+        /// Further copies, each in one of the weathers that neither training nor the
+        /// benchmark uses, 25 episodes each; the score then weighs both kinds alike.
+        #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=64))]
+        other_weather_copies: u32,
         /// Episode-driving threads.
         #[arg(long, default_value_t = 2)]
         threads: usize,
@@ -291,6 +295,7 @@ fn run(cli: Cli) -> Result<()> {
             controller,
             task,
             copies,
+            other_weather_copies,
             threads,
             out,
         } => {
@@ -298,6 +303,7 @@ fn run(cli: Cli) -> Result<()> {
             let opts = ValidationOptions {
                 task,
                 copies,
+                other_weather_copies,
                 threads,
                 ..ValidationOptions::default()
             };
@@ -341,7 +347,7 @@ fn run(cli: Cli) -> Result<()> {
                     println!(
                         "keeping {}: {:.0} % in the validation copies",
                         members[k].0,
-                        100.0 * validations[k].success_rate()
+                        100.0 * validations[k].score()
                     );
                 }
                 members = kept.into_iter().map(|k| members[k].clone()).collect();

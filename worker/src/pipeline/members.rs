@@ -68,16 +68,14 @@ pub fn members_table(members: &[Member], average: &Evaluation, validation: &Vali
             .collect();
         row(&mut s, c.name(), &paper, &rates, avg);
         if c == Condition::Training {
-            let rates: Vec<Option<f32>> = members
-                .iter()
-                .map(|m| Some(m.validation.success_rate()))
-                .collect();
+            let rates: Vec<Option<f32>> =
+                members.iter().map(|m| Some(m.validation.score())).collect();
             row(
                 &mut s,
                 "validation (Town01 copies)",
                 "-",
                 &rates,
-                validation.success_rate(),
+                validation.score(),
             );
         }
     }

@@ -108,8 +108,12 @@ pub fn serve_command(dir: &Path, preset: &Preset) -> Result<String> {
             Some(n) => {
                 for best in &bests {
                     let v = Path::new(best).with_file_name(VALIDATION_FILE);
+                    let others = match preset.validation_other_weather_copies {
+                        0 => String::new(),
+                        n => format!(" --other-weather-copies {n}"),
+                    };
                     commands.push(format!(
-                        "worker validate --bundle {} --controller {best} --out {}",
+                        "worker validate --bundle {} --controller {best}{others} --out {}",
                         bundle_dir.display(),
                         v.display()
                     ));
@@ -178,6 +182,14 @@ fn kept(select_members: Option<usize>) -> String {
     select_members.map_or(String::new(), |n| format!(" keeping the best {n}"))
 }
 
+/// The validation's copies in other weathers, as a phrase after [`kept`].
+fn other_copies(n: u32) -> String {
+    match n {
+        0 => String::new(),
+        n => format!(" (validated in {n} more copies in other weathers)"),
+    }
+}
+
 /// A stage's work; it reports through the `say` it is given.
 type StageFn<'a> = dyn FnMut(&mut dyn FnMut(&str)) -> Result<()> + 'a;
 
@@ -212,28 +224,37 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
     let preset_path = run.path("preset.json");
     if preset_path.exists() {
         let old: Preset = model::read_json(&preset_path)?;
-        let same_but_ensemble = Preset {
+        let same_but_selection = Preset {
             ensemble: preset.ensemble,
             select_members: preset.select_members,
+            validation_other_weather_copies: preset.validation_other_weather_copies,
             ..old.clone()
         } == *preset;
         ensure!(
-            same_but_ensemble,
+            same_but_selection,
             "{} was started with preset '{}' and other settings; use another directory or the same preset",
             dir.display(),
             old.name
         );
-        if (old.ensemble, old.select_members) != (preset.ensemble, preset.select_members) {
+        if old != *preset {
             // The members already evolved stay valid (each has its own seed and directory);
-            // only the average, and so the evaluation, changes.
+            // only the choice among them, and so the evaluation, changes.
             say(&format!(
-                "ensemble of {} evolutions{} instead of {}{}: evolving what is missing and evaluating again",
+                "ensemble of {} evolutions{}{} instead of {}{}{}: evolving what is missing and evaluating again",
                 preset.ensemble,
                 kept(preset.select_members),
+                other_copies(preset.validation_other_weather_copies),
                 old.ensemble,
-                kept(old.select_members)
+                kept(old.select_members),
+                other_copies(old.validation_other_weather_copies),
             ));
-            for stage in ["evaluate", "validate"] {
+            let mut stale = vec!["evaluate".to_string(), "validate".to_string()];
+            if old.validation_other_weather_copies != preset.validation_other_weather_copies {
+                stale.extend(
+                    (1..=old.ensemble.max(preset.ensemble)).map(|k| format!("validate-member-{k}")),
+                );
+            }
+            for stage in stale {
                 let marker = run.path(&format!("{stage}.done"));
                 if marker.exists() {
                     std::fs::remove_file(&marker)
@@ -477,7 +498,7 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
                     .map(|&k| format!(
                         "{} ({:.0} %)",
                         member_names(k).1,
-                        100.0 * validations[k].success_rate()
+                        100.0 * validations[k].score()
                     ))
                     .collect::<Vec<_>>()
                     .join(", ")
@@ -576,6 +597,7 @@ fn validate_into(
     out: &Path,
 ) -> Result<()> {
     let opts = ValidationOptions {
+        other_weather_copies: preset.validation_other_weather_copies,
         threads: preset.workers.max(1),
         ..ValidationOptions::default()
     };

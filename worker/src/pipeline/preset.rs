@@ -48,6 +48,11 @@ pub struct Preset {
     /// best (`crate::validation`), never looking at the benchmark. None: all of them.
     #[serde(default)]
     pub select_members: Option<usize>,
+    /// Copies of the validation town driven in weathers that neither training nor the
+    /// benchmark uses (`ValidationOptions::other_weather_copies`), beside the 4 in the
+    /// training weathers; the members are then ranked on both alike.
+    #[serde(default)]
+    pub validation_other_weather_copies: u32,
     pub max_steps: Option<u32>,
     /// C sees z drawn from V's posterior while it evolves (`DrivingConfig::sample_z`).
     #[serde(default)]
@@ -159,6 +164,7 @@ impl Preset {
             separable: false,
             ensemble: 1,
             select_members: None,
+            validation_other_weather_copies: 0,
             max_steps: None,
             sample_z: false,
             lane_penalty: 0.0,
