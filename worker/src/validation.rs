@@ -380,24 +380,19 @@ mod tests {
             mean_lane_offset_m: 0.3,
         };
         let other = other_weathers()[0];
+        // One copy in a training weather and two in another weather, with these successes.
+        let drove = |trained, other_1, other_2| Validation {
+            task: Task::Straight,
+            copies: vec![
+                c(33, Weather::CLEAR_NOON, trained),
+                c(34, other, other_1),
+                c(35, other, other_2),
+            ],
+        };
         // a: 25 of 25 in the training weather, 24 of 50 in the others: 65 % pooled, score 74 %.
-        let a = Validation {
-            task: Task::Straight,
-            copies: vec![
-                c(33, Weather::CLEAR_NOON, 25),
-                c(34, other, 12),
-                c(35, other, 12),
-            ],
-        };
+        let a = drove(25, 12, 12);
         // b: 15 of 25 and 40 of 50: 73 % pooled, score 70 %.
-        let b = Validation {
-            task: Task::Straight,
-            copies: vec![
-                c(33, Weather::CLEAR_NOON, 15),
-                c(34, other, 20),
-                c(35, other, 20),
-            ],
-        };
+        let b = drove(15, 20, 20);
         assert!(b.success_rate() > a.success_rate());
         assert_eq!(a.weathers_rate(true), Some(1.0));
         assert_eq!(a.weathers_rate(false), Some(0.48));
