@@ -4,6 +4,7 @@
 //! (`Bundle`, `Policy`, `BatchedPolicy`) that workers drive with. See README.md for the formats.
 
 pub mod bundle;
+pub mod cli;
 pub mod collect;
 pub mod config;
 pub mod controller;
