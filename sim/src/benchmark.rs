@@ -545,6 +545,7 @@ mod tests {
                     collisions_other: 0,
                     mean_lane_offset_m: 0.0,
                     max_lane_offset_m: 0.0,
+                    closest_to_goal_m: 0.0,
                 };
                 (*b, s)
             })

@@ -8,7 +8,7 @@
 
 use crate::camera::{CameraConfig, Frame, SegFrame};
 use crate::error::SimError;
-use crate::geom::Vec2;
+use crate::geom::{Vec2, segment_distance};
 use crate::infraction::{OFFROAD_THRESHOLD, OTHERLANE_THRESHOLD, count_infractions};
 use crate::measure::{Collision, CollisionKind, Measurements, footprint_fractions};
 use crate::render::{ActorBox, Renderer};
@@ -141,6 +141,11 @@ pub struct EpisodeSummary {
     pub mean_lane_offset_m: f32,
     #[serde(default)]
     pub max_lane_offset_m: f32,
+    /// How near the car's centre came to the goal, metres, along the path it drove (between
+    /// steps too): below [`SUCCESS_RADIUS_M`] when it succeeded; just above it for a car that
+    /// passed the goal a little off the lane, far above it for one that never got there.
+    #[serde(default)]
+    pub closest_to_goal_m: f32,
 }
 
 impl EpisodeSummary {
@@ -172,6 +177,19 @@ fn distance_to_goal_m(path: &Polyline, s: f32, p: Vec2, goal: Vec2, loop_m: Opti
         (false, _) => 0.0,
         (true, Some(round)) => (round - past).max(0.0),
         (true, None) => past,
+    }
+}
+
+/// The least distance from `goal` to the path through `points` (the segments between them, so
+/// that a car passing the goal between two steps counts as near as it came).
+fn closest_approach_m(points: &[Vec2], goal: Vec2) -> f32 {
+    match points {
+        [] => f32::INFINITY,
+        [only] => only.distance(goal),
+        _ => points
+            .windows(2)
+            .map(|w| segment_distance(goal, w[0], w[1]).0)
+            .fold(f32::INFINITY, f32::min),
     }
 }
 
@@ -528,6 +546,7 @@ impl Env {
             mean_lane_offset_m: ep.lane_offsets.iter().sum::<f32>()
                 / ep.lane_offsets.len().max(1) as f32,
             max_lane_offset_m: ep.lane_offsets.iter().copied().fold(0.0, f32::max),
+            closest_to_goal_m: closest_approach_m(&ep.trajectory, ep.goal),
         })
     }
 }
@@ -550,5 +569,19 @@ mod tests {
         assert_eq!(d(50.0, 54.0, 3.0, Some(300.0)), 296.0);
         // With no way back, the distance grows as the car drives away.
         assert_eq!(d(50.0, 54.0, 3.0, None), 4.0);
+    }
+
+    #[test]
+    fn the_closest_approach_to_the_goal_counts_between_steps() {
+        // Steps 10 m apart pass 3 m beside the goal, level with it between two steps.
+        let path = [
+            Vec2::new(0.0, 3.0),
+            Vec2::new(10.0, 3.0),
+            Vec2::new(20.0, 3.0),
+        ];
+        let goal = Vec2::new(5.0, 0.0);
+        assert!((closest_approach_m(&path, goal) - 3.0).abs() < 1e-5);
+        assert_eq!(closest_approach_m(&path[..1], goal), 34.0f32.sqrt());
+        assert_eq!(closest_approach_m(&[], goal), f32::INFINITY);
     }
 }

@@ -95,6 +95,14 @@ fn the_expert_succeeds_on_straight_in_all_four_conditions() {
                 s.mean_lane_offset_m,
                 s.max_lane_offset_m
             );
+            // Its success is having come within the radius of the goal.
+            assert!(
+                s.closest_to_goal_m < sim::env::SUCCESS_RADIUS_M,
+                "{} pose {}: closest to the goal {} m",
+                condition.name(),
+                ep.pose,
+                s.closest_to_goal_m
+            );
         }
         assert!(failures.is_empty(), "{}: {failures:?}", condition.name());
     }
