@@ -58,7 +58,7 @@ fn main() {
             }
             let name = format!("vae_encode_candle_fps_{side}_b{b}");
             if want(&name) {
-                let x = frames_to_nchw(&refs, side).unwrap();
+                let x = frames_to_nchw(&refs, &vae.config).unwrap();
                 println!(
                     "{name} {:.1}",
                     rate(b, 2.0, || drop(vae.encode_native(&x).unwrap()))

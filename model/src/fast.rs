@@ -14,10 +14,10 @@
 use anyhow::{Result, ensure};
 use rayon::prelude::*;
 
-use crate::config::{KERNEL, MemoryConfig, STRIDE, VaeConfig};
+use crate::config::{Exposure, KERNEL, MemoryConfig, STRIDE, VaeConfig};
 use crate::memory::Memory;
 use crate::params::to_vec;
-use crate::vae::{Vae, pixel};
+use crate::vae::{Vae, input_pixels};
 
 const TILE_ROWS: usize = 256;
 const TILE_COLS: usize = 64;
@@ -164,6 +164,7 @@ impl ConvLayer {
 pub struct FastEncoder {
     side: usize,
     latent: usize,
+    exposure: Exposure,
     layers: Vec<ConvLayer>,
     /// `[flat, 2 * latent]`: mean columns then log-variance columns; rows in (y, x, channel)
     /// order because our feature maps are NHWC while PyTorch flattens (channel, y, x).
@@ -227,6 +228,7 @@ impl FastEncoder {
         Ok(Self {
             side: cfg.image_size,
             latent: l,
+            exposure: cfg.exposure,
             layers,
             head_w,
             head_b,
@@ -330,7 +332,7 @@ impl FastEncoder {
         let mut bufs = SCRATCH.with_borrow_mut(std::mem::take);
         let [act, col, next] = &mut bufs;
         act.clear();
-        act.extend(frame.iter().map(|&v| pixel(v)));
+        input_pixels(frame, self.exposure, act);
         for layer in &self.layers {
             col.resize(layer.rows() * layer.kdim(), 0.0);
             layer.im2col(act, col);

@@ -5,7 +5,7 @@ use std::path::Path;
 use anyhow::{Context, Result, ensure};
 use image::RgbImage;
 
-use crate::vae::{Vae, frames_to_tensor};
+use crate::vae::{Vae, inputs_to_tensor};
 
 /// Writes a PNG: for each group (e.g. training weathers, held-out weathers), one row of frames
 /// and one row of their reconstructions, with a 2-pixel white gap between tiles.
@@ -24,7 +24,7 @@ pub fn reconstruction_grid(vae: &Vae, groups: &[Vec<Vec<u8>>], path: &Path) -> R
     let mut img = RgbImage::from_pixel(w as u32, h as u32, image::Rgb([255, 255, 255]));
     for (g, frames) in groups.iter().enumerate() {
         let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
-        let (mu, _) = vae.encode(&frames_to_tensor(&refs, side)?)?;
+        let (mu, _) = vae.encode(&inputs_to_tensor(&refs, &vae.config)?)?;
         let recon = vae.decode(&mu)?.flatten_all()?.to_vec1::<f32>()?;
         for (c, frame) in frames.iter().enumerate() {
             let x0 = gap + c * (side + gap);

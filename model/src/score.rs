@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 
 use crate::dataset::Dataset;
 use crate::train_vae::{VaeTarget, check_frames, check_segmentation};
-use crate::vae::{Vae, frames_to_tensor};
+use crate::vae::{Vae, inputs_to_tensor};
 
 /// Scores of the frames of one weather (or of all of them).
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
@@ -176,7 +176,7 @@ pub fn score_segmentation(
             let inputs: Vec<&[u8]> = (start..end)
                 .map(|r| &frames[r * fb..(r + 1) * fb])
                 .collect();
-            let (mu, _) = vae.encode(&frames_to_tensor(&inputs, side)?)?;
+            let (mu, _) = vae.encode(&inputs_to_tensor(&inputs, &vae.config)?)?;
             let drawn: Vec<f32> = vae.decode(&mu)?.flatten_all()?.to_vec1()?;
             for (i, r) in (start..end).enumerate() {
                 let n = count_frame(

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::VaeConfig;
 use crate::dataset::{Dataset, KIND_FRAMES, split_shards};
-use crate::vae::{Vae, VaeLoss, frames_to_tensor};
+use crate::vae::{Vae, VaeLoss, frames_to_tensor, inputs_to_tensor};
 
 /// What V's decoder learns to draw from z.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -134,7 +134,7 @@ impl VaeTrainer {
         rng: &mut ChaCha8Rng,
     ) -> Result<VaeLoss> {
         let size = self.vae.config.image_size;
-        let x = frames_to_tensor(frames, size)?;
+        let x = inputs_to_tensor(frames, &self.vae.config)?;
         let y = frames_to_tensor(targets, size)?;
         let (loss, report) = self.vae.loss_to(&x, &y, self.kl_tolerance, Some(rng))?;
         self.opt.backward_step(&loss)?;
@@ -165,7 +165,7 @@ pub fn evaluate(
         .chunks(batch.max(1))
         .zip(targets.chunks(batch.max(1)))
     {
-        let x = frames_to_tensor(chunk, size)?;
+        let x = inputs_to_tensor(chunk, &vae.config)?;
         let y = frames_to_tensor(target, size)?;
         let (_, l) = vae.loss_to(&x, &y, kl_tolerance, None)?;
         let w = chunk.len() as f32 / frames.len() as f32;

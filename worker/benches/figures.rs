@@ -186,6 +186,7 @@ fn main() {
                 image_size: 64,
                 latent: 32,
                 channels: [16, 32, 64, 128],
+                ..VaeConfig::default()
             },
             hidden: 64,
         },
@@ -195,6 +196,7 @@ fn main() {
                 image_size: 128,
                 latent: 128,
                 channels: [32, 64, 128, 256],
+                ..VaeConfig::default()
             },
             hidden: 256,
         },

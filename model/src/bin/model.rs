@@ -8,7 +8,7 @@ use clap::{Parser, Subcommand};
 use model::dataset::Dataset;
 use model::train_memory::{MemoryTrainOptions, train_memory};
 use model::train_vae::{VaeTrainOptions, train_vae};
-use model::{Bundle, Memory, MemoryConfig, Vae, VaeConfig};
+use model::{Bundle, Exposure, Memory, MemoryConfig, Vae, VaeConfig};
 
 #[derive(Parser)]
 #[command(
@@ -103,6 +103,11 @@ enum Command {
         /// Scale each training frame's channels by random gains in [1 - J, 1 + J] (0: off).
         #[arg(long, default_value_t = 0.0)]
         colour_jitter: f32,
+        /// How V sets each frame's brightness before its first convolution: `fixed` (the bytes
+        /// as recorded, the paper's V) or `auto` (one gain per frame brings the ground ahead to
+        /// a set mean brightness, as a camera's auto-exposure).
+        #[arg(long, default_value = "fixed")]
+        exposure: Exposure,
         /// What the decoder learns to draw: `frame` (the paper's VAE), `segmentation` (the
         /// frame's classes in colours; the data set must hold segmentations), `road` (the
         /// segmentation with buildings and sky drawn as background) or `surface` (the road
@@ -289,6 +294,7 @@ fn run(cli: Cli) -> Result<()> {
             val_fraction,
             shuffle_shards,
             colour_jitter,
+            exposure,
             target,
             resume,
         } => {
@@ -297,6 +303,7 @@ fn run(cli: Cli) -> Result<()> {
                 image_size,
                 latent,
                 channels: four(&channels)?,
+                exposure,
             };
             let opts = VaeTrainOptions {
                 epochs,
@@ -393,6 +400,7 @@ fn run(cli: Cli) -> Result<()> {
                 image_size,
                 latent,
                 channels: four(&channels)?,
+                ..VaeConfig::default()
             };
             let memory = MemoryConfig {
                 latent,

@@ -63,6 +63,11 @@ struct Cli {
     /// lane markings drawn as road) (default: the preset's).
     #[arg(long)]
     vae_target: Option<model::train_vae::VaeTarget>,
+    /// How V sets each frame's brightness: `fixed` (the bytes as recorded, the paper's V) or
+    /// `auto` (one gain per frame brings the ground ahead to a set mean brightness, as a
+    /// camera's auto-exposure) (default: the preset's).
+    #[arg(long)]
+    vae_exposure: Option<model::Exposure>,
     /// Epochs of V training (default: the preset's).
     #[arg(long, value_parser = at_least_one)]
     vae_epochs: Option<usize>,
@@ -220,6 +225,7 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.vae_epochs, cli.vae_epochs);
     set(&mut preset.vae_colour_jitter, cli.vae_colour_jitter);
     set(&mut preset.vae_target, cli.vae_target);
+    set(&mut preset.vae_exposure, cli.vae_exposure);
     set(&mut preset.seed, cli.seed);
     set(&mut preset.sigma0, cli.sigma0);
     set(&mut preset.data_hours, cli.data_hours);

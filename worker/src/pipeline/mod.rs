@@ -293,6 +293,7 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
         image_size: preset.image_size,
         latent: preset.latent,
         channels: preset.channels,
+        exposure: preset.vae_exposure,
     };
     stage("collect", &mut say, &mut |_say| {
         let frames = frames_for_hours(preset.data_hours);

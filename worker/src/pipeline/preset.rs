@@ -3,8 +3,8 @@
 
 use crate::fitness::{DrivingConfig, Routes};
 use anyhow::{Result, bail};
-use model::Bundle;
 use model::train_vae::VaeTarget;
+use model::{Bundle, Exposure};
 use serde::{Deserialize, Serialize};
 use sim::benchmark::Task;
 
@@ -26,6 +26,10 @@ pub struct Preset {
     /// What V's decoder draws (`VaeTrainOptions::target`): the frame, or its segmentation.
     #[serde(default)]
     pub vae_target: VaeTarget,
+    /// How V sets each frame's brightness (`model::Exposure`): as recorded, or a gain per
+    /// frame that brings the ground ahead to one mean brightness.
+    #[serde(default)]
+    pub vae_exposure: Exposure,
     pub memory_epochs: usize,
     pub memory_seq: usize,
     pub population: usize,
@@ -154,6 +158,7 @@ impl Preset {
             vae_batch: 32,
             vae_colour_jitter: 0.0,
             vae_target: VaeTarget::Frame,
+            vae_exposure: Exposure::Fixed,
             memory_epochs: 20,
             memory_seq: 100,
             population: 64,
