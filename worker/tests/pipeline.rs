@@ -287,8 +287,10 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
 fn a_pipeline_in_a_controller_subspace_evolves_there_and_hands_workers_full_controllers() {
     let dir = std::env::temp_dir().join(format!("pipeline-subspace-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
+    // With V's auto-exposure too, which the bundle carries to every worker.
     let preset = Preset {
         controller_subspace: Some(3),
+        vae_exposure: model::Exposure::Auto,
         ..Preset::tiny()
     };
     let mut said = Vec::new();
@@ -297,6 +299,7 @@ fn a_pipeline_in_a_controller_subspace_evolves_there_and_hands_workers_full_cont
     let found: worker::subspace::ControllerSubspace =
         model::read_json(&dir.join("subspace.json")).unwrap();
     let bundle = model::Bundle::load(&dir.join("bundle")).unwrap();
+    assert_eq!(bundle.manifest.vae.exposure, model::Exposure::Auto);
     let space = &found.subspace;
     assert_eq!(found.directions, 3);
     assert_eq!(space.search_dimension(), 3 * 3 + 3);
