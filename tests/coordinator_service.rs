@@ -166,6 +166,12 @@ async fn a_stopped_and_resumed_coordinator_ends_identical() {
     let c = Coordinator::resume(&dir.join("run.ckpt"), service)
         .await
         .unwrap();
+    let resumed = c.status();
+    assert_eq!(resumed.generation, stopped.generations);
+    assert_eq!(
+        resumed.checkpointed_generation, resumed.generation,
+        "the shutdown's checkpoint holds every generation completed"
+    );
     let workers = spawn_workers(&c, 3, 1);
     let summary = c.wait().await.unwrap();
     join_all(workers).await;

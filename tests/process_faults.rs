@@ -601,8 +601,10 @@ fn kill9_coordinator_then_resume() {
         c.start_worker(spec),
         c.start_worker(spec),
     ];
-    let before = c.wait_status(Duration::from_secs(30), "generation 8", |s| {
-        s.generation >= 8
+    // The checkpoint is written in the background, so what a resume finds is what the
+    // coordinator says is on disk, not the generation it has reached.
+    let before = c.wait_status(Duration::from_secs(30), "generation 8 on disk", |s| {
+        s.checkpointed_generation >= 8
     });
     c.procs[first].kill9();
     std::thread::sleep(Duration::from_millis(500));
@@ -612,10 +614,13 @@ fn kill9_coordinator_then_resume() {
     let resumed = c.start_coordinator(spec, true);
     let after = c.status().expect("status of the resumed coordinator");
     println!(
-        "kill9_coordinator: killed at generation >= {}, resumed at generation {}",
-        before.generation, after.generation
+        "kill9_coordinator: killed with generation {} on disk, resumed at generation {}",
+        before.checkpointed_generation, after.generation
     );
-    assert!(after.generation >= 8 && after.generation < spec.generations);
+    assert!(
+        after.generation >= before.checkpointed_generation && after.generation < spec.generations
+    );
+    assert!(after.checkpointed_generation >= before.checkpointed_generation);
     // The same worker processes reconnect by themselves and finish the run.
     c.wait_status(Duration::from_secs(30), "the workers to reconnect", |s| {
         s.workers_connected == 3 || s.finished

@@ -481,6 +481,7 @@ async fn status(a: StatusArgs) -> Result<()> {
         let v = serde_json::json!({
             "run_id": s.run_id, "objective": s.objective, "dimension": s.dimension,
             "population": s.population, "generation": s.generation,
+            "checkpointed_generation": s.checkpointed_generation,
             "best_fitness": s.best_fitness, "mean_fitness": s.mean_fitness,
             "median_fitness": s.median_fitness, "best_ever_fitness": s.best_ever_fitness,
             "sigma": s.sigma, "workers_connected": s.workers_connected,
@@ -504,8 +505,8 @@ async fn status(a: StatusArgs) -> Result<()> {
     );
     println!("state          {state}");
     println!(
-        "generation     {}  ({} evaluations, {:.1}/s)",
-        s.generation, s.evaluations, s.evaluations_per_second
+        "generation     {}  ({} evaluations, {:.1}/s; {} on disk)",
+        s.generation, s.evaluations, s.evaluations_per_second, s.checkpointed_generation
     );
     println!(
         "fitness        best {:e}  median {:e}  mean {:e}",

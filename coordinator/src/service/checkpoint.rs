@@ -115,14 +115,20 @@ pub struct CheckpointWriter {
 struct WriterState {
     pending: Option<(std::path::PathBuf, Checkpoint)>,
     busy: bool,
+    /// The generation of the newest checkpoint known to be on disk.
+    written: u64,
     error: Option<String>,
     closed: bool,
 }
 
 impl CheckpointWriter {
-    pub fn new() -> CheckpointWriter {
+    /// A writer whose file already holds generation `written` (0 for a fresh run).
+    pub fn new(written: u64) -> CheckpointWriter {
         let shared = std::sync::Arc::new((
-            std::sync::Mutex::new(WriterState::default()),
+            std::sync::Mutex::new(WriterState {
+                written,
+                ..WriterState::default()
+            }),
             std::sync::Condvar::new(),
         ));
         let inner = shared.clone();
@@ -151,6 +157,11 @@ impl CheckpointWriter {
         Ok(())
     }
 
+    /// The generation of the newest checkpoint on disk.
+    pub fn written(&self) -> u64 {
+        self.state().written
+    }
+
     /// Waits until every submitted checkpoint is written (or failed).
     pub fn flush(&self) -> Result<()> {
         let mut state = self.state();
@@ -164,12 +175,6 @@ impl CheckpointWriter {
     }
 }
 
-impl Default for CheckpointWriter {
-    fn default() -> Self {
-        CheckpointWriter::new()
-    }
-}
-
 fn writer_loop(shared: &(std::sync::Mutex<WriterState>, std::sync::Condvar)) {
     let (lock, cond) = shared;
     let mut state = lock.lock().unwrap_or_else(|e| e.into_inner());
@@ -177,14 +182,16 @@ fn writer_loop(shared: &(std::sync::Mutex<WriterState>, std::sync::Condvar)) {
         if let Some((path, cp)) = state.pending.take() {
             state.busy = true;
             drop(state);
+            let generation = cp.es.generation();
             let written = cp
                 .to_bytes()
                 .and_then(|bytes| write_atomic(&path, &bytes))
                 .with_context(|| format!("writing checkpoint {}", path.display()));
             state = lock.lock().unwrap_or_else(|e| e.into_inner());
             state.busy = false;
-            if let Err(e) = written {
-                state.error = Some(format!("{e:#}"));
+            match written {
+                Ok(()) => state.written = generation,
+                Err(e) => state.error = Some(format!("{e:#}")),
             }
             cond.notify_all();
         } else if state.closed {
@@ -241,5 +248,32 @@ mod tests {
             let back = Checkpoint::from_bytes(&c.to_bytes().unwrap(), Path::new("c")).unwrap();
             assert_eq!(back, c);
         }
+    }
+
+    #[test]
+    fn the_writer_reports_the_generation_on_disk_once_written() {
+        let dir = std::env::temp_dir().join(format!("ckpt-writer-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("run.ckpt");
+        let run = RunConfig::sphere(3);
+        let mut es = CmaEs::new(run.x0.clone(), run.sigma0, run.cma.clone()).unwrap();
+        for _ in 0..2 {
+            let xs = es.ask().unwrap();
+            let f: Vec<f64> = xs.iter().map(|x| x.iter().map(|v| v * v).sum()).collect();
+            es.tell(&f).unwrap();
+        }
+        let writer = CheckpointWriter::new(1);
+        assert_eq!(
+            writer.written(),
+            1,
+            "a resumed file holds its own generation"
+        );
+        writer
+            .submit(&path, Checkpoint::new(run, es, vec![2.0, 1.0]))
+            .unwrap();
+        writer.flush().unwrap();
+        assert_eq!(writer.written(), 2);
+        assert_eq!(Checkpoint::load(&path).unwrap().es.generation(), 2);
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

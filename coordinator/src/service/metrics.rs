@@ -20,6 +20,7 @@ type FGauge = Gauge<f64, AtomicU64>;
 struct Metrics {
     registry: Registry,
     generation: Gauge,
+    checkpointed_generation: Gauge,
     evaluations: Counter,
     tasks_issued: Counter,
     tasks_reissued: Counter,
@@ -41,6 +42,7 @@ impl Metrics {
         let mut registry = Registry::with_prefix("coordinator");
         let m = Metrics {
             generation: Gauge::default(),
+            checkpointed_generation: Gauge::default(),
             evaluations: Counter::default(),
             tasks_issued: Counter::default(),
             tasks_reissued: Counter::default(),
@@ -58,6 +60,11 @@ impl Metrics {
             registry: Registry::default(),
         };
         registry.register("generation", "Generations completed", m.generation.clone());
+        registry.register(
+            "checkpointed_generation",
+            "Generations saved in the checkpoint on disk",
+            m.checkpointed_generation.clone(),
+        );
         registry.register("evaluations", "Candidates evaluated", m.evaluations.clone());
         registry.register(
             "tasks_issued",
@@ -128,6 +135,8 @@ impl Metrics {
             c.inc_by(v.saturating_sub(c.get()));
         };
         self.generation.set(status.generation as i64);
+        self.checkpointed_generation
+            .set(status.checkpointed_generation as i64);
         set_counter(&self.evaluations, status.evaluations);
         set_counter(&self.tasks_issued, counters.tasks_issued);
         set_counter(&self.tasks_reissued, counters.tasks_reissued);

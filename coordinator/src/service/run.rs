@@ -122,8 +122,11 @@ impl Run {
     fn from_parts(search: Search, service: ServiceConfig, best: Vec<f64>) -> Run {
         let evaluations_at_start = search.evaluations();
         let evolving = matches!(search, Search::Evolve { .. });
+        // A resumed run's checkpoint already holds the generation it resumes from.
+        let on_disk = search.generation();
         let mut run = Run {
-            writer: (evolving && service.checkpoint.is_some()).then(CheckpointWriter::new),
+            writer: (evolving && service.checkpoint.is_some())
+                .then(|| CheckpointWriter::new(on_disk)),
             service,
             finished: search.es().and_then(|es| es.stopped().cloned()),
             search,
@@ -569,6 +572,7 @@ impl Run {
                 .as_ref()
                 .map_or(String::new(), |t| t.name().to_string()),
             restarts: es.map_or(0, |es| es.restarts()),
+            checkpointed_generation: self.writer.as_ref().map_or(0, |w| w.written()),
         }
     }
 }
