@@ -292,11 +292,20 @@ pub fn episodes(task: Task, condition: Condition) -> Vec<BenchmarkEpisode> {
     out
 }
 
+/// A failed episode whose car came this near the goal reached it and missed: it passed the
+/// goal beside the lane's centre, or crashed at it. The success radius is 2 m, half a lane, so
+/// a car that drives a route through but keeps to the lane's edge fails as surely as one that
+/// leaves the road halfway; the tables count the two apart.
+pub const NEAR_MISS_M: f32 = 5.0;
+
 /// Aggregates of a set of episodes, as CARLA's results printer shows them.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Aggregate {
     pub episodes: usize,
     pub successes: usize,
+    /// Failures that came within [`NEAR_MISS_M`] of the goal.
+    #[serde(default)]
+    pub near_misses: usize,
     pub success_rate: f32,
     /// Mean fraction of the route's distance covered.
     pub average_completion: f32,
@@ -314,6 +323,7 @@ impl Aggregate {
         for e in eps {
             a.episodes += 1;
             a.successes += e.success as usize;
+            a.near_misses += (!e.success && e.closest_to_goal_m < NEAR_MISS_M) as usize;
             a.average_completion += e.completion();
             a.km_driven += e.km_driven;
             a.offroad_infractions += e.offroad_infractions;
@@ -384,9 +394,9 @@ impl ConditionResult {
         );
         let _ = writeln!(
             s,
-            "| weather | success | avg completion | km driven | km/offroad | km/otherlane | km/coll. other | km/coll. vehicle | km/coll. pedestrian |"
+            "| weather | success | failed within {NEAR_MISS_M} m of the goal | avg completion | km driven | km/offroad | km/otherlane | km/coll. other | km/coll. vehicle | km/coll. pedestrian |"
         );
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
         let km = |a: &Aggregate, n: usize| match a.km_per(n) {
             (v, true) => format!("{v:.3}"),
             (v, false) => format!("> {v:.3}"),
@@ -399,10 +409,11 @@ impl ConditionResult {
         for (name, a) in rows {
             let _ = writeln!(
                 s,
-                "| {name} | {}/{} ({:.0}%) | {:.3} | {:.3} | {} | {} | {} | {} | {} |",
+                "| {name} | {}/{} ({:.0}%) | {} | {:.3} | {:.3} | {} | {} | {} | {} | {} |",
                 a.successes,
                 a.episodes,
                 100.0 * a.success_rate,
+                a.near_misses,
                 a.average_completion,
                 a.km_driven,
                 km(a, a.offroad_infractions),
@@ -545,7 +556,12 @@ mod tests {
                     collisions_other: 0,
                     mean_lane_offset_m: 0.0,
                     max_lane_offset_m: 0.0,
-                    closest_to_goal_m: 0.0,
+                    // Of the ten failures, those of even index passed 3 m beside the goal.
+                    closest_to_goal_m: match (i % 5, i % 2) {
+                        (0, 0) => 3.0,
+                        (0, _) => 40.0,
+                        _ => 0.5,
+                    },
                 };
                 (*b, s)
             })
@@ -556,7 +572,12 @@ mod tests {
         assert!((r.all.average_completion - 0.9).abs() < 1e-5);
         assert_eq!(r.per_weather.len(), 2);
         assert!((r.all.km_per(1).0 - 5.0).abs() < 1e-4);
-        assert!(r.table().contains("40/50 (80%)"));
+        assert_eq!(r.all.near_misses, 5);
+        assert!(
+            r.table().contains("| all | 40/50 (80%) | 5 |"),
+            "{}",
+            r.table()
+        );
     }
 
     #[test]
