@@ -12,6 +12,7 @@ use candle_core::{
     CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, bail,
 };
 use rayon::prelude::*;
+use std::cell::Cell;
 
 /// An NHWC image batch's geometry, with the kernel and stride that slide over it.
 #[derive(Clone, Copy, Debug)]
@@ -60,10 +61,27 @@ fn contiguous_f32<'a>(
     Ok(&data[start..end])
 }
 
-/// `[b, h, w, c]` -> `[b * oh * ow, k * k * c]` patches, columns in (ky, kx, channel) order;
-/// each kernel row is one contiguous run of `k * c` values.
-fn im2col_vec(g: Geom, x: &[f32]) -> Vec<f32> {
-    let mut out = vec![0f32; g.rows() * g.patch()];
+thread_local! {
+    /// The patch matrix of this thread's last op, kept for its next. At paper sizes they are
+    /// 25-60 MB, above glibc's largest mmap threshold ([`crate::malloc`]), so a fresh one would
+    /// be mapped and faulted in page by page on every op.
+    static PATCHES: Cell<Vec<f32>> = const { Cell::new(Vec::new()) };
+}
+
+/// Runs `f` on a zeroed scratch slice of `len` values, reusing this thread's patch buffer (a
+/// nested call gets a fresh one).
+fn with_patches<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    let mut buf = PATCHES.take();
+    buf.clear();
+    buf.resize(len, 0.0);
+    let r = f(&mut buf);
+    PATCHES.set(buf);
+    r
+}
+
+/// `[b, h, w, c]` -> `[b * oh * ow, k * k * c]` patches into `out`, columns in (ky, kx,
+/// channel) order; each kernel row is one contiguous run of `k * c` values.
+fn im2col_into(g: Geom, x: &[f32], out: &mut [f32]) {
     let (oh, ow, run) = (g.oh(), g.ow(), g.k * g.c);
     out.par_chunks_mut(g.patch())
         .enumerate()
@@ -74,10 +92,9 @@ fn im2col_vec(g: Geom, x: &[f32]) -> Vec<f32> {
                 row[ky * run..(ky + 1) * run].copy_from_slice(&x[src..src + run]);
             }
         });
-    out
 }
 
-/// The adjoint of [`im2col_vec`]: sums patches into `out` (`[b, h, w, c]`), one sample per task: patches overlap only within a
+/// The adjoint of [`im2col_into`]: sums patches into `out` (`[b, h, w, c]`), one sample per task: patches overlap only within a
 /// sample.
 fn col2im_into(g: Geom, cols: usize, data: &[f32], out: &mut [f32]) {
     let (oh, ow, run) = (g.oh(), g.ow(), g.k * g.c);
@@ -199,17 +216,19 @@ impl CustomOp3 for ConvOp {
         let x = contiguous_f32(s1, l1, g.len(), "conv2d")?;
         let w = contiguous_f32(s2, l2, cout * g.patch(), "conv2d")?;
         let b = contiguous_f32(s3, l3, cout, "conv2d")?;
-        let cols = im2col_vec(g, x);
         let mut y: Vec<f32> = b.iter().copied().cycle().take(g.rows() * cout).collect();
-        matmul(
-            (g.rows(), cout, g.patch()),
-            &mut y,
-            true,
-            &cols,
-            (g.patch(), 1),
-            w,
-            (1, g.patch()),
-        );
+        with_patches(g.rows() * g.patch(), |cols| {
+            im2col_into(g, x, cols);
+            matmul(
+                (g.rows(), cout, g.patch()),
+                &mut y,
+                true,
+                cols,
+                (g.patch(), 1),
+                w,
+                (1, g.patch()),
+            )
+        });
         Ok((CpuStorage::F32(y), Shape::from((g.b, g.oh(), g.ow(), cout))))
     }
 
@@ -225,34 +244,37 @@ impl CustomOp3 for ConvOp {
         // The frames entering the first layer need no gradient: skip that half of the work.
         let gx = if x.track_op() {
             let (w, gy) = (values(w)?, values(grad)?);
-            let mut gcols = vec![0f32; g.rows() * kk];
-            matmul(
-                (g.rows(), kk, cout),
-                &mut gcols,
-                false,
-                &gy,
-                (cout, 1),
-                &w,
-                (kk, 1),
-            );
             let mut gx = vec![0f32; g.len()];
-            col2im_into(g, kk, &gcols, &mut gx);
+            with_patches(g.rows() * kk, |gcols| {
+                matmul(
+                    (g.rows(), kk, cout),
+                    gcols,
+                    false,
+                    &gy,
+                    (cout, 1),
+                    &w,
+                    (kk, 1),
+                );
+                col2im_into(g, kk, gcols, &mut gx);
+            });
             Some(tensor(gx, &[g.b, g.h, g.w, g.c])?)
         } else {
             None
         };
         let (x, gy) = (values(x)?, values(grad)?);
-        let cols = im2col_vec(g, &x);
         let mut gw = vec![0f32; cout * kk];
-        matmul(
-            (cout, kk, g.rows()),
-            &mut gw,
-            false,
-            &gy,
-            (1, cout),
-            &cols,
-            (kk, 1),
-        );
+        with_patches(g.rows() * kk, |cols| {
+            im2col_into(g, &x, cols);
+            matmul(
+                (cout, kk, g.rows()),
+                &mut gw,
+                false,
+                &gy,
+                (1, cout),
+                cols,
+                (kk, 1),
+            );
+        });
         let gb = channel_sums(&gy, cout);
         Ok((
             gx,
@@ -284,18 +306,20 @@ impl CustomOp3 for DeconvOp {
         let x = contiguous_f32(s1, l1, g.rows() * cin, "conv_transpose2d")?;
         let w = contiguous_f32(s2, l2, cin * g.patch(), "conv_transpose2d")?;
         let b = contiguous_f32(s3, l3, g.c, "conv_transpose2d")?;
-        let mut cols = vec![0f32; g.rows() * g.patch()];
-        matmul(
-            (g.rows(), g.patch(), cin),
-            &mut cols,
-            false,
-            x,
-            (cin, 1),
-            w,
-            (g.patch(), 1),
-        );
         let mut y: Vec<f32> = b.iter().copied().cycle().take(g.len()).collect();
-        col2im_into(g, g.patch(), &cols, &mut y);
+        with_patches(g.rows() * g.patch(), |cols| {
+            let patch = g.patch();
+            matmul(
+                (g.rows(), patch, cin),
+                cols,
+                false,
+                x,
+                (cin, 1),
+                w,
+                (patch, 1),
+            );
+            col2im_into(g, patch, cols, &mut y);
+        });
         Ok((CpuStorage::F32(y), Shape::from((g.b, g.h, g.w, g.c))))
     }
 
@@ -309,27 +333,29 @@ impl CustomOp3 for DeconvOp {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (g, cin, kk) = (self.0, self.1, self.0.patch());
         let (x, w, gy) = (values(x)?, values(w)?, values(grad)?);
-        let gcols = im2col_vec(g, &gy);
         let mut gx = vec![0f32; g.rows() * cin];
-        matmul(
-            (g.rows(), cin, kk),
-            &mut gx,
-            false,
-            &gcols,
-            (kk, 1),
-            &w,
-            (1, kk),
-        );
         let mut gw = vec![0f32; cin * kk];
-        matmul(
-            (cin, kk, g.rows()),
-            &mut gw,
-            false,
-            &x,
-            (1, cin),
-            &gcols,
-            (kk, 1),
-        );
+        with_patches(g.rows() * kk, |gcols| {
+            im2col_into(g, &gy, gcols);
+            matmul(
+                (g.rows(), cin, kk),
+                &mut gx,
+                false,
+                gcols,
+                (kk, 1),
+                &w,
+                (1, kk),
+            );
+            matmul(
+                (cin, kk, g.rows()),
+                &mut gw,
+                false,
+                &x,
+                (1, cin),
+                gcols,
+                (kk, 1),
+            );
+        });
         let gb = channel_sums(&gy, g.c);
         let (oh, ow) = (g.oh(), g.ow());
         Ok((

@@ -12,6 +12,7 @@ pub mod conv;
 pub mod dataset;
 pub mod encode;
 pub mod fast;
+pub mod malloc;
 pub mod memory;
 pub mod npy;
 pub mod optim;

@@ -219,6 +219,7 @@ enum Command {
 }
 
 fn main() {
+    model::malloc::keep_large_blocks();
     model::cli::init_logging("info");
     model::cli::exit_on_error(run(Cli::parse()));
 }

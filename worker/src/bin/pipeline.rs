@@ -151,6 +151,7 @@ struct Cli {
 }
 
 fn main() {
+    model::malloc::keep_large_blocks();
     model::cli::init_logging("warn,model=info");
     model::cli::exit_on_error(run(Cli::parse()));
 }
