@@ -562,6 +562,8 @@ mod tests {
                         (0, _) => 40.0,
                         _ => 0.5,
                     },
+                    closest_to_goal_step: 90,
+                    lane_offset_at_closest_m: 0.5,
                 };
                 (*b, s)
             })

@@ -146,6 +146,13 @@ pub struct EpisodeSummary {
     /// passed the goal a little off the lane, far above it for one that never got there.
     #[serde(default)]
     pub closest_to_goal_m: f32,
+    /// The step during which the car came nearest the goal (0: it never moved), and its
+    /// distance from the route's centreline after that step, metres: whether a near miss is
+    /// a car that drifted off its lane at the goal, and how far into the episode that was.
+    #[serde(default)]
+    pub closest_to_goal_step: u32,
+    #[serde(default)]
+    pub lane_offset_at_closest_m: f32,
 }
 
 impl EpisodeSummary {
@@ -181,15 +188,20 @@ fn distance_to_goal_m(path: &Polyline, s: f32, p: Vec2, goal: Vec2, loop_m: Opti
 }
 
 /// The least distance from `goal` to the path through `points` (the segments between them, so
-/// that a car passing the goal between two steps counts as near as it came).
-fn closest_approach_m(points: &[Vec2], goal: Vec2) -> f32 {
+/// that a car passing the goal between two steps counts as near as it came), and the step
+/// whose segment came that near (segment `i` is driven by step `i + 1`; 0 for a single point).
+fn closest_approach(points: &[Vec2], goal: Vec2) -> (f32, u32) {
     match points {
-        [] => f32::INFINITY,
-        [only] => only.distance(goal),
+        [] => (f32::INFINITY, 0),
+        [only] => (only.distance(goal), 0),
         _ => points
             .windows(2)
-            .map(|w| segment_distance(goal, w[0], w[1]).0)
-            .fold(f32::INFINITY, f32::min),
+            .enumerate()
+            .map(|(i, w)| (segment_distance(goal, w[0], w[1]).0, i as u32 + 1))
+            .fold(
+                (f32::INFINITY, 0),
+                |best, d| if d.0 < best.0 { d } else { best },
+            ),
     }
 }
 
@@ -528,6 +540,12 @@ impl Env {
     /// The episode so far in the benchmark's terms.
     pub fn summary(&self) -> Option<EpisodeSummary> {
         let ep = self.ep.as_ref()?;
+        let (closest_to_goal_m, closest_to_goal_step) = closest_approach(&ep.trajectory, ep.goal);
+        // lane_offsets[k] is the offset after step k + 1.
+        let lane_offset_at_closest_m = closest_to_goal_step
+            .checked_sub(1)
+            .and_then(|k| ep.lane_offsets.get(k as usize).copied())
+            .unwrap_or(0.0);
         Some(EpisodeSummary {
             spec: ep.spec,
             outcome: ep.outcome,
@@ -546,7 +564,9 @@ impl Env {
             mean_lane_offset_m: ep.lane_offsets.iter().sum::<f32>()
                 / ep.lane_offsets.len().max(1) as f32,
             max_lane_offset_m: ep.lane_offsets.iter().copied().fold(0.0, f32::max),
-            closest_to_goal_m: closest_approach_m(&ep.trajectory, ep.goal),
+            closest_to_goal_m,
+            closest_to_goal_step,
+            lane_offset_at_closest_m,
         })
     }
 }
@@ -580,8 +600,14 @@ mod tests {
             Vec2::new(20.0, 3.0),
         ];
         let goal = Vec2::new(5.0, 0.0);
-        assert!((closest_approach_m(&path, goal) - 3.0).abs() < 1e-5);
-        assert_eq!(closest_approach_m(&path[..1], goal), 34.0f32.sqrt());
-        assert_eq!(closest_approach_m(&[], goal), f32::INFINITY);
+        let (d, step) = closest_approach(&path, goal);
+        assert!((d - 3.0).abs() < 1e-5);
+        assert_eq!(step, 1);
+        // Level with the second segment: the second step came nearest.
+        let (d, step) = closest_approach(&path, Vec2::new(16.0, 1.0));
+        assert!((d - 2.0).abs() < 1e-5);
+        assert_eq!(step, 2);
+        assert_eq!(closest_approach(&path[..1], goal), (34.0f32.sqrt(), 0));
+        assert_eq!(closest_approach(&[], goal), (f32::INFINITY, 0));
     }
 }

@@ -103,6 +103,16 @@ fn the_expert_succeeds_on_straight_in_all_four_conditions() {
                 ep.pose,
                 s.closest_to_goal_m
             );
+            // It came nearest at its last step, on the lane's centre.
+            assert!(
+                s.closest_to_goal_step == s.steps && s.lane_offset_at_closest_m < 1.0,
+                "{} pose {}: nearest at step {} of {}, {} m off the lane",
+                condition.name(),
+                ep.pose,
+                s.closest_to_goal_step,
+                s.steps,
+                s.lane_offset_at_closest_m
+            );
         }
         assert!(failures.is_empty(), "{}: {failures:?}", condition.name());
     }
