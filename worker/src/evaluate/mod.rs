@@ -11,7 +11,8 @@ use model::Bundle;
 use serde::{Deserialize, Serialize};
 use sim::benchmark::{self, BenchmarkEpisode, Condition, ConditionResult, Task};
 use sim::geom::Vec2;
-use sim::{EpisodeSummary, picture};
+use sim::measure::CollisionKind;
+use sim::{EpisodeSummary, Outcome, picture};
 use std::fmt::Write as _;
 use std::path::Path;
 use std::sync::Arc;
@@ -257,6 +258,57 @@ impl Evaluation {
             s += &r.table();
             s += "\n";
         }
+        s += &self.failures_table();
+        s
+    }
+
+    /// Markdown: every failed episode of every task and condition, by pose: how far it got,
+    /// how it ended, and how near the goal it came, at which step and how far off the lane,
+    /// so that a near miss (a car beside the goal) reads apart from a car that left the road.
+    pub fn failures_table(&self) -> String {
+        let mut s = String::from("## Failed episodes\n\n");
+        for r in &self.results {
+            let mut failed: Vec<&EpisodeRecord> = self
+                .episodes
+                .iter()
+                .filter(|x| {
+                    x.episode.task == r.task
+                        && x.episode.condition == r.condition
+                        && !x.summary.success
+                })
+                .collect();
+            if failed.is_empty() {
+                continue;
+            }
+            failed.sort_by_key(|x| (x.episode.pose, x.episode.weather.id()));
+            let _ = writeln!(s, "{} / {}", r.task.name(), r.condition.name());
+            let _ = writeln!(
+                s,
+                "| pose | weather | route m | driven m | steps | ended | nearest the goal, m | at step | off the lane there, m | return |"
+            );
+            let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
+            for x in failed {
+                let e = &x.summary;
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {:.0} | {:.0} | {} | {} | {:.1} | {} | {:.2} | {:.0} |",
+                    x.episode.pose,
+                    x.episode.weather,
+                    1000.0 * e.route_km,
+                    1000.0 * e.km_driven,
+                    e.steps,
+                    ending(e.outcome),
+                    e.closest_to_goal_m,
+                    e.closest_to_goal_step,
+                    e.lane_offset_at_closest_m,
+                    e.return_,
+                );
+            }
+            s += "\n";
+        }
+        if !self.episodes.iter().any(|x| !x.summary.success) {
+            s += "None.\n";
+        }
         s
     }
 
@@ -301,6 +353,18 @@ impl Evaluation {
     }
 }
 
+/// How an episode ended, in a word or two.
+fn ending(outcome: Option<Outcome>) -> &'static str {
+    match outcome {
+        Some(Outcome::Success) => "goal",
+        Some(Outcome::Collision(CollisionKind::Other)) => "hit the static world",
+        Some(Outcome::Collision(CollisionKind::Vehicle)) => "hit a vehicle",
+        Some(Outcome::Collision(CollisionKind::Pedestrian)) => "hit a pedestrian",
+        Some(Outcome::TimeOut) => "timed out",
+        None => "step limit",
+    }
+}
+
 /// Writes a GIF of the camera for the first episode of each task and condition, driving it
 /// again with its frames recorded (episodes are deterministic, so it is the one evaluated, as
 /// long as `drive` is the evaluation's: [`EvaluationOptions::drive_options`]).
@@ -320,4 +384,91 @@ pub fn write_gifs(
         picture::save_gif(&driven[0].frames, 5, 2, &dir.join(name))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every episode of Straight in the new weathers, where pose 7 fails in both weathers
+    /// (a collision 2.5 m beside its goal) and the rest succeed.
+    fn evaluation_failing_pose_7() -> Evaluation {
+        let episodes: Vec<EpisodeRecord> =
+            benchmark::episodes(Task::Straight, Condition::NewWeather)
+                .into_iter()
+                .map(|b| {
+                    let failed = b.pose == 7;
+                    let summary = EpisodeSummary {
+                        spec: b.spec,
+                        outcome: Some(if failed {
+                            Outcome::Collision(CollisionKind::Other)
+                        } else {
+                            Outcome::Success
+                        }),
+                        success: !failed,
+                        steps: if failed { 141 } else { 100 },
+                        time_s: 10.0,
+                        return_: if failed { -37.0 } else { 80.0 },
+                        route_km: 0.08,
+                        final_distance_km: if failed { 0.4 } else { 0.0 },
+                        km_driven: if failed { 0.09 } else { 0.08 },
+                        offroad_infractions: 0,
+                        otherlane_infractions: 0,
+                        collisions_vehicles: 0,
+                        collisions_pedestrians: 0,
+                        collisions_other: failed as usize,
+                        mean_lane_offset_m: 0.3,
+                        max_lane_offset_m: if failed { 6.0 } else { 0.5 },
+                        closest_to_goal_m: if failed { 2.5 } else { 0.4 },
+                        closest_to_goal_step: if failed { 96 } else { 100 },
+                        lane_offset_at_closest_m: if failed { 2.25 } else { 0.1 },
+                    };
+                    EpisodeRecord {
+                        episode: b,
+                        summary,
+                        trajectory: Vec::new(),
+                    }
+                })
+                .collect();
+        let pairs: Vec<_> = episodes
+            .iter()
+            .map(|x| (x.episode, x.summary.clone()))
+            .collect();
+        Evaluation {
+            results: vec![ConditionResult::from_episodes(
+                Task::Straight,
+                Condition::NewWeather,
+                &pairs,
+            )],
+            episodes,
+        }
+    }
+
+    #[test]
+    fn failures_table_lists_each_failed_episode_and_no_success() {
+        let eval = evaluation_failing_pose_7();
+        let table = eval.failures_table();
+        let rows: Vec<&str> = table.lines().filter(|l| l.starts_with("| 7 |")).collect();
+        assert_eq!(
+            rows,
+            [
+                "| 7 | WetCloudyNoon (4) | 80 | 90 | 141 | hit the static world | 2.5 | 96 | 2.25 | -37 |",
+                "| 7 | SoftRainSunset (14) | 80 | 90 | 141 | hit the static world | 2.5 | 96 | 2.25 | -37 |",
+            ],
+            "{table}"
+        );
+        let data_rows = table
+            .lines()
+            .filter(|l| l.starts_with("| ") && !l.starts_with("| pose"))
+            .count();
+        assert_eq!(data_rows, 2, "{table}");
+        assert!(eval.markdown().ends_with(&table));
+    }
+
+    #[test]
+    fn failures_table_is_empty_without_failures() {
+        let mut eval = evaluation_failing_pose_7();
+        eval.episodes.retain(|x| x.summary.success);
+        assert_eq!(eval.failures_table(), "## Failed episodes\n\nNone.\n");
+    }
 }
