@@ -62,3 +62,26 @@ for w in sorted(set(m1)|set(m2)):
     def med(v):
         s = sorted(rms(z) for z in v); return s[len(s)//2] if s else float('nan')
     print(f"| {names[w]} | {med(t1.get(w, [])):.3f} | {med(t2.get(w, [])):.3f} |")
+
+# How much of each shift the span of Town01's weather-mean differences holds (z's own units,
+# as the weather-blind subspace measures them; it does the same on [z, h]).
+def sub(a, b): return [x - y for x, y in zip(a, b)]
+def dot(a, b): return sum(x * y for x, y in zip(a, b))
+basis = []
+ws1 = sorted(m1)
+for w in ws1[1:]:
+    r = sub(m1[w], m1[ws1[0]])
+    for _ in range(2):
+        for q in basis:
+            c = dot(r, q); r = [x - c * y for x, y in zip(r, q)]
+    n = math.sqrt(dot(r, r))
+    if n > 0: basis.append([x / n for x in r])
+def share(d):
+    return sum(dot(d, q) ** 2 for q in basis) / dot(d, d)
+print(f"| Town02 weather | share of its shift from Town02 ClearNoon in Town01's weather span | of its shift from Town01 same weather |")
+for w in sorted(m2):
+    a = f"{share(sub(m2[w], m2[1])):.3f}" if w != 1 and 1 in m2 else '-'
+    b = f"{share(sub(m2[w], m1[w])):.3f}" if w in m1 else '-'
+    print(f"| {names.get(w,w)} | {a} | {b} |")
+for w in ws1[1:]:
+    print(f"Town01 {names[w]} from Town01 {names[ws1[0]]}: {share(sub(m1[w], m1[ws1[0]])):.3f} (1 by construction)")

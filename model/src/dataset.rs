@@ -368,13 +368,37 @@ impl Dataset {
 
     /// Reads shard `i` whole, checking each file's size, SHA-256 and `.npy` header.
     pub fn read_shard(&self, i: usize) -> Result<Shard> {
+        let names: Vec<&str> = self
+            .manifest
+            .arrays
+            .iter()
+            .map(|a| a.name.as_str())
+            .collect();
+        self.read_shard_arrays(i, &names)
+    }
+
+    /// Reads only the named arrays of shard `i` (a frames data set's labels without its
+    /// pictures), checked as [`Dataset::read_shard`] checks them.
+    pub fn read_shard_arrays(&self, i: usize, names: &[&str]) -> Result<Shard> {
         let entry = self
             .manifest
             .shards
             .get(i)
             .with_context(|| format!("no shard {i} in {}", self.dir.display()))?;
+        for name in names {
+            ensure!(
+                self.array(name).is_some(),
+                "{} has no array `{name}`",
+                self.dir.display()
+            );
+        }
         let mut arrays = BTreeMap::new();
-        for spec in &self.manifest.arrays {
+        for spec in self
+            .manifest
+            .arrays
+            .iter()
+            .filter(|a| names.contains(&a.name.as_str()))
+        {
             let f = &entry.files[&spec.name];
             let path = self.dir.join(&f.file);
             let bytes = std::fs::read(&path)

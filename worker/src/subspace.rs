@@ -17,6 +17,16 @@
 //! actions, from zero at each episode's start, exactly as a rollout computes it. The
 //! principal directions are those of the inputs' covariance (the mean is the bias's job).
 //!
+//! # Blind to the training weathers
+//!
+//! Each training weather shifts the mean of `[z, h]` by its own offset `d`, and a linear C
+//! answers a shift of its inputs with a steady `W d`: a steering offset that keeps the car
+//! beside its lane. Town01's fitness never asks `W d` to vanish. With the frames data set
+//! the latents came from ([`controller_subspace`]'s `weather_blind`), the differences between
+//! the weathers' mean inputs are projected out of the covariance before its principal
+//! directions are taken, so every controller in the subspace gives the same output for each
+//! training weather's mean input.
+//!
 //! # The layout
 //!
 //! For `k` directions `u_1..u_k` the subspace has `3 k + 3` orthonormal columns in C's flat
@@ -30,6 +40,7 @@ use model::controller::OUTPUTS;
 use model::dataset::Dataset;
 use model::{Bundle, fast::LstmState};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 /// The subspace and how much of the inputs' variance its directions hold.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -40,17 +51,25 @@ pub struct ControllerSubspace {
     pub explained: f64,
     /// Input frames the covariance was measured on.
     pub frames: usize,
+    /// The weathers (preset ids) whose mean inputs every controller in the subspace answers
+    /// alike: the span of their differences is left out. Empty unless weather-blind.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub blind_to_weathers: Vec<u8>,
     /// Flattened, so that the file is one `coordinator serve --subspace` reads.
     #[serde(flatten)]
     pub subspace: Subspace,
 }
 
 /// The `directions` principal directions of C's inputs along the expert's driving in
-/// `latents` (the encoded data set V and M were trained on), laid out as C's subspace.
+/// `latents` (the encoded data set V and M were trained on), laid out as C's subspace. With
+/// `weather_blind`, the frames data set `latents` was encoded from (its `weather` labels each
+/// row), the directions along which the inputs' mean differs between its weathers are
+/// removed first.
 pub fn controller_subspace(
     bundle: &Bundle,
     latents: &Dataset,
     directions: usize,
+    weather_blind: Option<&Dataset>,
 ) -> Result<ControllerSubspace> {
     let (latent, hidden) = (bundle.manifest.memory.latent, bundle.manifest.memory.hidden);
     let n = latent + hidden;
@@ -58,14 +77,45 @@ pub fn controller_subspace(
         (1..=n).contains(&directions),
         "a controller subspace needs 1 to {n} directions (latent {latent} + hidden {hidden}), not {directions}"
     );
-    let (covariance, frames) = input_covariance(bundle, latents)?;
+    let weathers = weather_blind
+        .map(|data| weather_labels(latents, data))
+        .transpose()?;
+    let inputs = input_statistics(bundle, latents, weathers.as_deref())?;
+    let frames = inputs.frames;
     ensure!(
         frames > n,
         "{} holds {frames} frames, too few to measure the covariance of {n} controller inputs",
         latents.dir.display()
     );
-    let (top, explained) = principal_directions(&covariance, n, directions)
+    let mut covariance = inputs.covariance;
+    let total = trace(&covariance, n);
+    let mut blind_to_weathers = Vec::new();
+    if let Some(data) = weather_blind {
+        ensure!(
+            inputs.weather_means.len() >= 2,
+            "a weather-blind subspace needs frames of two weathers or more; {} holds only weather {:?}",
+            data.dir.display(),
+            inputs.weather_means.keys().collect::<Vec<_>>()
+        );
+        let means: Vec<&Vec<f64>> = inputs.weather_means.values().collect();
+        let differences: Vec<Vec<f64>> = means[1..]
+            .iter()
+            .map(|m| m.iter().zip(means[0]).map(|(a, b)| a - b).collect())
+            .collect();
+        let basis = orthonormal_basis(&differences);
+        ensure!(
+            directions <= n - basis.len(),
+            "a weather-blind subspace keeps at most {} directions ({n} inputs less the {} that separate the weathers' means), not {directions}",
+            n - basis.len(),
+            basis.len()
+        );
+        project_off(&mut covariance, n, &basis);
+        blind_to_weathers = inputs.weather_means.keys().copied().collect();
+    }
+    let (top, share) = principal_directions(&covariance, n, directions)
         .context("finding the principal directions of the controller's inputs")?;
+    // The share of the inputs' own variance, not of what the projection left.
+    let explained = share * trace(&covariance, n) / total;
     let full = bundle.controller_params();
     let mut columns = Vec::with_capacity(OUTPUTS * directions + OUTPUTS);
     for r in 0..OUTPUTS {
@@ -84,13 +134,109 @@ pub fn controller_subspace(
         directions,
         explained,
         frames,
+        blind_to_weathers,
         subspace: Subspace::new(columns)?,
     })
 }
 
-/// The covariance (`n x n`, row-major) of `[z_t, h_{t-1}]` over every frame of `latents`, and
-/// the number of frames.
-fn input_covariance(bundle: &Bundle, latents: &Dataset) -> Result<(Vec<f64>, usize)> {
+/// The mean of C's inputs `[z_t, h_{t-1}]` over each weather's frames of `latents`, by preset
+/// id, with `data` the frames data set the latents were encoded from.
+pub fn mean_inputs_by_weather(
+    bundle: &Bundle,
+    latents: &Dataset,
+    data: &Dataset,
+) -> Result<BTreeMap<u8, Vec<f64>>> {
+    let weathers = weather_labels(latents, data)?;
+    Ok(input_statistics(bundle, latents, Some(&weathers))?.weather_means)
+}
+
+/// Each latent row's weather, read from the frames data set it was encoded from, shard by
+/// shard; the two must hold the same episodes in the same order.
+fn weather_labels(latents: &Dataset, data: &Dataset) -> Result<Vec<u8>> {
+    ensure!(
+        latents.shards() == data.shards(),
+        "{} has {} shards and {} has {}: the latents were not encoded from these frames",
+        latents.dir.display(),
+        latents.shards(),
+        data.dir.display(),
+        data.shards()
+    );
+    let mut labels = Vec::with_capacity(data.rows());
+    for i in 0..data.shards() {
+        let frames = data.read_shard_arrays(i, &["weather", "episode"])?;
+        let encoded = latents.read_shard_arrays(i, &["episode"])?;
+        ensure!(
+            frames.u32("episode")? == encoded.u32("episode")?,
+            "shard {i} of {} and of {} hold different episodes: the latents were not encoded from these frames",
+            latents.dir.display(),
+            data.dir.display()
+        );
+        labels.extend_from_slice(frames.u8("weather")?);
+    }
+    Ok(labels)
+}
+
+/// An orthonormal basis of the span of `vectors` (Gram-Schmidt, twice for accuracy); a vector
+/// already in the span of those before it adds nothing.
+fn orthonormal_basis(vectors: &[Vec<f64>]) -> Vec<Vec<f64>> {
+    let mut basis: Vec<Vec<f64>> = Vec::new();
+    for v in vectors {
+        let size = dot(v, v).sqrt();
+        let mut r = v.clone();
+        for _ in 0..2 {
+            for q in &basis {
+                let c = dot(&r, q);
+                r.iter_mut().zip(q).for_each(|(a, b)| *a -= c * b);
+            }
+        }
+        let left = dot(&r, &r).sqrt();
+        if size > 0.0 && left > 1e-9 * size {
+            basis.push(r.into_iter().map(|a| a / left).collect());
+        }
+    }
+    basis
+}
+
+/// Replaces the `n x n` covariance `C` by `P C P`, `P = I - sum q q'` for the orthonormal
+/// `basis`: the covariance of the inputs with their parts along the basis taken out.
+fn project_off(covariance: &mut [f64], n: usize, basis: &[Vec<f64>]) {
+    for q in basis {
+        let v: Vec<f64> = (0..n)
+            .map(|a| dot(&covariance[a * n..(a + 1) * n], q))
+            .collect();
+        let s = dot(q, &v);
+        for a in 0..n {
+            for b in 0..n {
+                covariance[a * n + b] += -q[a] * v[b] - v[a] * q[b] + s * q[a] * q[b];
+            }
+        }
+    }
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+fn trace(covariance: &[f64], n: usize) -> f64 {
+    (0..n).map(|a| covariance[a * n + a]).sum()
+}
+
+/// What [`controller_subspace`] measures of C's inputs.
+struct InputStatistics {
+    /// `n x n`, row-major, both triangles.
+    covariance: Vec<f64>,
+    frames: usize,
+    /// The mean input of each weather's frames, when the frames' weathers are given.
+    weather_means: BTreeMap<u8, Vec<f64>>,
+}
+
+/// The covariance of `[z_t, h_{t-1}]` over every frame of `latents`, and with `weathers` (one
+/// per frame, in order) each weather's mean input.
+fn input_statistics(
+    bundle: &Bundle,
+    latents: &Dataset,
+    weathers: Option<&[u8]>,
+) -> Result<InputStatistics> {
     let (latent, hidden) = (bundle.manifest.memory.latent, bundle.manifest.memory.hidden);
     let n = latent + hidden;
     let mut sum = vec![0.0f64; n];
@@ -99,6 +245,7 @@ fn input_covariance(bundle: &Bundle, latents: &Dataset) -> Result<(Vec<f64>, usi
     let mut state = LstmState::zeros(hidden);
     let mut episode = None;
     let mut frames = 0;
+    let mut by_weather: BTreeMap<u8, (Vec<f64>, usize)> = BTreeMap::new();
     for i in 0..latents.shards() {
         let shard = latents.read_shard(i)?;
         let (mu, actions, ids) = (
@@ -121,6 +268,11 @@ fn input_covariance(bundle: &Bundle, latents: &Dataset) -> Result<(Vec<f64>, usi
             for (xi, v) in x.iter_mut().zip(z.iter().chain(&state.h)) {
                 *xi = *v as f64;
             }
+            if let Some(w) = weathers.and_then(|w| w.get(frames)) {
+                let (s, count) = by_weather.entry(*w).or_insert_with(|| (vec![0.0; n], 0));
+                s.iter_mut().zip(&x).for_each(|(a, b)| *a += b);
+                *count += 1;
+            }
             for (a, &xa) in x.iter().enumerate() {
                 sum[a] += xa;
                 // The lower triangle only: the eigensolver reads no more.
@@ -142,5 +294,79 @@ fn input_covariance(bundle: &Bundle, latents: &Dataset) -> Result<(Vec<f64>, usi
             outer[b * n + a] = c;
         }
     }
-    Ok((outer, frames))
+    if let Some(w) = weathers {
+        ensure!(
+            w.len() == frames,
+            "{} holds {frames} latent rows but its frames data set labels {} with a weather",
+            latents.dir.display(),
+            w.len()
+        );
+    }
+    let weather_means = by_weather
+        .into_iter()
+        .map(|(w, (s, count))| (w, s.into_iter().map(|v| v / count as f64).collect()))
+        .collect();
+    Ok(InputStatistics {
+        covariance: outer,
+        frames,
+        weather_means,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_basis_is_orthonormal_and_drops_what_is_already_spanned() {
+        let vectors = vec![
+            vec![3.0, 0.0, 4.0],
+            vec![1.0, 1.0, 0.0],
+            vec![6.0, 0.0, 8.0], // along the first
+            vec![4.0, 1.0, 4.0], // the sum of the first two
+        ];
+        let basis = orthonormal_basis(&vectors);
+        assert_eq!(basis.len(), 2);
+        for (i, a) in basis.iter().enumerate() {
+            for (j, b) in basis.iter().enumerate() {
+                let want = if i == j { 1.0 } else { 0.0 };
+                assert!((dot(a, b) - want).abs() < 1e-12, "{basis:?}");
+            }
+        }
+        assert!(orthonormal_basis(&[vec![0.0; 3]]).is_empty());
+    }
+
+    #[test]
+    fn a_projected_covariance_has_no_variance_along_the_basis_and_keeps_the_rest() {
+        // Inputs x = (a, b, a + b) with var a = 4, var b = 1, independent.
+        let n = 3;
+        let c = vec![4.0, 0.0, 4.0, 0.0, 1.0, 1.0, 4.0, 1.0, 5.0];
+        let q = {
+            let s = 2f64.sqrt();
+            vec![1.0 / s, 0.0, 1.0 / s]
+        };
+        let mut p = c.clone();
+        project_off(&mut p, n, std::slice::from_ref(&q));
+        // Along q nothing is left, in both directions of the matrix.
+        for a in 0..n {
+            assert!(dot(&p[a * n..(a + 1) * n], &q).abs() < 1e-12, "{p:?}");
+        }
+        // Along a direction orthogonal to q the variance is the same as before.
+        let u = {
+            let s = 2f64.sqrt();
+            vec![1.0 / s, 0.0, -1.0 / s]
+        };
+        let quad = |m: &[f64], v: &[f64]| {
+            (0..n)
+                .map(|a| v[a] * dot(&m[a * n..(a + 1) * n], v))
+                .sum::<f64>()
+        };
+        assert!((quad(&p, &u) - quad(&c, &u)).abs() < 1e-12);
+        assert!(quad(&c, &q) > 1.0);
+        for a in 0..n {
+            for b in 0..n {
+                assert!((p[a * n + b] - p[b * n + a]).abs() < 1e-12);
+            }
+        }
+    }
 }

@@ -104,6 +104,11 @@ struct Cli {
     /// (default: the preset's, the whole space).
     #[arg(long, value_name = "K")]
     controller_subspace: Option<usize>,
+    /// With --controller-subspace: leave out of the subspace the directions along which C's
+    /// mean input differs between the training data's weathers, so that every controller
+    /// searched gives the same output for each training weather's mean input.
+    #[arg(long)]
+    subspace_weather_blind: bool,
     /// Each episode of the training data and the evolution puts the camera at its height
     /// times a factor in [1 - J, 1 + J], so that lanes and pavements look narrower and wider
     /// than Town01's; the benchmark keeps the camera where it is (default: the preset's; 0: off).
@@ -245,6 +250,7 @@ fn run(cli: Cli) -> Result<()> {
     if cli.controller_subspace.is_some() {
         preset.controller_subspace = cli.controller_subspace;
     }
+    preset.subspace_weather_blind |= cli.subspace_weather_blind;
     set(&mut preset.camera_height_jitter, cli.camera_height_jitter);
     set(&mut preset.material_jitter, cli.material_jitter);
     set(&mut preset.yellow_markings, cli.yellow_markings);

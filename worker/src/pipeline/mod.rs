@@ -131,6 +131,14 @@ pub fn serve_command(dir: &Path, preset: &Preset) -> Result<String> {
     Ok(commands.join("\n"))
 }
 
+fn blind(weather_blind: bool) -> &'static str {
+    if weather_blind {
+        " (weather-blind)"
+    } else {
+        ""
+    }
+}
+
 /// The run directory's file of C's search subspace (with `controller_subspace`).
 const SUBSPACE_FILE: &str = "subspace.json";
 /// A controller's file of its drive in the validation town, beside its best.json or report.
@@ -150,9 +158,14 @@ fn run_id(preset: &Preset, bundle: &Bundle, k: usize) -> String {
         ControllerInputs::ZAndH => "",
         ControllerInputs::Z => "-z",
     };
-    let subspace = preset
-        .controller_subspace
-        .map_or(String::new(), |k| format!("-s{k}"));
+    let subspace = preset.controller_subspace.map_or(String::new(), |k| {
+        let blind = if preset.subspace_weather_blind {
+            "-wb"
+        } else {
+            ""
+        };
+        format!("-s{k}{blind}")
+    });
     let base = format!("{}-{}{inputs}{subspace}", preset.name, &bundle.hash()[..12]);
     match k {
         0 => base,
@@ -219,6 +232,10 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
             preset.ensemble
         );
     }
+    ensure!(
+        !preset.subspace_weather_blind || preset.controller_subspace.is_some(),
+        "a weather-blind subspace is a controller subspace: it needs --controller-subspace K"
+    );
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let run = RunDir(dir.to_path_buf());
     let preset_path = run.path("preset.json");
@@ -408,10 +425,15 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
                 "a controller subspace is measured on C's inputs [z, h]: it needs --controller-inputs zh"
             );
             stage("subspace", &mut say, &mut |_say| {
+                let data = match preset.subspace_weather_blind {
+                    true => Some(Dataset::open(&run.path("data"))?),
+                    false => None,
+                };
                 let found = crate::subspace::controller_subspace(
                     &bundle,
                     &Dataset::open(&run.path("latents"))?,
                     k,
+                    data.as_ref(),
                 )?;
                 model::write_json(&run.path(SUBSPACE_FILE), &found)
             })?;
@@ -419,18 +441,25 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
             found.subspace.validate()?;
             ensure!(
                 found.directions == k
-                    && found.subspace.full_dimension() == preset.controller_dimension(&bundle),
-                "{} holds {} directions for {} parameters, the run asks for {k} for {}: remove it and its subspace.done to measure it again",
+                    && found.subspace.full_dimension() == preset.controller_dimension(&bundle)
+                    && found.blind_to_weathers.is_empty() != preset.subspace_weather_blind,
+                "{} holds {} directions for {} parameters{}, the run asks for {k} for {}{}: remove it and its subspace.done to measure it again",
                 run.path(SUBSPACE_FILE).display(),
                 found.directions,
                 found.subspace.full_dimension(),
-                preset.controller_dimension(&bundle)
+                blind(!found.blind_to_weathers.is_empty()),
+                preset.controller_dimension(&bundle),
+                blind(preset.subspace_weather_blind)
             );
             say(&format!(
-                "C searched in {} numbers: {k} principal directions of [z, h] per output, {:.1} % of the inputs' variance over {} Town01 frames",
+                "C searched in {} numbers: {k} principal directions of [z, h] per output, {:.1} % of the inputs' variance over {} Town01 frames{}",
                 found.subspace.search_dimension(),
                 100.0 * found.explained,
-                found.frames
+                found.frames,
+                match found.blind_to_weathers.as_slice() {
+                    [] => String::new(),
+                    w => format!(", blind to the mean inputs' differences between weathers {w:?}"),
+                }
             ));
             Some(found.subspace)
         }

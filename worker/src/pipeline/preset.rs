@@ -105,6 +105,11 @@ pub struct Preset {
     /// per output (`crate::subspace`): 3 K + 3 numbers instead of 3 (latent + hidden) + 3.
     #[serde(default)]
     pub controller_subspace: Option<usize>,
+    /// With `controller_subspace`: leave out of it the directions along which the inputs' mean
+    /// differs between the training data's weathers (`crate::subspace`, "Blind to the training
+    /// weathers"), so that C answers every training weather's mean input alike.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub subspace_weather_blind: bool,
     /// Local workers during evolution (one thread each).
     pub workers: usize,
     pub eval_tasks: Vec<Task>,
@@ -184,6 +189,7 @@ impl Preset {
             evolve_steer_noise: 0.0,
             controller_inputs: ControllerInputs::ZAndH,
             controller_subspace: None,
+            subspace_weather_blind: false,
             workers: 2,
             eval_tasks: vec![Task::Straight],
             seed: 1,
