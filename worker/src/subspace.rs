@@ -97,7 +97,7 @@ pub fn controller_subspace(
             data.dir.display(),
             inputs.weather_means.keys().collect::<Vec<_>>()
         );
-        let means: Vec<&Vec<f64>> = inputs.weather_means.values().collect();
+        let means: Vec<&Vec<f64>> = inputs.weather_means.values().map(|m| &m.input).collect();
         let differences: Vec<Vec<f64>> = means[1..]
             .iter()
             .map(|m| m.iter().zip(means[0]).map(|(a, b)| a - b).collect())
@@ -139,15 +139,46 @@ pub fn controller_subspace(
     })
 }
 
-/// The mean of C's inputs `[z_t, h_{t-1}]` over each weather's frames of `latents`, by preset
-/// id, with `data` the frames data set the latents were encoded from.
+/// What one weather's frames of a data set hold on average.
+#[derive(Clone, Debug, PartialEq)]
+pub struct WeatherMean {
+    pub frames: usize,
+    /// C's input `[z_t, h_{t-1}]`.
+    pub input: Vec<f64>,
+    /// The expert's action (steer, throttle_brake).
+    pub expert: [f64; 2],
+}
+
+/// The mean of C's inputs `[z_t, h_{t-1}]` and of the expert's actions over each weather's
+/// frames of `latents`, by preset id, with `data` the frames data set the latents were encoded
+/// from.
 pub fn mean_inputs_by_weather(
     bundle: &Bundle,
     latents: &Dataset,
     data: &Dataset,
-) -> Result<BTreeMap<u8, Vec<f64>>> {
+) -> Result<BTreeMap<u8, WeatherMean>> {
     let weathers = weather_labels(latents, data)?;
     Ok(input_statistics(bundle, latents, Some(&weathers))?.weather_means)
+}
+
+/// C's raw outputs `W m_w + b` at each weather's mean input `m_w` (as
+/// [`mean_inputs_by_weather`] measures it, and beside it): the steady part of its answer to
+/// each light, which a weather-blind subspace makes the same for every training weather.
+pub fn mean_outputs_by_weather(
+    bundle: &Bundle,
+    controller: &model::Controller,
+    latents: &Dataset,
+    data: &Dataset,
+) -> Result<BTreeMap<u8, (WeatherMean, [f32; OUTPUTS])>> {
+    let latent = bundle.manifest.memory.latent;
+    Ok(mean_inputs_by_weather(bundle, latents, data)?
+        .into_iter()
+        .map(|(w, m)| {
+            let x: Vec<f32> = m.input.iter().map(|&v| v as f32).collect();
+            let o = controller.outputs(&x[..latent], &x[latent..]);
+            (w, (m, o))
+        })
+        .collect())
 }
 
 /// Each latent row's weather, read from the frames data set it was encoded from, shard by
@@ -226,8 +257,8 @@ struct InputStatistics {
     /// `n x n`, row-major, both triangles.
     covariance: Vec<f64>,
     frames: usize,
-    /// The mean input of each weather's frames, when the frames' weathers are given.
-    weather_means: BTreeMap<u8, Vec<f64>>,
+    /// Each weather's means, when the frames' weathers are given.
+    weather_means: BTreeMap<u8, WeatherMean>,
 }
 
 /// The covariance of `[z_t, h_{t-1}]` over every frame of `latents`, and with `weathers` (one
@@ -245,7 +276,7 @@ fn input_statistics(
     let mut state = LstmState::zeros(hidden);
     let mut episode = None;
     let mut frames = 0;
-    let mut by_weather: BTreeMap<u8, (Vec<f64>, usize)> = BTreeMap::new();
+    let mut by_weather: BTreeMap<u8, WeatherMean> = BTreeMap::new();
     for i in 0..latents.shards() {
         let shard = latents.read_shard(i)?;
         let (mu, actions, ids) = (
@@ -269,9 +300,15 @@ fn input_statistics(
                 *xi = *v as f64;
             }
             if let Some(w) = weathers.and_then(|w| w.get(frames)) {
-                let (s, count) = by_weather.entry(*w).or_insert_with(|| (vec![0.0; n], 0));
-                s.iter_mut().zip(&x).for_each(|(a, b)| *a += b);
-                *count += 1;
+                let sums = by_weather.entry(*w).or_insert_with(|| WeatherMean {
+                    frames: 0,
+                    input: vec![0.0; n],
+                    expert: [0.0; 2],
+                });
+                sums.input.iter_mut().zip(&x).for_each(|(a, b)| *a += b);
+                sums.expert[0] += f64::from(actions[2 * row]);
+                sums.expert[1] += f64::from(actions[2 * row + 1]);
+                sums.frames += 1;
             }
             for (a, &xa) in x.iter().enumerate() {
                 sum[a] += xa;
@@ -304,7 +341,12 @@ fn input_statistics(
     }
     let weather_means = by_weather
         .into_iter()
-        .map(|(w, (s, count))| (w, s.into_iter().map(|v| v / count as f64).collect()))
+        .map(|(w, mut m)| {
+            let count = m.frames as f64;
+            m.input.iter_mut().for_each(|v| *v /= count);
+            m.expert = m.expert.map(|v| v / count);
+            (w, m)
+        })
         .collect();
     Ok(InputStatistics {
         covariance: outer,

@@ -363,10 +363,10 @@ fn a_pipeline_in_a_controller_subspace_evolves_there_and_hands_workers_full_cont
             .collect()
     };
     let spread = |s: &coordinator::subspace::Subspace| -> f64 {
-        let first = outputs(s, means.values().next().unwrap());
+        let first = outputs(s, &means.values().next().unwrap().input);
         means
             .values()
-            .flat_map(|m| outputs(s, m).into_iter().zip(first.clone()))
+            .flat_map(|m| outputs(s, &m.input).into_iter().zip(first.clone()))
             .map(|(a, b)| (a - b).abs())
             .fold(0.0, f64::max)
     };
@@ -376,6 +376,30 @@ fn a_pipeline_in_a_controller_subspace_evolves_there_and_hands_workers_full_cont
         spread(&blind.subspace)
     );
     assert!(spread(space) > 1e-4, "{}", spread(space));
+    // `worker mean-outputs` reports the same outputs, in f32.
+    let c = model::Controller::from_flat(
+        &blind
+            .subspace
+            .expand(&theta)
+            .iter()
+            .map(|&v| v as f32)
+            .collect::<Vec<_>>(),
+        bundle.manifest.memory.latent,
+        bundle.manifest.memory.hidden,
+    )
+    .unwrap();
+    let reported = worker::subspace::mean_outputs_by_weather(&bundle, &c, &latents, &data).unwrap();
+    assert_eq!(reported.len(), means.len());
+    for (w, (mean, o)) in &reported {
+        assert_eq!(mean, &means[w]);
+        let want = outputs(&blind.subspace, &mean.input);
+        for r in 0..3 {
+            assert!(
+                (f64::from(o[r]) - want[r]).abs() < 1e-3,
+                "{w} {o:?} {want:?}"
+            );
+        }
+    }
     let e = worker::subspace::controller_subspace(&bundle, &latents, n, Some(&data))
         .unwrap_err()
         .to_string();

@@ -126,6 +126,22 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// C's outputs at each weather's mean input [z, h] along the expert's driving in a data
+    /// set (a town's frames and their latents): the steady steering, throttle and brake it
+    /// answers each light with, before tanh and the sigmoids.
+    MeanOutputs {
+        #[arg(long)]
+        bundle: PathBuf,
+        /// best.json from an evolution, or an ensemble's average (`worker average`).
+        #[arg(long)]
+        controller: PathBuf,
+        /// The frames' latents (`model encode --out`).
+        #[arg(long)]
+        latents: PathBuf,
+        /// The frames data set the latents were encoded from (`model collect --out`).
+        #[arg(long)]
+        data: PathBuf,
+    },
     /// Average several evolutions' controllers (best.json files of one bundle) into one: C is
     /// linear on the shared [z, h], so this averages the members' decisions.
     Average {
@@ -303,6 +319,43 @@ fn run(cli: Cli) -> Result<()> {
             if let Some(out) = out {
                 model::write_json(&out, &v)?;
                 println!("wrote {}", out.display());
+            }
+            Ok(())
+        }
+        Command::MeanOutputs {
+            bundle,
+            controller,
+            latents,
+            data,
+        } => {
+            let bundle = Bundle::load(&bundle)?;
+            let m = &bundle.manifest.memory;
+            let c = model::Controller::from_flat(
+                &worker::controller::read_parameters(&controller, &bundle.hash())?,
+                m.latent,
+                m.hidden,
+            )?;
+            let outputs = worker::subspace::mean_outputs_by_weather(
+                &bundle,
+                &c,
+                &model::dataset::Dataset::open(&latents)?,
+                &model::dataset::Dataset::open(&data)?,
+            )?;
+            println!(
+                "| weather | frames | steer o_0 (tanh) | the expert's mean steer | throttle o_1 | brake o_2 |"
+            );
+            println!("|---|---|---|---|---|---|");
+            for (w, (mean, o)) in outputs {
+                let name = sim::Weather::from_id(w).map_or("?", |w| w.name());
+                println!(
+                    "| {name} ({w}) | {} | {:.3} ({:.3}) | {:.3} | {:.3} | {:.3} |",
+                    mean.frames,
+                    o[0],
+                    o[0].tanh(),
+                    mean.expert[0],
+                    o[1],
+                    o[2]
+                );
             }
             Ok(())
         }
