@@ -331,7 +331,7 @@ fn run(cli: Cli) -> Result<()> {
             let bundle = Bundle::load(&bundle)?;
             let m = &bundle.manifest.memory;
             let c = model::Controller::from_flat(
-                &worker::controller::read_parameters(&controller, &bundle.hash())?,
+                &worker::controller::read_parameters(&controller, bundle.hash())?,
                 m.latent,
                 m.hidden,
             )?;
