@@ -146,6 +146,22 @@ fn count_frame(drawn: &[f32], classes: &[u8], target: VaeTarget) -> Counts {
     n
 }
 
+/// Scores one frame: `drawn` is V's output for it (`side x side x 3` in [0, 1]), `classes` the
+/// simulator's class ids of its pixels.
+pub fn score_frame(drawn: &[f32], classes: &[u8], target: VaeTarget) -> Result<SegScore> {
+    ensure!(
+        target != VaeTarget::Frame,
+        "a V that draws the frame draws no classes to score: name the segmentation target it was trained on"
+    );
+    ensure!(
+        drawn.len() == classes.len() * 3,
+        "{} drawn values for {} pixels",
+        drawn.len(),
+        classes.len()
+    );
+    Ok(count_frame(drawn, classes, target).score(None))
+}
+
 /// Scores V on every frame of `data` (which must hold segmentations), per weather and over all,
 /// for a V trained to draw `target`.
 pub fn score_segmentation(

@@ -183,6 +183,19 @@ impl Vae {
         Ok(h)
     }
 
+    /// [`Vae::decode`] on latents held as plain numbers: `z` is `n` rows of the latent size,
+    /// the result `n` pictures of `side x side x 3` values in (0, 1), row-major.
+    pub fn decode_rows(&self, z: &[f32]) -> Result<Vec<f32>> {
+        let l = self.config.latent;
+        anyhow::ensure!(
+            l > 0 && z.len().is_multiple_of(l),
+            "{} latent values are not whole rows of {l}",
+            z.len()
+        );
+        let z = Tensor::from_slice(z, (z.len() / l, l), &Device::Cpu)?;
+        Ok(self.decode(&z)?.flatten_all()?.to_vec1()?)
+    }
+
     /// The loss of paper eq. 4 on a batch, with World Models' free bits: the KL term is
     /// `max(kl, kl_tolerance * latent)`, so that it stops pulling once it is small enough.
     /// With `rng`, z is sampled by the reparameterisation trick; without, z = mu (evaluation).

@@ -229,6 +229,13 @@ struct Episode {
     rng: rand_chacha::ChaCha8Rng,
 }
 
+impl Episode {
+    /// What draws this step's rain streaks: a frame is a pure function of the moment it shows.
+    fn rain_seed(&self) -> u64 {
+        self.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ self.m.step as u64
+    }
+}
+
 pub struct Env {
     cfg: EnvConfig,
     town: Arc<Town>,
@@ -446,7 +453,7 @@ impl Env {
             return;
         };
         ep.traffic.actors(&mut self.actors);
-        let noise = ep.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ ep.m.step as u64;
+        let noise = ep.rain_seed();
         r.render(
             &self.town,
             &self.look,
@@ -456,6 +463,29 @@ impl Env {
             &mut self.frame,
             self.seg.as_mut(),
         );
+    }
+
+    /// The camera's view of this very moment in another weather: the same pose, traffic and
+    /// rain seed, drawn in `weather`'s light, the episode left as it is. A frame is a pure
+    /// function of what it shows, so this tells what the light alone changes in it.
+    /// `None` when no camera is mounted or no episode has started.
+    pub fn view_in(&mut self, weather: Weather) -> Option<Frame> {
+        let (Some(r), Some(ep)) = (self.renderer.as_mut(), self.ep.as_ref()) else {
+            return None;
+        };
+        ep.traffic.actors(&mut self.actors);
+        let noise = ep.rain_seed();
+        let mut frame = Frame::new(self.frame.width, self.frame.height);
+        r.render(
+            &self.town,
+            &weather.look(),
+            ep.m.pose,
+            &self.actors,
+            noise,
+            &mut frame,
+            None,
+        );
+        Some(frame)
     }
 
     /// Advances the episode by one 0.1 s step.

@@ -583,3 +583,39 @@ fn driving_blind_straight_ahead_fails_most_straight_episodes() {
         "{successes}/25 reached the goal without steering"
     );
 }
+
+#[test]
+fn a_view_in_another_weather_shows_the_same_moment_in_its_light() {
+    let mut env = Env::new(EnvConfig {
+        weather: Weather::CLEAR_SUNSET,
+        ..camera(48)
+    })
+    .unwrap();
+    assert!(env.view_in(Weather::CLEAR_NOON).is_none(), "no episode yet");
+    env.reset(spec(Task::NavigationDynamic, TownId::Town02, 4), 9)
+        .unwrap();
+    let mut expert = Expert::new(NoiseConfig::DATA, 9);
+    for _ in 0..30 {
+        let a = expert.act(&env).applied;
+        env.step(a).unwrap();
+    }
+    let before = (env.frame().rgb.clone(), *env.measurements().unwrap());
+    // In its own weather the view is the frame the episode shows, rain streaks and all.
+    assert_eq!(env.view_in(Weather::CLEAR_SUNSET).unwrap().rgb, before.0);
+    let noon = env.view_in(Weather::CLEAR_NOON).unwrap();
+    assert_ne!(noon.rgb, before.0, "the light changes the picture");
+    // The same moment in the same light, twice; and the episode did not move.
+    assert_eq!(env.view_in(Weather::CLEAR_NOON).unwrap().rgb, noon.rgb);
+    assert_eq!(env.frame().rgb, before.0);
+    assert_eq!(*env.measurements().unwrap(), before.1);
+    // Without a camera there is nothing to view.
+    let mut blind = Env::new(EnvConfig {
+        camera: None,
+        ..EnvConfig::default()
+    })
+    .unwrap();
+    blind
+        .reset(spec(Task::Straight, TownId::Town01, 0), 1)
+        .unwrap();
+    assert!(blind.view_in(Weather::CLEAR_NOON).is_none());
+}

@@ -10,6 +10,7 @@ pub mod fitness;
 pub mod pipeline;
 pub mod rollout;
 pub mod subspace;
+pub mod trace;
 pub mod validation;
 
 pub use evaluator::DrivingEvaluator;

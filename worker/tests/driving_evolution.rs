@@ -566,3 +566,114 @@ async fn a_spread_evaluation_whose_local_workers_fail_says_why_instead_of_waitin
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_traced_episode_is_the_one_evaluated_and_its_twin_is_only_seen() {
+    use sim::Weather;
+    use worker::trace::{TraceOptions, select_episodes, summary_table, trace};
+    let dir = temp("trace");
+    let bundle = tiny_bundle(&dir.join("bundle"), 2);
+    let params = steering_controller(bundle.controller_params());
+    let episodes = select_episodes(
+        Task::Straight,
+        Condition::NewTown,
+        Some(Weather::CLEAR_SUNSET),
+        &[3, 13],
+    )
+    .unwrap();
+    assert_eq!(episodes.iter().map(|e| e.pose).collect::<Vec<_>>(), [3, 13]);
+    let plans: Vec<worker::EpisodePlan> = episodes
+        .iter()
+        .map(|e| worker::EpisodePlan {
+            town: e.condition.town(),
+            weather: e.weather,
+            spec: e.spec,
+            seed: e.seed,
+            town_variant: 0,
+        })
+        .collect();
+    let refs = vec![params.as_slice(); plans.len()];
+    let evaluated = worker::rollout::drive(
+        &bundle,
+        &refs,
+        &plans,
+        worker::rollout::DriveOptions::benchmark(),
+        &[],
+    )
+    .unwrap();
+    let vae = model::Vae::load(&bundle.dir).unwrap();
+    let target = model::train_vae::VaeTarget::Segmentation;
+    let seen_at_noon = TraceOptions {
+        twin: Some(Weather::CLEAR_NOON),
+        drawing: Some((&vae, target)),
+        picture_every: 25,
+    };
+    for (e, driven) in episodes.iter().zip(&evaluated) {
+        let t = trace(&bundle, &params, e, &seen_at_noon).unwrap();
+        // Drawing, scoring and the twin view change nothing of the episode.
+        assert_eq!(t.summary, driven.summary, "pose {}", e.pose);
+        assert_eq!(t.steps.len() as u32, t.summary.steps);
+        let positions: Vec<(f32, f32)> = t.steps.iter().map(|s| (s.x, s.y)).collect();
+        let driven_positions: Vec<(f32, f32)> = driven.trajectory[..positions.len()]
+            .iter()
+            .map(|p| (p.x, p.y))
+            .collect();
+        assert_eq!(positions, driven_positions);
+        // The noon light moves z and, through it, C's steer somewhere along the way.
+        assert!(t.steps.iter().all(|s| s.twin_z_rms.unwrap() >= 0.0));
+        assert!(t.steps.iter().any(|s| s.twin_z_rms.unwrap() > 0.0));
+        assert!(t.steps.iter().any(|s| s.twin_steer.unwrap() != s.steer));
+        for s in &t.steps {
+            for iou in [s.road_iou.unwrap(), s.twin_road_iou.unwrap()] {
+                assert!((0.0..=1.0).contains(&iou), "road IoU {iou}");
+            }
+        }
+        // Seen in its own light, the twin is the frame: the same z, the same steer.
+        let own = TraceOptions {
+            twin: Some(Weather::CLEAR_SUNSET),
+            drawing: None,
+            picture_every: 0,
+        };
+        let same = trace(&bundle, &params, e, &own).unwrap();
+        assert!(
+            same.steps
+                .iter()
+                .all(|s| s.twin_steer == Some(s.steer) && s.twin_z_rms == Some(0.0))
+        );
+        // Files: a CSV row per step, the stretches, and a strip of 5 rows of 64 px tiles.
+        let out = dir.join(t.dir_name());
+        t.write(&out, 20).unwrap();
+        let csv = std::fs::read_to_string(out.join("trace.csv")).unwrap();
+        assert_eq!(csv.lines().count(), t.steps.len() + 1);
+        let strip = image_size(&out.join("strip.png"));
+        let columns = t.steps.len().div_ceil(25) as u32;
+        assert_eq!(strip, (columns * 66 + 2, 5 * 66 + 2));
+        let table = summary_table(std::slice::from_ref(&t));
+        assert!(table.contains(&t.dir_name()), "{table}");
+    }
+    let bad_weather = select_episodes(
+        Task::Straight,
+        Condition::NewWeather,
+        Some(Weather::CLEAR_NOON),
+        &[],
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        bad_weather.contains("is driven in WetCloudyNoon, SoftRainSunset"),
+        "{bad_weather}"
+    );
+    let bad_pose = select_episodes(Task::Straight, Condition::NewTown, None, &[25])
+        .unwrap_err()
+        .to_string();
+    assert!(bad_pose.contains("pose 25 is not one of"), "{bad_pose}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Width and height of a PNG, from its header.
+fn image_size(path: &Path) -> (u32, u32) {
+    let bytes = std::fs::read(path).unwrap();
+    let be = |at: usize| u32::from_be_bytes(bytes[at..at + 4].try_into().unwrap());
+    assert_eq!(&bytes[1..4], b"PNG");
+    (be(16), be(20))
+}

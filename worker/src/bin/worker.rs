@@ -142,6 +142,44 @@ enum Command {
         #[arg(long)]
         data: PathBuf,
     },
+    /// Follow benchmark episodes step by step: the car's place in its lane, C's steer beside
+    /// the expert's, V's score on each frame and, with --twin, C's steer had the same moment
+    /// been seen in another weather. Writes trace.csv, stretches.md and strip.png per episode.
+    Trace {
+        #[arg(long)]
+        bundle: PathBuf,
+        /// best.json from an evolution, or an ensemble's average (`worker average`).
+        #[arg(long)]
+        controller: PathBuf,
+        #[arg(long, default_value = "straight")]
+        task: Task,
+        #[arg(long)]
+        condition: Condition,
+        /// One of the condition's weathers (id or name); default: each of them.
+        #[arg(long)]
+        weather: Option<sim::Weather>,
+        /// Poses to follow (default: all of the task's).
+        #[arg(long, value_delimiter = ',')]
+        poses: Vec<usize>,
+        /// Also see each moment in this weather (id or name), without driving on it.
+        #[arg(long)]
+        twin: Option<sim::Weather>,
+        /// The target V was trained to draw (`segmentation`, `road` or `surface`): scores its
+        /// drawing of each frame against the simulator's and adds it to the pictures.
+        #[arg(long)]
+        vae_target: Option<model::train_vae::VaeTarget>,
+        /// Keep the pictures of every N-th step for strip.png (0: no pictures).
+        #[arg(long, default_value_t = 10)]
+        every: usize,
+        /// Steps per row of stretches.md.
+        #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u32).range(1..))]
+        stretch: u32,
+        /// Episodes followed at once.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Average several evolutions' controllers (best.json files of one bundle) into one: C is
     /// linear on the shared [z, h], so this averages the members' decisions.
     Average {
@@ -357,6 +395,62 @@ fn run(cli: Cli) -> Result<()> {
                     o[2]
                 );
             }
+            Ok(())
+        }
+        Command::Trace {
+            bundle,
+            controller,
+            task,
+            condition,
+            weather,
+            poses,
+            twin,
+            vae_target,
+            every,
+            stretch,
+            threads,
+            out,
+        } => {
+            let (bundle, params) = load_controller(&bundle, &controller)?;
+            let vae = match vae_target {
+                Some(_) => Some(model::Vae::load(&bundle.dir).with_context(|| {
+                    format!("loading V from {} to draw with", bundle.dir.display())
+                })?),
+                None => None,
+            };
+            let opts = worker::trace::TraceOptions {
+                twin,
+                drawing: vae.as_ref().zip(vae_target),
+                picture_every: every,
+            };
+            let episodes = worker::trace::select_episodes(task, condition, weather, &poses)?;
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads.max(1))
+                .build()
+                .context("starting the tracing threads")?;
+            let traces: Vec<worker::trace::Trace> = pool.install(|| {
+                use rayon::prelude::*;
+                episodes
+                    .par_iter()
+                    .map(|e| worker::trace::trace(&bundle, &params, e, &opts))
+                    .collect::<Result<_>>()
+            })?;
+            for t in &traces {
+                t.write(&out.join(t.dir_name()), stretch as usize)?;
+            }
+            let table = worker::trace::summary_table(&traces);
+            std::fs::create_dir_all(&out)
+                .and_then(|_| std::fs::write(out.join("summary.md"), &table))
+                .with_context(|| format!("writing {}", out.join("summary.md").display()))?;
+            print!("{table}");
+            if let [only] = traces.as_slice() {
+                print!("\n{}", only.table(stretch as usize));
+            }
+            println!(
+                "wrote {} episodes' traces under {}",
+                traces.len(),
+                out.display()
+            );
             Ok(())
         }
         Command::Average {

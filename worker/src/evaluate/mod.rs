@@ -354,7 +354,7 @@ impl Evaluation {
 }
 
 /// How an episode ended, in a word or two.
-fn ending(outcome: Option<Outcome>) -> &'static str {
+pub(crate) fn ending(outcome: Option<Outcome>) -> &'static str {
     match outcome {
         Some(Outcome::Success) => "goal",
         Some(Outcome::Collision(CollisionKind::Other)) => "hit the static world",
