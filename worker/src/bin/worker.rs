@@ -55,11 +55,8 @@ enum Command {
     },
     /// Evaluate a controller on the CoRL2017 benchmark and write the paper's tables.
     Evaluate {
-        #[arg(long)]
-        bundle: PathBuf,
-        /// best.json from an evolution, or an ensemble's average (`worker average`).
-        #[arg(long)]
-        controller: PathBuf,
+        #[command(flatten)]
+        files: ControllerFiles,
         /// Tasks to evaluate (default: straight).
         #[arg(long, value_delimiter = ',', default_value = "straight")]
         tasks: Vec<Task>,
@@ -104,11 +101,8 @@ enum Command {
     /// Drive a controller in restyled copies of Town01 that no training run drives in, in the
     /// training weathers: a validation town for choosing among evolutions without Town02.
     Validate {
-        #[arg(long)]
-        bundle: PathBuf,
-        /// best.json from an evolution, or an ensemble's average.
-        #[arg(long)]
-        controller: PathBuf,
+        #[command(flatten)]
+        files: ControllerFiles,
         /// Task whose poses are driven (default: straight).
         #[arg(long, default_value = "straight")]
         task: Task,
@@ -130,11 +124,8 @@ enum Command {
     /// set (a town's frames and their latents): the steady steering, throttle and brake it
     /// answers each light with, before tanh and the sigmoids.
     MeanOutputs {
-        #[arg(long)]
-        bundle: PathBuf,
-        /// best.json from an evolution, or an ensemble's average (`worker average`).
-        #[arg(long)]
-        controller: PathBuf,
+        #[command(flatten)]
+        files: ControllerFiles,
         /// The frames' latents (`model encode --out`).
         #[arg(long)]
         latents: PathBuf,
@@ -146,11 +137,8 @@ enum Command {
     /// the expert's, V's score on each frame and, with --twin, C's steer had the same moment
     /// been seen in another weather. Writes trace.csv, stretches.md and strip.png per episode.
     Trace {
-        #[arg(long)]
-        bundle: PathBuf,
-        /// best.json from an evolution, or an ensemble's average (`worker average`).
-        #[arg(long)]
-        controller: PathBuf,
+        #[command(flatten)]
+        files: ControllerFiles,
         #[arg(long, default_value = "straight")]
         task: Task,
         #[arg(long)]
@@ -261,8 +249,7 @@ fn run(cli: Cli) -> Result<()> {
             })
         }
         Command::Evaluate {
-            bundle: bundle_dir,
-            controller,
+            files,
             tasks,
             conditions,
             threads,
@@ -277,7 +264,7 @@ fn run(cli: Cli) -> Result<()> {
             material_jitter,
             out,
         } => {
-            let (bundle, params) = load_controller(&bundle_dir, &controller)?;
+            let (bundle, params) = files.load()?;
             let conditions = if conditions.is_empty() {
                 Condition::ALL.to_vec()
             } else {
@@ -305,7 +292,7 @@ fn run(cli: Cli) -> Result<()> {
                             &token_env,
                             token_file.as_deref(),
                         )?,
-                        bundle: Some(bundle_dir.clone()),
+                        bundle: Some(files.bundle.clone()),
                         tls: tls_cert.zip(tls_key).map(|(cert_pem, key_pem)| {
                             coordinator::service::ServerTls { cert_pem, key_pem }
                         }),
@@ -336,15 +323,14 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Validate {
-            bundle,
-            controller,
+            files,
             task,
             copies,
             other_weather_copies,
             threads,
             out,
         } => {
-            let (bundle, params) = load_controller(&bundle, &controller)?;
+            let (bundle, params) = files.load()?;
             let opts = ValidationOptions {
                 task,
                 copies,
@@ -361,18 +347,13 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::MeanOutputs {
-            bundle,
-            controller,
+            files,
             latents,
             data,
         } => {
-            let bundle = Bundle::load(&bundle)?;
+            let (bundle, params) = files.load()?;
             let m = &bundle.manifest.memory;
-            let c = model::Controller::from_flat(
-                &worker::controller::read_parameters(&controller, bundle.hash())?,
-                m.latent,
-                m.hidden,
-            )?;
+            let c = model::Controller::from_flat(&params, m.latent, m.hidden)?;
             let outputs = worker::subspace::mean_outputs_by_weather(
                 &bundle,
                 &c,
@@ -398,8 +379,7 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Trace {
-            bundle,
-            controller,
+            files,
             task,
             condition,
             weather,
@@ -411,7 +391,7 @@ fn run(cli: Cli) -> Result<()> {
             threads,
             out,
         } => {
-            let (bundle, params) = load_controller(&bundle, &controller)?;
+            let (bundle, params) = files.load()?;
             let vae = match vae_target {
                 Some(_) => Some(model::Vae::load(&bundle.dir).with_context(|| {
                     format!("loading V from {} to draw with", bundle.dir.display())
@@ -502,15 +482,24 @@ fn run(cli: Cli) -> Result<()> {
     }
 }
 
-/// The frozen bundle at `bundle_dir` and the parameters of the controller file at
-/// `controller`, refused when the file names another bundle.
-fn load_controller(
-    bundle_dir: &std::path::Path,
-    controller: &std::path::Path,
-) -> Result<(Arc<Bundle>, Vec<f32>)> {
-    let bundle = Arc::new(Bundle::load(bundle_dir)?);
-    let params = worker::controller::read_parameters(controller, bundle.hash())?;
-    Ok((bundle, params))
+/// A frozen bundle and a controller of it: what every command that drives one controller reads.
+#[derive(clap::Args)]
+struct ControllerFiles {
+    /// The frozen V + M bundle's directory.
+    #[arg(long)]
+    bundle: PathBuf,
+    /// best.json from an evolution, or an ensemble's average (`worker average`).
+    #[arg(long)]
+    controller: PathBuf,
+}
+
+impl ControllerFiles {
+    /// The bundle and the controller's parameters, refused when the file names another bundle.
+    fn load(&self) -> Result<(Arc<Bundle>, Vec<f32>)> {
+        let bundle = Arc::new(Bundle::load(&self.bundle)?);
+        let params = worker::controller::read_parameters(&self.controller, bundle.hash())?;
+        Ok((bundle, params))
+    }
 }
 
 /// Sizes rayon's global pool, which the model's encoder runs its batches on.
