@@ -441,7 +441,8 @@ impl Trace {
 
 /// One row per traced episode: how it ended, when the car left its lane, and over the 2 s
 /// before that (the whole episode if it never did) how much the light alone moved C's steer,
-/// how far C's steer was from the expert's, and how well V drew the road in each light.
+/// how far C's steer was from the expert's, and how well V drew the road in each light; then
+/// the means of those over the failed episodes' approaches and over the successful episodes.
 pub fn summary_table(traces: &[Trace]) -> String {
     let twin = traces
         .iter()
@@ -473,6 +474,30 @@ pub fn summary_table(traces: &[Trace]) -> String {
             s.mean_steer - s.mean_expert_steer,
             o64(s.mean_road_iou),
             o64(s.mean_twin_road_iou),
+        );
+    }
+    for (label, success) in [("failed", false), ("successful", true)] {
+        let of: Vec<Stretch> = traces
+            .iter()
+            .filter(|tr| tr.summary.success == success)
+            .map(|tr| Stretch::of(tr.approach()))
+            .collect();
+        if of.is_empty() {
+            continue;
+        }
+        let n = of.len() as f64;
+        let mean = |f: &dyn Fn(&Stretch) -> Option<f64>| -> Option<f64> {
+            let v: Option<Vec<f64>> = of.iter().map(f).collect();
+            v.map(|v| v.iter().sum::<f64>() / n)
+        };
+        let _ = writeln!(
+            t,
+            "| mean of the {} {label} | | | | | {} | {:+.3} | {} | {} |",
+            of.len(),
+            o64(mean(&|s| s.mean_abs_twin_steer_change.map(f64::from))),
+            mean(&|s| Some(f64::from(s.mean_steer - s.mean_expert_steer))).unwrap_or(0.0),
+            o64(mean(&|s| s.mean_road_iou)),
+            o64(mean(&|s| s.mean_twin_road_iou)),
         );
     }
     t
