@@ -48,12 +48,18 @@ pub struct TraceStep {
     pub throttle_brake: f32,
     /// The expert's own steer in this state (no noise), for reference.
     pub expert_steer: f32,
-    /// V's road IoU on this frame (with `drawing`).
+    /// V's drawing of this frame scored against the simulator's segmentation (with `drawing`).
     pub road_iou: Option<f64>,
+    pub marking_iou: Option<f64>,
+    /// Of the pavement's pixels, those V drew as road: a kerb V does not draw is one C cannot
+    /// keep its distance from.
+    pub pavement_as_road: Option<f64>,
     /// C's steer on the twin view's z with the same LSTM state (with `twin`).
     pub twin_steer: Option<f32>,
-    /// V's road IoU on the twin view, against the same segmentation (with both).
+    /// The same scores of V's drawing of the twin view, against the same segmentation.
     pub twin_road_iou: Option<f64>,
+    pub twin_marking_iou: Option<f64>,
+    pub twin_pavement_as_road: Option<f64>,
     /// Root mean square over z's dimensions of z minus the twin view's z.
     pub twin_z_rms: Option<f32>,
 }
@@ -131,7 +137,7 @@ pub fn trace(
             (sq / l as f32).sqrt()
         });
         let keep = opts.picture_every > 0 && (m.step as usize).is_multiple_of(opts.picture_every);
-        let (mut road_iou, mut twin_road_iou) = (None, None);
+        let (mut seen, mut twin_seen) = (Drawing::default(), Drawing::default());
         let mut tiles = vec![env.frame().clone()];
         if let Some((vae, target)) = opts.drawing {
             let seg = env
@@ -139,9 +145,9 @@ pub fn trace(
                 .context("the segmentation camera is on")?;
             let drawn = vae.decode_rows(&z)?;
             let plane = side * side * 3;
-            road_iou = Some(score_frame(&drawn[..plane], &seg.classes, target)?.road_iou);
+            seen = Drawing::scored(&drawn[..plane], &seg.classes, target)?;
             if twin_view.is_some() {
-                twin_road_iou = Some(score_frame(&drawn[plane..], &seg.classes, target)?.road_iou);
+                twin_seen = Drawing::scored(&drawn[plane..], &seg.classes, target)?;
             }
             if keep {
                 tiles.push(picture_of(&drawn[..plane], side));
@@ -171,9 +177,13 @@ pub fn trace(
             steer: a.steer,
             throttle_brake: a.throttle_brake,
             expert_steer,
-            road_iou,
+            road_iou: seen.road_iou,
+            marking_iou: seen.marking_iou,
+            pavement_as_road: seen.pavement_as_road,
             twin_steer,
-            twin_road_iou,
+            twin_road_iou: twin_seen.road_iou,
+            twin_marking_iou: twin_seen.marking_iou,
+            twin_pavement_as_road: twin_seen.pavement_as_road,
             twin_z_rms,
         });
         bundle
@@ -189,6 +199,31 @@ pub fn trace(
         steps,
         pictures,
     })
+}
+
+/// How well V drew one frame (all `None`: not scored).
+#[derive(Default)]
+struct Drawing {
+    road_iou: Option<f64>,
+    marking_iou: Option<f64>,
+    pavement_as_road: Option<f64>,
+}
+
+impl Drawing {
+    fn scored(drawn: &[f32], classes: &[u8], target: VaeTarget) -> Result<Drawing> {
+        let score = score_frame(drawn, classes, target)?;
+        let pavement = classes
+            .iter()
+            .filter(|&&c| c == sim::SegClass::Sidewalk as u8)
+            .count();
+        // false_road counts shares of all pixels; this is a share of the pavement's.
+        let as_road = score.false_road[sim::SegClass::Sidewalk as usize] * classes.len() as f64;
+        Ok(Drawing {
+            road_iou: Some(score.road_iou),
+            marking_iou: score.marking_iou,
+            pavement_as_road: (pavement > 0).then(|| as_road / pavement as f64),
+        })
+    }
 }
 
 /// V's output (values in (0, 1)) as a frame.
@@ -222,6 +257,9 @@ pub struct Stretch {
     pub mean_abs_twin_steer_change: Option<f32>,
     pub mean_road_iou: Option<f64>,
     pub mean_twin_road_iou: Option<f64>,
+    /// Over the steps whose frame shows pavement.
+    pub mean_pavement_as_road: Option<f64>,
+    pub mean_twin_pavement_as_road: Option<f64>,
 }
 
 impl Stretch {
@@ -232,6 +270,11 @@ impl Stretch {
             let v: Option<Vec<f64>> = steps.iter().map(f).collect();
             v.filter(|v| !v.is_empty())
                 .map(|v| v.iter().sum::<f64>() / v.len() as f64)
+        };
+        // Not every frame shows pavement: the mean of those that do.
+        let mean_some = |f: &dyn Fn(&TraceStep) -> Option<f64>| -> Option<f64> {
+            let v: Vec<f64> = steps.iter().filter_map(f).collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
         };
         let twin = |f: &dyn Fn(&TraceStep, f32) -> f32| -> Option<f32> {
             let v: Option<Vec<f32>> = steps
@@ -251,6 +294,8 @@ impl Stretch {
             mean_abs_twin_steer_change: twin(&|s, t| (s.steer - t).abs()),
             mean_road_iou: mean_opt(&|s| s.road_iou),
             mean_twin_road_iou: mean_opt(&|s| s.twin_road_iou),
+            mean_pavement_as_road: mean_some(&|s| s.pavement_as_road),
+            mean_twin_pavement_as_road: mean_some(&|s| s.twin_pavement_as_road),
         }
     }
 }
@@ -267,14 +312,14 @@ impl Trace {
             .twin
             .map_or_else(|| "twin".to_string(), |w| w.name().to_string());
         let mut t = format!(
-            "| steps | mean abs lane offset, m | C's steer | expert's steer | C's steer in {twin} | abs change | V's road IoU | in {twin} |\n|---|---|---|---|---|---|---|---|\n"
+            "| steps | mean abs lane offset, m | C's steer | expert's steer | C's steer in {twin} | abs change | V's road IoU | in {twin} | pavement V drew as road | in {twin} |\n|---|---|---|---|---|---|---|---|---|---|\n"
         );
         let f32s = |v: Option<f32>| v.map_or_else(|| "-".to_string(), |v| format!("{v:+.3}"));
         let f64s = |v: Option<f64>| v.map_or_else(|| "-".to_string(), |v| format!("{v:.3}"));
         for s in self.stretches(len) {
             let _ = writeln!(
                 t,
-                "| {}-{} | {:.2} | {:+.3} | {:+.3} | {} | {} | {} | {} |",
+                "| {}-{} | {:.2} | {:+.3} | {:+.3} | {} | {} | {} | {} | {} | {} |",
                 s.from_step,
                 s.to_step,
                 s.mean_abs_lane_offset_m,
@@ -285,6 +330,8 @@ impl Trace {
                     .map_or_else(|| "-".to_string(), |v| format!("{v:.3}")),
                 f64s(s.mean_road_iou),
                 f64s(s.mean_twin_road_iou),
+                f64s(s.mean_pavement_as_road),
+                f64s(s.mean_twin_pavement_as_road),
             );
         }
         t
@@ -293,13 +340,13 @@ impl Trace {
     /// Every step as CSV, one row per step.
     pub fn csv(&self) -> String {
         let mut t = String::from(
-            "step,x,y,speed_kmh,route_progress_m,lane_offset_m,heading_error_rad,offroad,otherlane,steer,throttle_brake,expert_steer,road_iou,twin_steer,twin_road_iou,twin_z_rms\n",
+            "step,x,y,speed_kmh,route_progress_m,lane_offset_m,heading_error_rad,offroad,otherlane,steer,throttle_brake,expert_steer,road_iou,marking_iou,pavement_as_road,twin_steer,twin_road_iou,twin_marking_iou,twin_pavement_as_road,twin_z_rms\n",
         );
         let o = |v: Option<f64>| v.map_or_else(String::new, |v| format!("{v:.4}"));
         for s in &self.steps {
             let _ = writeln!(
                 t,
-                "{},{:.3},{:.3},{:.2},{:.2},{:.3},{:.4},{:.3},{:.3},{:.4},{:.4},{:.4},{},{},{},{}",
+                "{},{:.3},{:.3},{:.2},{:.2},{:.3},{:.4},{:.3},{:.3},{:.4},{:.4},{:.4},{},{},{},{},{},{},{},{}",
                 s.step,
                 s.x,
                 s.y,
@@ -313,8 +360,12 @@ impl Trace {
                 s.throttle_brake,
                 s.expert_steer,
                 o(s.road_iou),
+                o(s.marking_iou),
+                o(s.pavement_as_road),
                 o(s.twin_steer.map(f64::from)),
                 o(s.twin_road_iou),
+                o(s.twin_marking_iou),
+                o(s.twin_pavement_as_road),
                 o(s.twin_z_rms.map(f64::from)),
             );
         }
@@ -449,7 +500,7 @@ pub fn summary_table(traces: &[Trace]) -> String {
         .find_map(|t| t.twin)
         .map_or_else(|| "twin".to_string(), |w| w.name().to_string());
     let mut t = format!(
-        "| episode | ended | steps | left its lane at step | over | mean abs change of C's steer in {twin} | mean C's steer minus the expert's | V's road IoU | in {twin} |\n|---|---|---|---|---|---|---|---|---|\n"
+        "| episode | ended | steps | left its lane at step | over | mean abs change of C's steer in {twin} | mean C's steer minus the expert's | V's road IoU | in {twin} | pavement V drew as road | in {twin} |\n|---|---|---|---|---|---|---|---|---|---|---|\n"
     );
     let o3 = |v: Option<f32>| v.map_or_else(|| "-".to_string(), |v| format!("{v:.3}"));
     let o64 = |v: Option<f64>| v.map_or_else(|| "-".to_string(), |v| format!("{v:.3}"));
@@ -458,7 +509,7 @@ pub fn summary_table(traces: &[Trace]) -> String {
         let s = Stretch::of(approach);
         let _ = writeln!(
             t,
-            "| {} | {} | {} | {} | steps {}-{} | {} | {:+.3} | {} | {} |",
+            "| {} | {} | {} | {} | steps {}-{} | {} | {:+.3} | {} | {} | {} | {} |",
             tr.dir_name(),
             if tr.summary.success {
                 "success"
@@ -474,6 +525,8 @@ pub fn summary_table(traces: &[Trace]) -> String {
             s.mean_steer - s.mean_expert_steer,
             o64(s.mean_road_iou),
             o64(s.mean_twin_road_iou),
+            o64(s.mean_pavement_as_road),
+            o64(s.mean_twin_pavement_as_road),
         );
     }
     for (label, success) in [("failed", false), ("successful", true)] {
@@ -490,14 +543,20 @@ pub fn summary_table(traces: &[Trace]) -> String {
             let v: Option<Vec<f64>> = of.iter().map(f).collect();
             v.map(|v| v.iter().sum::<f64>() / n)
         };
+        let mean_some = |f: &dyn Fn(&Stretch) -> Option<f64>| -> Option<f64> {
+            let v: Vec<f64> = of.iter().filter_map(f).collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        };
         let _ = writeln!(
             t,
-            "| mean of the {} {label} | | | | | {} | {:+.3} | {} | {} |",
+            "| mean of the {} {label} | | | | | {} | {:+.3} | {} | {} | {} | {} |",
             of.len(),
             o64(mean(&|s| s.mean_abs_twin_steer_change.map(f64::from))),
             mean(&|s| Some(f64::from(s.mean_steer - s.mean_expert_steer))).unwrap_or(0.0),
             o64(mean(&|s| s.mean_road_iou)),
             o64(mean(&|s| s.mean_twin_road_iou)),
+            o64(mean_some(&|s| s.mean_pavement_as_road)),
+            o64(mean_some(&|s| s.mean_twin_pavement_as_road)),
         );
     }
     t
@@ -523,8 +582,12 @@ mod tests {
             throttle_brake: 0.5,
             expert_steer: 0.0,
             road_iou: Some(0.9),
+            marking_iou: Some(0.5),
+            pavement_as_road: (step % 2 == 0).then_some(0.25),
             twin_steer: Some(twin_steer),
             twin_road_iou: Some(0.8),
+            twin_marking_iou: Some(0.6),
+            twin_pavement_as_road: None,
             twin_z_rms: Some(0.1),
         }
     }
@@ -564,11 +627,21 @@ mod tests {
         let s = Stretch::of(approach);
         assert!((s.mean_abs_twin_steer_change.unwrap() - 0.055).abs() < 1e-6);
         assert!((s.mean_road_iou.unwrap() - 0.9).abs() < 1e-12);
-        let table = summary_table(&[t]);
+        assert!(s.mean_twin_pavement_as_road.is_none());
+        assert!((s.mean_pavement_as_road.unwrap() - 0.25).abs() < 1e-12);
+        let table = summary_table(std::slice::from_ref(&t));
         assert!(
-            table.contains("| 31 | steps 11-30 | 0.055 | +0.200 | 0.900 | 0.800 |"),
+            table.contains("| 31 | steps 11-30 | 0.055 | +0.200 | 0.900 | 0.800 | 0.250 | - |"),
             "{table}"
         );
+        // The episode never started, so it counts as a failure in the means.
+        assert!(
+            table.contains(
+                "| mean of the 1 failed | | | | | 0.055 | +0.200 | 0.900 | 0.800 | 0.250 | - |"
+            ),
+            "{table}"
+        );
+        assert!(!table.contains("successful"), "{table}");
         // A car that keeps its lane is looked at whole.
         let kept = trace_of((0..30).map(|i| step(i, 0.3, 0.0, 0.0)).collect());
         assert_eq!(kept.departure(), None);

@@ -624,9 +624,23 @@ fn a_traced_episode_is_the_one_evaluated_and_its_twin_is_only_seen() {
         assert!(t.steps.iter().any(|s| s.twin_z_rms.unwrap() > 0.0));
         assert!(t.steps.iter().any(|s| s.twin_steer.unwrap() != s.steer));
         for s in &t.steps {
-            for iou in [s.road_iou.unwrap(), s.twin_road_iou.unwrap()] {
-                assert!((0.0..=1.0).contains(&iou), "road IoU {iou}");
+            for share in [
+                s.road_iou,
+                s.twin_road_iou,
+                s.marking_iou,
+                s.twin_marking_iou,
+            ]
+            .into_iter()
+            .map(Option::unwrap)
+            .chain(s.pavement_as_road)
+            .chain(s.twin_pavement_as_road)
+            {
+                assert!((0.0..=1.0).contains(&share), "a score of {share}");
             }
+            assert_eq!(
+                s.pavement_as_road.is_some(),
+                s.twin_pavement_as_road.is_some()
+            );
         }
         // Seen in its own light, the twin is the frame: the same z, the same steer.
         let own = TraceOptions {
