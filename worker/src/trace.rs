@@ -583,7 +583,7 @@ mod tests {
             expert_steer: 0.0,
             road_iou: Some(0.9),
             marking_iou: Some(0.5),
-            pavement_as_road: (step % 2 == 0).then_some(0.25),
+            pavement_as_road: step.is_multiple_of(2).then_some(0.25),
             twin_steer: Some(twin_steer),
             twin_road_iou: Some(0.8),
             twin_marking_iou: Some(0.6),
