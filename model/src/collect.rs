@@ -31,6 +31,9 @@ pub struct CollectOptions {
     /// The probability that an episode paints each kind of lane marking yellow
     /// ([`EnvConfig::yellow_markings`]; 0: off).
     pub yellow_markings: f32,
+    /// How far, at most, each episode draws the pavement's colour towards the asphalt's
+    /// ([`EnvConfig::pavement_blend`]; 0: off).
+    pub pavement_blend: f32,
     /// Restyled copies of the town ([`sim::town::TownStyle::restyled`]) that the episodes
     /// drive in besides the town itself, each episode in one drawn from its seed (0: the town
     /// only).
@@ -56,6 +59,7 @@ impl Default for CollectOptions {
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
             yellow_markings: 0.0,
+            pavement_blend: 0.0,
             town_variants: 0,
             seed: 0,
         }
@@ -94,6 +98,7 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
         camera_height_jitter: opts.camera_height_jitter,
         material_jitter: opts.material_jitter,
         yellow_markings: opts.yellow_markings,
+        pavement_blend: opts.pavement_blend,
         town_variant,
         ..Default::default()
     };
@@ -101,7 +106,7 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
     // town's own starts now, so that a bad option is reported before anything is written.
     let mut envs: Vec<Option<Env>> = (0..=opts.town_variants).map(|_| None).collect();
     envs[0] = Some(Env::new(env_config(0)).context("starting the simulator")?);
-    let attrs = serde_json::json!({
+    let mut attrs = serde_json::json!({
         "image_size": opts.image_size,
         "town": opts.town.to_string(),
         "weathers": opts.weathers.iter().map(|w| w.id()).collect::<Vec<_>>(),
@@ -116,6 +121,10 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
         "traffic": { "vehicles": opts.traffic.vehicles, "pedestrians": opts.traffic.pedestrians },
         "seed": opts.seed,
     });
+    // Named only when on, so that the data sets of before it read as they did.
+    if opts.pavement_blend > 0.0 {
+        attrs["pavement_blend"] = opts.pavement_blend.into();
+    }
     let mut writer = DatasetWriter::create(
         out,
         KIND_FRAMES,

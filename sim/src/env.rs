@@ -63,6 +63,13 @@ pub struct EnvConfig {
     /// lines draws yellow ones as asphalt, so z holds no line to keep a lane by. 0: off.
     #[serde(default)]
     pub yellow_markings: f32,
+    /// Pavement in the asphalt's colour: each episode draws the pavement's colour a share `u`
+    /// of the way towards the asphalt's, `u` drawn from the episode's seed in [0, B] (before
+    /// the material jitter's gains; the kerb stone is left as it is). Town01's grey pavement
+    /// stands far brighter than its dark asphalt, Town02's red paving barely brighter than its
+    /// light asphalt, and in a low sun barely at all: a V that only saw the first finds the
+    /// kerb by its brightness and loses it in the second. 0: off.
+    pub pavement_blend: f32,
     /// Which restyled copy of the town to drive in ([`crate::town::TownStyle::restyled`]: its
     /// widths, buildings and markings redrawn; 0: the town itself). Spawn points, and so
     /// episode specs, are the copy's own.
@@ -85,6 +92,7 @@ impl Default for EnvConfig {
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
             yellow_markings: 0.0,
+            pavement_blend: 0.0,
             town_variant: 0,
         }
     }
@@ -262,6 +270,12 @@ impl Env {
                 value: cfg.material_jitter,
             });
         }
+        if !(0.0..=1.0).contains(&cfg.pavement_blend) {
+            return Err(SimError::BadProbability {
+                what: "pavement blend towards the asphalt",
+                value: cfg.pavement_blend,
+            });
+        }
         if !(0.0..=1.0).contains(&cfg.yellow_markings) {
             return Err(SimError::BadProbability {
                 what: "yellow lane markings",
@@ -362,15 +376,20 @@ impl Env {
         Ok(())
     }
 
-    /// Draws this episode's material gains ([`EnvConfig::material_jitter`]) and yellow paint
-    /// ([`EnvConfig::yellow_markings`]), each from a stream of its own, so that turning one on
-    /// leaves the other's draws as they were.
+    /// Draws this episode's material gains ([`EnvConfig::material_jitter`]), yellow paint
+    /// ([`EnvConfig::yellow_markings`]) and pavement colour ([`EnvConfig::pavement_blend`]),
+    /// each from a stream of its own, so that turning one on leaves the others' draws as they
+    /// were.
     fn dress_town(&mut self, seed: u64) {
-        let (j, yellow) = (self.cfg.material_jitter, self.cfg.yellow_markings);
+        let (j, yellow, blend) = (
+            self.cfg.material_jitter,
+            self.cfg.yellow_markings,
+            self.cfg.pavement_blend,
+        );
         let Some(renderer) = self.renderer.as_mut() else {
             return;
         };
-        if j == 0.0 && yellow == 0.0 {
+        if j == 0.0 && yellow == 0.0 && blend == 0.0 {
             return;
         }
         use crate::town::Surface;
@@ -395,6 +414,16 @@ impl Env {
                     gains[line as usize][1] *= g;
                     gains[line as usize][2] *= b;
                 }
+            }
+        }
+        if blend > 0.0 {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x9a7e_b1e0_0000_0000);
+            let u = rng.random_range(0.0..=blend);
+            let st = &self.town.style;
+            for k in 0..3 {
+                let (pave, asphalt) =
+                    (f32::from(st.sidewalk[k]).max(1.0), f32::from(st.asphalt[k]));
+                gains[Surface::Sidewalk as usize][k] *= ((1.0 - u) * pave + u * asphalt) / pave;
             }
         }
         renderer.set_material_gains(gains);

@@ -619,3 +619,74 @@ fn a_view_in_another_weather_shows_the_same_moment_in_its_light() {
         .unwrap();
     assert!(blind.view_in(Weather::CLEAR_NOON).is_none());
 }
+
+#[test]
+fn the_pavement_blend_draws_only_the_pavement_nearer_the_asphalt() {
+    let env = |blend: f32| {
+        Env::new(EnvConfig {
+            pavement_blend: blend,
+            weather: Weather::CLEAR_NOON,
+            segmentation: true,
+            ..camera(64)
+        })
+        .unwrap()
+    };
+    let ep = spec(Task::Straight, TownId::Town01, 2);
+    let (road, pavement) = (sim::SegClass::Road as u8, sim::SegClass::Sidewalk as u8);
+    let (mut plain, mut blended, mut again) = (env(0.0), env(1.0), env(1.0));
+    let mut gaps = Vec::new();
+    for seed in 0..8 {
+        plain.reset(ep, seed).unwrap();
+        blended.reset(ep, seed).unwrap();
+        again.reset(ep, seed).unwrap();
+        assert_eq!(blended.frame().rgb, again.frame().rgb, "seed {seed}");
+        let classes = &plain.segmentation().unwrap().classes;
+        assert_eq!(classes, &blended.segmentation().unwrap().classes);
+        let (p, b) = (&plain.frame().rgb, &blended.frame().rgb);
+        // Mean brightness of the road and of the pavement, in each drawing.
+        let mean = |f: &[u8], class: u8| {
+            let px: Vec<f64> = classes
+                .iter()
+                .enumerate()
+                .filter(|&(_, &c)| c == class)
+                .map(|(i, _)| {
+                    f[3 * i..3 * i + 3]
+                        .iter()
+                        .map(|&v| f64::from(v))
+                        .sum::<f64>()
+                        / 3.0
+                })
+                .collect();
+            px.iter().sum::<f64>() / px.len().max(1) as f64
+        };
+        for (i, &c) in classes.iter().enumerate() {
+            if c != pavement {
+                assert_eq!(
+                    p[3 * i..3 * i + 3],
+                    b[3 * i..3 * i + 3],
+                    "seed {seed}: pixel {i}"
+                );
+            }
+        }
+        assert_eq!(mean(p, road), mean(b, road));
+        gaps.push((
+            mean(p, pavement) - mean(p, road),
+            mean(b, pavement) - mean(b, road),
+        ));
+    }
+    // Town01's pavement stands well above its asphalt; blended, never further and mostly much
+    // nearer (u is uniform in [0, 1], the kerb stone keeps its colour).
+    assert!(
+        gaps.iter().all(|&(p, b)| p > 40.0 && b <= p + 1e-9),
+        "{gaps:?}"
+    );
+    assert!(
+        gaps.iter().filter(|&&(p, b)| b < 0.6 * p).count() >= 3,
+        "{gaps:?}"
+    );
+    let err = refused(EnvConfig {
+        pavement_blend: 1.5,
+        ..camera(32)
+    });
+    assert!(err.contains("got 1.5"), "{err}");
+}

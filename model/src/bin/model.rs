@@ -58,6 +58,10 @@ enum Command {
         /// Each episode paints each kind of lane marking yellow with probability P.
         #[arg(long, value_name = "P", default_value_t = 0.0)]
         yellow_markings: f32,
+        /// Each episode draws the pavement's colour a share in [0, B] of the way towards the
+        /// asphalt's (the kerb stone left as it is), so that V finds the kerb in low contrast.
+        #[arg(long, value_name = "B", default_value_t = 0.0)]
+        pavement_blend: f32,
         /// Drive in N restyled copies of the town besides the town itself (other lane,
         /// pavement and kerb widths, buildings and markings), each episode in one of them.
         #[arg(long, value_name = "N", default_value_t = 0)]
@@ -239,6 +243,7 @@ fn run(cli: Cli) -> Result<()> {
             camera_height_jitter,
             material_jitter,
             yellow_markings,
+            pavement_blend,
             town_variants,
             seed,
         } => {
@@ -254,6 +259,7 @@ fn run(cli: Cli) -> Result<()> {
                 camera_height_jitter,
                 material_jitter,
                 yellow_markings,
+                pavement_blend,
                 town_variants,
                 seed,
                 ..CollectOptions::default()

@@ -124,6 +124,11 @@ struct Cli {
     /// (default: the preset's; 0: off).
     #[arg(long, value_name = "P", value_parser = probability)]
     yellow_markings: Option<f32>,
+    /// Each episode of the training data draws the pavement's colour a share in [0, B] of the
+    /// way towards the asphalt's (the kerb stone left as it is), so that V finds the kerb
+    /// where it is barely brighter than the road (default: the preset's; 0: off).
+    #[arg(long, value_name = "B", value_parser = probability)]
+    pavement_blend: Option<f32>,
     /// The training data also drives in N restyled copies of Town01 (other lane, pavement and
     /// kerb widths, buildings and markings, at most 32), each episode in one of them, so that V
     /// learns what a road is rather than how wide Town01's are (default: the preset's; 0: off).
@@ -254,6 +259,7 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.camera_height_jitter, cli.camera_height_jitter);
     set(&mut preset.material_jitter, cli.material_jitter);
     set(&mut preset.yellow_markings, cli.yellow_markings);
+    set(&mut preset.pavement_blend, cli.pavement_blend);
     set(&mut preset.town_variants, cli.town_variants);
     set(&mut preset.evolve_town_variants, cli.evolve_town_variants);
     set(

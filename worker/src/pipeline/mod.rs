@@ -322,6 +322,7 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
             camera_height_jitter: preset.camera_height_jitter,
             material_jitter: preset.material_jitter,
             yellow_markings: preset.yellow_markings,
+            pavement_blend: preset.pavement_blend,
             town_variants: preset.town_variants,
             seed: preset.seed,
             ..CollectOptions::default()

@@ -82,6 +82,11 @@ pub struct Preset {
     /// yellow (`sim::EnvConfig::yellow_markings`): V learns lines in either paint.
     #[serde(default)]
     pub yellow_markings: f32,
+    /// How far, at most, each episode of the training data draws the pavement's colour towards
+    /// the asphalt's (`sim::EnvConfig::pavement_blend`): V learns to find the kerb where the
+    /// pavement is barely brighter than the road. Written to preset.json only when on.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub pavement_blend: f32,
     /// Restyled copies of Town01 that the training data also drives in
     /// (`CollectOptions::town_variants`): V learns roads of other widths and markings.
     #[serde(default)]
@@ -118,6 +123,10 @@ pub struct Preset {
 
 fn one() -> usize {
     1
+}
+
+fn is_zero(v: &f32) -> bool {
+    *v == 0.0
 }
 
 /// What C reads ([`model::controller`]'s two layouts).
@@ -183,6 +192,7 @@ impl Preset {
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
             yellow_markings: 0.0,
+            pavement_blend: 0.0,
             town_variants: 0,
             evolve_town_variants: 0,
             evolve_material_jitter: 0.0,
@@ -320,5 +330,26 @@ impl Preset {
             steer_noise: self.evolve_steer_noise,
             ..DrivingConfig::default()
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_pavement_blend_is_written_only_when_on_and_read_back() {
+        let plain = serde_json::to_value(Preset::paper()).unwrap();
+        assert!(plain.get("pavement_blend").is_none(), "{plain}");
+        let back: Preset = serde_json::from_value(plain).unwrap();
+        assert_eq!(back.pavement_blend, 0.0);
+        let blended = Preset {
+            pavement_blend: 0.9,
+            ..Preset::paper()
+        };
+        let json = serde_json::to_value(&blended).unwrap();
+        assert_eq!(json["pavement_blend"], serde_json::json!(0.9f32));
+        let back: Preset = serde_json::from_value(json).unwrap();
+        assert_eq!(back.pavement_blend, 0.9);
     }
 }
