@@ -420,10 +420,11 @@ impl Env {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x9a7e_b1e0_0000_0000);
             let u = rng.random_range(0.0..=blend);
             let st = &self.town.style;
-            for k in 0..3 {
-                let (pave, asphalt) =
-                    (f32::from(st.sidewalk[k]).max(1.0), f32::from(st.asphalt[k]));
-                gains[Surface::Sidewalk as usize][k] *= ((1.0 - u) * pave + u * asphalt) / pave;
+            let pavement = &mut gains[Surface::Sidewalk as usize];
+            for ((gain, &pave), &asphalt) in pavement.iter_mut().zip(&st.sidewalk).zip(&st.asphalt)
+            {
+                let (pave, asphalt) = (f32::from(pave).max(1.0), f32::from(asphalt));
+                *gain *= ((1.0 - u) * pave + u * asphalt) / pave;
             }
         }
         renderer.set_material_gains(gains);

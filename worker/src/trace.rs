@@ -490,6 +490,41 @@ impl Trace {
     }
 }
 
+/// The correlation of C's steer with the expert's, and of C's steer on the twin view with the
+/// expert's, over every step of `traces` with the car's centre within [`DEPARTURE_M`] of its
+/// lane's centre: how much of the road's bends C follows at all (`None`: no such steps, or
+/// no twin).
+pub fn steer_agreement(traces: &[Trace]) -> (Option<f64>, Option<f64>) {
+    let steps: Vec<&TraceStep> = traces
+        .iter()
+        .flat_map(|t| &t.steps)
+        .filter(|s| s.lane_offset_m.abs() <= DEPARTURE_M)
+        .collect();
+    let expert: Vec<f64> = steps.iter().map(|s| f64::from(s.expert_steer)).collect();
+    let own: Vec<f64> = steps.iter().map(|s| f64::from(s.steer)).collect();
+    let twin: Option<Vec<f64>> = steps.iter().map(|s| s.twin_steer.map(f64::from)).collect();
+    (
+        correlation(&expert, &own),
+        twin.and_then(|t| correlation(&expert, &t)),
+    )
+}
+
+/// Pearson's correlation (`None` for fewer than two points or a constant series).
+fn correlation(x: &[f64], y: &[f64]) -> Option<f64> {
+    let n = x.len() as f64;
+    if x.len() < 2 || x.len() != y.len() {
+        return None;
+    }
+    let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
+    let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
+    for (a, b) in x.iter().zip(y) {
+        sxy += (a - mx) * (b - my);
+        sxx += (a - mx).powi(2);
+        syy += (b - my).powi(2);
+    }
+    (sxx > 0.0 && syy > 0.0).then(|| sxy / (sxx * syy).sqrt())
+}
+
 /// One row per traced episode: how it ended, when the car left its lane, and over the 2 s
 /// before that (the whole episode if it never did) how much the light alone moved C's steer,
 /// how far C's steer was from the expert's, and how well V drew the road in each light; then
@@ -529,6 +564,14 @@ pub fn summary_table(traces: &[Trace]) -> String {
             o64(s.mean_twin_pavement_as_road),
         );
     }
+    let (own, seen_twin) = steer_agreement(traces);
+    let r = |v: Option<f64>| v.map_or_else(|| "-".to_string(), |v| format!("{v:.3}"));
+    let _ = writeln!(
+        t,
+        "\nCorrelation of C's steer with the expert's over every step in the lane: {} (in {twin}: {})\n",
+        r(own),
+        r(seen_twin)
+    );
     for (label, success) in [("failed", false), ("successful", true)] {
         let of: Vec<Stretch> = traces
             .iter()
@@ -608,6 +651,28 @@ mod tests {
             steps,
             pictures: Vec::new(),
         }
+    }
+
+    #[test]
+    fn the_steer_agreement_counts_only_the_steps_in_the_lane() {
+        // C steers as the expert does while in the lane and against it once off the road;
+        // seen in the twin light it steers at random-looking constants.
+        let steps: Vec<TraceStep> = (0..40)
+            .map(|i| {
+                let expert = ((i % 7) as f32 - 3.0) * 0.1;
+                let off = i >= 30;
+                let mut s = step(i, if off { 3.0 } else { 0.2 }, 0.0, 0.0);
+                s.expert_steer = expert;
+                s.steer = if off { -expert } else { 2.0 * expert + 0.1 };
+                s.twin_steer = Some(if i % 2 == 0 { 0.3 } else { -0.3 });
+                s
+            })
+            .collect();
+        let (own, twin) = steer_agreement(&[trace_of(steps)]);
+        assert!((own.unwrap() - 1.0).abs() < 1e-9, "{own:?}");
+        assert!(twin.unwrap().abs() < 0.5, "{twin:?}");
+        assert_eq!(correlation(&[1.0, 1.0, 1.0], &[0.0, 1.0, 2.0]), None);
+        assert_eq!(correlation(&[1.0], &[2.0]), None);
     }
 
     #[test]
