@@ -1,0 +1,158 @@
+//! Evolving C in one process: an in-process coordinator and local driving workers over gRPC,
+//! and what the evolutions' drift says of the result.
+
+use super::Preset;
+use crate::controller::BestController;
+use crate::evaluator::spawn_local_workers;
+use anyhow::{Context, Result};
+use coordinator::client::ConnectOptions;
+use coordinator::cmaes::Drift;
+use coordinator::subspace::Subspace;
+use coordinator::{
+    Coordinator, Direction, Options, RunConfig, Selection, ServiceConfig, StopCriteria,
+};
+use model::Bundle;
+use std::path::Path;
+use std::sync::Arc;
+
+/// Below this `moved / blind`, the selected part of the mean's move is shorter than its drift.
+const DRIFT_WARNING_RATIO: f64 = std::f64::consts::SQRT_2;
+
+/// The average's drift beside its members' (every evolution starts at the origin).
+pub(super) fn say_ensemble_drift(
+    members: &[(String, BestController)],
+    average: &[f64],
+    say: &mut impl FnMut(&str),
+) {
+    let Some(drifts) = members
+        .iter()
+        .map(|(_, m)| m.drift)
+        .collect::<Option<Vec<_>>>()
+    else {
+        return;
+    };
+    let moved = average.iter().map(|a| a * a).sum::<f64>().sqrt();
+    say(&format!(
+        "average of {} evolutions: {}",
+        members.len(),
+        Drift::of_average(&drifts, moved)
+    ));
+}
+
+/// Evolves C: an in-process coordinator on 127.0.0.1 and `preset.workers` local driving
+/// workers, over real gRPC, in `subspace` when there is one. Resumes from
+/// `evo/checkpoint.json` when one is there.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn evolve(
+    evo: &Path,
+    bundle_dir: &Path,
+    bundle: Arc<Bundle>,
+    preset: &Preset,
+    subspace: Option<Subspace>,
+    run_id: &str,
+    seed: u64,
+    say: &mut dyn FnMut(&str),
+) -> Result<BestController> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    let dimension = subspace
+        .as_ref()
+        .map_or(preset.controller_dimension(&bundle), |s| {
+            s.search_dimension()
+        });
+    let service = ServiceConfig {
+        listen: "127.0.0.1:0".parse()?,
+        bundle: Some(bundle_dir.to_path_buf()),
+        checkpoint: Some(evo.join("checkpoint.json")),
+        history: Some(evo.join("history.jsonl")),
+        plot: Some(evo.join("fitness.png")),
+        ..ServiceConfig::default()
+    };
+    let run = RunConfig {
+        run_id: run_id.to_string(),
+        objective: preset.driving().objective(),
+        episodes_per_candidate: preset.episodes_per_candidate,
+        episode_seed: seed,
+        x0: vec![0.0; dimension],
+        sigma0: preset.sigma0,
+        cma: Options {
+            population: Some(preset.population),
+            selection: if preset.paper_selection {
+                Selection::PAPER
+            } else {
+                Selection::Standard
+            },
+            direction: Direction::Maximize,
+            separable: preset.separable,
+            seed,
+            stop: StopCriteria {
+                max_generations: Some(preset.generations),
+                ..StopCriteria::default()
+            },
+            ..Options::default()
+        },
+        subspace,
+    };
+    let bundle_sha = coordinator::service::bundle::hash_path(bundle_dir)?;
+    let summary = rt.block_on(async {
+        let checkpoint = evo.join("checkpoint.json");
+        let coord = if checkpoint.exists() {
+            Coordinator::resume(&checkpoint, service.clone()).await?
+        } else {
+            Coordinator::start(run, service.clone()).await?
+        };
+        let connect = ConnectOptions::new(coord.url());
+        let workers = spawn_local_workers(&connect, &bundle_sha, &bundle, preset.workers.max(1));
+        // A resumed run's status has no figures for the generation it restored: say where it
+        // resumed instead of printing them as NaN.
+        let mut last = coord.status().generation;
+        if last > 0 {
+            say(&format!("  resumed after generation {last}"));
+        }
+        loop {
+            tokio::select! {
+                _ = coord.finished() => break,
+                _ = tokio::time::sleep(std::time::Duration::from_secs(5)) => {
+                    let s = coord.status();
+                    if s.generation != last {
+                        last = s.generation;
+                        eprintln!("  generation {} best {:.1} mean {:.1} sigma {:.3} ({:.1} evaluations/s)",
+                            s.generation, s.best_fitness, s.mean_fitness, s.sigma, s.evaluations_per_second);
+                    }
+                }
+            }
+        }
+        let summary = coord.wait().await?;
+        for w in workers {
+            w.abort();
+        }
+        anyhow::Ok(summary)
+    })?;
+    let (best_sample, fitness) = summary
+        .best
+        .context("the evolution evaluated no candidate")?;
+    say(&format!(
+        "evolution ended after {} generations ({}): best return {fitness:.1}",
+        summary.generations,
+        summary.termination.name()
+    ));
+    let drift = summary.state.drift();
+    say(&format!("  {drift}"));
+    if drift.ratio() < DRIFT_WARNING_RATIO {
+        // A thousand weights scored on a few episodes per candidate: what the training runs
+        // did not select steers at random in another town or weather.
+        say(
+            "  more of C's move is drift than selection: a larger --population (more samples \
+                 per step) or --ensemble K (an average of K seeds) shrinks the drift",
+        );
+    }
+    Ok(BestController {
+        parameters: summary.mean,
+        fitness,
+        best_sample,
+        generations: summary.generations,
+        bundle_hash: bundle.hash().to_string(),
+        drift: Some(drift),
+    })
+}

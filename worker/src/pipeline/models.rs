@@ -1,0 +1,143 @@
+//! The model stages: collect expert driving, train V, encode the data set, train M, and freeze
+//! V and M into the bundle the evolution and the workers load.
+
+use super::Preset;
+use super::run_dir::{Stages, fresh};
+use anyhow::{Result, ensure};
+use model::collect::{CollectOptions, collect, frames_for_hours};
+use model::dataset::Dataset;
+use model::train_memory::{MemoryTrainOptions, train_memory};
+use model::train_vae::{VaeTrainOptions, train_vae};
+use model::{Bundle, Memory, MemoryConfig, Vae, VaeConfig};
+use sim::{TownId, Weather};
+use std::path::Path;
+
+/// Runs (or skips, where done) every stage up to the frozen bundle in the run directory.
+pub(super) fn train_models(
+    stages: &mut Stages,
+    preset: &Preset,
+    say: &mut dyn FnMut(&str),
+) -> Result<()> {
+    let run = stages.dir();
+    let vae_config = VaeConfig {
+        image_size: preset.image_size,
+        latent: preset.latent,
+        channels: preset.channels,
+        exposure: preset.vae_exposure,
+    };
+    stages.run("collect", say, &mut |_say| {
+        let frames = frames_for_hours(preset.data_hours);
+        let opts = CollectOptions {
+            frames,
+            image_size: preset.image_size,
+            // At least ten shards, so that a validation split and shuffling across shards work.
+            shard_rows: (frames / 10).clamp(50, 1000),
+            camera_height_jitter: preset.camera_height_jitter,
+            material_jitter: preset.material_jitter,
+            yellow_markings: preset.yellow_markings,
+            pavement_blend: preset.pavement_blend,
+            town_variants: preset.town_variants,
+            seed: preset.seed,
+            ..CollectOptions::default()
+        };
+        fresh(&run.path("data"))?;
+        collect(&run.path("data"), &opts)?;
+        let heldout = CollectOptions {
+            town: TownId::Town02,
+            weathers: Weather::TEST.to_vec(),
+            frames: 400,
+            image_size: preset.image_size,
+            shard_rows: 400,
+            seed: preset.seed + 1,
+            ..CollectOptions::default()
+        };
+        fresh(&run.path("heldout"))?;
+        collect(&run.path("heldout"), &heldout).map(|_| ())
+    })?;
+    stages.run("train-vae", say, &mut |_say| {
+        let opts = VaeTrainOptions {
+            epochs: preset.vae_epochs,
+            batch: preset.vae_batch,
+            seed: preset.seed,
+            colour_jitter: preset.vae_colour_jitter,
+            target: preset.vae_target,
+            ..VaeTrainOptions::default()
+        };
+        let resume = run.path("vae").exists();
+        train_vae(
+            &Dataset::open(&run.path("data"))?,
+            &run.path("vae"),
+            &vae_config,
+            &opts,
+            resume,
+        )
+        .map(|_| ())
+    })?;
+    stages.run("encode", say, &mut |_say| {
+        fresh(&run.path("latents"))?;
+        let vae = Vae::load(&run.path("vae"))?;
+        model::encode::encode_dataset(
+            &vae,
+            &Dataset::open(&run.path("data"))?,
+            &run.path("latents"),
+            64,
+        )
+        .map(|_| ())
+    })?;
+    stages.run("train-memory", say, &mut |_say| {
+        let config = MemoryConfig {
+            latent: preset.latent,
+            action: 2,
+            hidden: preset.hidden,
+        };
+        let opts = MemoryTrainOptions {
+            epochs: preset.memory_epochs,
+            seq: preset.memory_seq,
+            seed: preset.seed,
+            ..MemoryTrainOptions::default()
+        };
+        let resume = run.path("memory").exists();
+        train_memory(
+            &Dataset::open(&run.path("latents"))?,
+            &run.path("memory"),
+            &config,
+            &opts,
+            resume,
+        )
+        .map(|_| ())
+    })?;
+    stages.run("bundle", say, &mut |_say| {
+        fresh(&run.path("bundle"))?;
+        let vae = Vae::load(&run.path("vae"))?;
+        let hash = Bundle::write(
+            &run.path("bundle"),
+            &vae,
+            &Memory::load(&run.path("memory"))?,
+        )?;
+        // Read it back as a worker will, checking every file against the hash just written.
+        Bundle::load_expecting(&run.path("bundle"), &hash)?;
+        let pics = run.path("report");
+        std::fs::create_dir_all(&pics)?;
+        let groups = [
+            pick(&run.path("data"), &vae_config, 8)?,
+            pick(&run.path("heldout"), &vae_config, 8)?,
+        ];
+        model::picture::reconstruction_grid(&vae, &groups, &pics.join("reconstructions.png"))?;
+        Ok(())
+    })?;
+    Ok(())
+}
+
+/// `n` frames spread over a data set, for the reconstruction picture.
+fn pick(dir: &Path, config: &VaeConfig, n: usize) -> Result<Vec<Vec<u8>>> {
+    let data = Dataset::open(dir)?;
+    model::train_vae::check_frames(&data, config)?;
+    let shard = data.read_shard(0)?;
+    let frames = shard.u8("frames")?;
+    let fb = config.frame_bytes();
+    let rows = frames.len() / fb;
+    ensure!(rows > 0, "{} holds no frames", dir.display());
+    Ok((0..n)
+        .map(|i| frames[(i * rows / n) * fb..(i * rows / n + 1) * fb].to_vec())
+        .collect())
+}
