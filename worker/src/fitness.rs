@@ -42,6 +42,11 @@ pub struct DrivingConfig {
     /// to drive on what V makes of surfaces in colours the benchmark's Town01 never has.
     #[serde(default)]
     pub material_jitter: f32,
+    /// How far at most each episode draws the pavement towards the asphalt's colour
+    /// ([`sim::EnvConfig::pavement_blend`]): C is chosen on what V makes of kerbs as faint as
+    /// a new town's in a low sun.
+    #[serde(default)]
+    pub pavement_blend: f32,
     /// Restyled copies of the town ([`sim::town::TownStyle::restyled`]) that the episodes
     /// drive in besides the town itself, each episode in one drawn from its seed, on the
     /// copy's spawn points where the town's would be: C learns to keep lanes of other widths
@@ -112,6 +117,7 @@ impl Default for DrivingConfig {
             weight_decay: 0.0,
             routes: Routes::Benchmark,
             material_jitter: 0.0,
+            pavement_blend: 0.0,
             town_variants: 0,
             steer_noise: 0.0,
         }
@@ -163,6 +169,9 @@ impl DrivingConfig {
         if self.material_jitter != 0.0 {
             s += &format!(",material={}", self.material_jitter);
         }
+        if self.pavement_blend != 0.0 {
+            s += &format!(",pavement={}", self.pavement_blend);
+        }
         if self.town_variants != 0 {
             s += &format!(",copies={}", self.town_variants);
         }
@@ -177,7 +186,8 @@ impl DrivingConfig {
     /// height jitter J where it has `camera_height=J`, the weight decay K where it has `l2=K`,
     /// every route of the task where it has `routes=all` (corner routes for half the episodes where
     /// it has `routes=corners`), the material jitter J where it has
-    /// `material=J`, N restyled copies of the town where it has `copies=N`, and a steering
+    /// `material=J`, the pavement drawn up to B of the way to the asphalt's colour where it has
+    /// `pavement=B`, N restyled copies of the town where it has `copies=N`, and a steering
     /// disturbance of standard deviation S where it has `steer_noise=S`.
     pub fn from_objective(objective: &str) -> Result<DrivingConfig> {
         let Some(rest) = objective.strip_prefix("driving:") else {
@@ -232,6 +242,14 @@ impl DrivingConfig {
                         _ => cfg.camera_height_jitter = j,
                     }
                 }
+                "pavement" => {
+                    cfg.pavement_blend = match value.parse::<f32>() {
+                        Ok(b) if (0.0..=1.0).contains(&b) => b,
+                        _ => bail!(
+                            "objective '{objective}': pavement '{value}' is not a number in [0, 1] (a share of the way to the asphalt's colour)"
+                        ),
+                    }
+                }
                 "l2" => {
                     cfg.weight_decay = match value.parse::<f32>() {
                         Ok(k) if k.is_finite() && k >= 0.0 => k,
@@ -263,7 +281,7 @@ impl DrivingConfig {
                         .map_err(|e| anyhow::anyhow!("objective '{objective}': {e}"))?
                 }
                 _ => bail!(
-                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane, camera_height, l2, routes, material, copies, steer_noise)"
+                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane, camera_height, l2, routes, material, pavement, copies, steer_noise)"
                 ),
             }
         }
@@ -286,6 +304,7 @@ impl DrivingConfig {
             sample_z: self.sample_z,
             camera_height_jitter: self.camera_height_jitter,
             material_jitter: self.material_jitter,
+            pavement_blend: self.pavement_blend,
             steer_noise: self.steer_noise,
         }
     }
@@ -420,6 +439,13 @@ mod tests {
             ),
             (
                 DrivingConfig {
+                    pavement_blend: 0.9,
+                    ..cfg.clone()
+                },
+                ",pavement=0.9",
+            ),
+            (
+                DrivingConfig {
                     town_variants: 8,
                     ..cfg.clone()
                 },
@@ -447,6 +473,8 @@ mod tests {
         assert!(e.to_string().contains("'1.5'"), "{e}");
         let e = DrivingConfig::from_objective("driving:material=1").unwrap_err();
         assert!(e.to_string().contains("material '1'"), "{e}");
+        let e = DrivingConfig::from_objective("driving:pavement=1.5").unwrap_err();
+        assert!(e.to_string().contains("pavement '1.5'"), "{e}");
         let e = DrivingConfig::from_objective("driving:copies=33").unwrap_err();
         assert!(e.to_string().contains("copies '33'"), "{e}");
         let e = DrivingConfig::from_objective("driving:steer_noise=1.5").unwrap_err();

@@ -32,6 +32,9 @@ pub struct DriveOptions {
     pub camera_height_jitter: f32,
     /// The towns' material jitter per episode ([`EnvConfig::material_jitter`]; 0: off).
     pub material_jitter: f32,
+    /// How far at most each episode draws the pavement towards the asphalt's colour
+    /// ([`EnvConfig::pavement_blend`]; 0: off).
+    pub pavement_blend: f32,
     /// The standard deviation, as a share of full lock, of a disturbance added to every
     /// steering command: an Ornstein-Uhlenbeck process with a correlation time of
     /// [`STEER_NOISE_TAU_S`], so that it pushes the car off its line for a second or so
@@ -49,6 +52,7 @@ impl DriveOptions {
             sample_z: false,
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
+            pavement_blend: 0.0,
             steer_noise: 0.0,
         }
     }
@@ -123,6 +127,7 @@ pub fn drive(
             reward: opts.reward,
             camera_height_jitter: opts.camera_height_jitter,
             material_jitter: opts.material_jitter,
+            pavement_blend: opts.pavement_blend,
             town_variant: p.town_variant,
             ..EnvConfig::default()
         };

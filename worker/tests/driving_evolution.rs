@@ -266,6 +266,15 @@ fn training_episodes_with_material_jitter_are_named_by_their_seeds() {
 }
 
 #[test]
+fn training_episodes_with_a_pavement_blend_are_named_by_their_seeds() {
+    let cfg = DrivingConfig {
+        pavement_blend: 0.9,
+        ..plain_episodes()
+    };
+    assert_named_by_seeds_and_felt("pavement-blend", cfg);
+}
+
+#[test]
 fn training_episodes_with_a_steering_disturbance_are_named_by_their_seeds() {
     let cfg = DrivingConfig {
         steer_noise: 0.2,

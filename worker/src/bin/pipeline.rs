@@ -144,6 +144,12 @@ struct Cli {
     /// preset's; 0: off).
     #[arg(long, value_name = "J", value_parser = fraction)]
     evolve_material_jitter: Option<f32>,
+    /// Each episode of the evolution draws the pavement's colour a share in [0, B] of the way
+    /// towards the asphalt's, as `--pavement-blend` does for the data, so that C is chosen on
+    /// what V makes of faint kerbs; the benchmark keeps the towns' own (default: the preset's;
+    /// 0: off).
+    #[arg(long, value_name = "B", value_parser = probability)]
+    evolve_pavement_blend: Option<f32>,
     /// Each episode of the evolution adds to C's steering a slowly varying disturbance of
     /// standard deviation S (a share of full lock, correlation time 1 s), so that C learns to
     /// bring the car back to its lane; the benchmark never disturbs it (default: the preset's;
@@ -266,6 +272,7 @@ fn run(cli: Cli) -> Result<()> {
         &mut preset.evolve_material_jitter,
         cli.evolve_material_jitter,
     );
+    set(&mut preset.evolve_pavement_blend, cli.evolve_pavement_blend);
     set(&mut preset.evolve_steer_noise, cli.evolve_steer_noise);
     if cli.max_steps.is_some() {
         preset.max_steps = cli.max_steps;

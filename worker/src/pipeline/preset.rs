@@ -99,6 +99,11 @@ pub struct Preset {
     /// drives on surfaces in colours of their own; the benchmark keeps the towns' own.
     #[serde(default)]
     pub evolve_material_jitter: f32,
+    /// The pavement blend of the evolution's episodes (`DrivingConfig::pavement_blend`): C is
+    /// chosen on faint kerbs too; the benchmark keeps the towns' own. Written to preset.json
+    /// only when on.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub evolve_pavement_blend: f32,
     /// The steering disturbance of the evolution's episodes (`DrivingConfig::steer_noise`): C
     /// learns to bring the car back to its lane; the benchmark never disturbs it.
     #[serde(default)]
@@ -196,6 +201,7 @@ impl Preset {
             town_variants: 0,
             evolve_town_variants: 0,
             evolve_material_jitter: 0.0,
+            evolve_pavement_blend: 0.0,
             evolve_steer_noise: 0.0,
             controller_inputs: ControllerInputs::ZAndH,
             controller_subspace: None,
@@ -326,6 +332,7 @@ impl Preset {
             weight_decay: self.weight_decay,
             routes: self.routes,
             material_jitter: self.evolve_material_jitter,
+            pavement_blend: self.evolve_pavement_blend,
             town_variants: self.evolve_town_variants,
             steer_noise: self.evolve_steer_noise,
             ..DrivingConfig::default()
@@ -351,5 +358,14 @@ mod tests {
         assert_eq!(json["pavement_blend"], serde_json::json!(0.9f32));
         let back: Preset = serde_json::from_value(json).unwrap();
         assert_eq!(back.pavement_blend, 0.9);
+        assert!(json.get("evolve_pavement_blend").is_none(), "{json}");
+        let evolved = Preset {
+            evolve_pavement_blend: 0.9,
+            ..Preset::paper()
+        };
+        let json = serde_json::to_value(&evolved).unwrap();
+        let back: Preset = serde_json::from_value(json).unwrap();
+        assert_eq!(back.driving().pavement_blend, 0.9);
+        assert!(back.driving().objective().ends_with(",pavement=0.9"));
     }
 }
