@@ -356,9 +356,9 @@ mod tests {
         };
         let json = serde_json::to_value(&blended).unwrap();
         assert_eq!(json["pavement_blend"], serde_json::json!(0.9f32));
+        assert!(json.get("evolve_pavement_blend").is_none(), "{json}");
         let back: Preset = serde_json::from_value(json).unwrap();
         assert_eq!(back.pavement_blend, 0.9);
-        assert!(json.get("evolve_pavement_blend").is_none(), "{json}");
         let evolved = Preset {
             evolve_pavement_blend: 0.9,
             ..Preset::paper()
