@@ -71,6 +71,10 @@ struct Cli {
     /// Epochs of V training (default: the preset's).
     #[arg(long, value_parser = at_least_one)]
     vae_epochs: Option<usize>,
+    /// Epochs of M training (default: the preset's). M takes a step per 32 windows of
+    /// `memory_seq` steps, so a scaled-down data set also scales down M's training.
+    #[arg(long, value_parser = at_least_one)]
+    memory_epochs: Option<usize>,
     /// Caps each training episode at this many steps (default: the preset's; the benchmark
     /// never caps).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
@@ -240,6 +244,7 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.episodes_per_candidate, cli.episodes);
     set(&mut preset.ensemble, cli.ensemble);
     set(&mut preset.vae_epochs, cli.vae_epochs);
+    set(&mut preset.memory_epochs, cli.memory_epochs);
     set(&mut preset.vae_colour_jitter, cli.vae_colour_jitter);
     set(&mut preset.vae_target, cli.vae_target);
     set(&mut preset.vae_exposure, cli.vae_exposure);
