@@ -298,6 +298,28 @@ pub fn episodes(task: Task, condition: Condition) -> Vec<BenchmarkEpisode> {
 /// leaves the road halfway; the tables count the two apart.
 pub const NEAR_MISS_M: f32 = 5.0;
 
+/// The standard normal quantile of a two-sided 95 % interval.
+pub const Z_95: f64 = 1.959_963_984_540_054;
+
+/// Wilson's score interval for `successes` of `trials` at normal quantile `z`: unlike the
+/// textbook `p +- z sqrt(p (1 - p) / n)`, it stays inside [0, 1] and does not collapse to a
+/// point at 0 or `n` successes, which is where a benchmark's rates live.
+pub fn wilson_interval(successes: usize, trials: usize, z: f64) -> [f32; 2] {
+    if trials == 0 {
+        return [0.0, 1.0];
+    }
+    let n = trials as f64;
+    let p = successes as f64 / n;
+    let z2 = z * z;
+    let denom = 1.0 + z2 / n;
+    let centre = (p + z2 / (2.0 * n)) / denom;
+    let half = z * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt() / denom;
+    [
+        (centre - half).max(0.0) as f32,
+        (centre + half).min(1.0) as f32,
+    ]
+}
+
 /// Aggregates of a set of episodes, as CARLA's results printer shows them.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Aggregate {
@@ -307,6 +329,10 @@ pub struct Aggregate {
     #[serde(default)]
     pub near_misses: usize,
     pub success_rate: f32,
+    /// The success rate's 95 % confidence interval, [`wilson_interval`]: 25 episodes a weather
+    /// cannot tell 92 % from 100 %, and the tables say so beside the rate.
+    #[serde(default)]
+    pub success_interval_95: [f32; 2],
     /// Mean fraction of the route's distance covered.
     pub average_completion: f32,
     pub km_driven: f32,
@@ -334,6 +360,7 @@ impl Aggregate {
         }
         if a.episodes > 0 {
             a.success_rate = a.successes as f32 / a.episodes as f32;
+            a.success_interval_95 = wilson_interval(a.successes, a.episodes, Z_95);
             a.average_completion /= a.episodes as f32;
         }
         a
@@ -571,6 +598,8 @@ mod tests {
         let r = ConditionResult::from_episodes(Task::Straight, Condition::NewWeather, &summaries);
         assert_eq!(r.all.successes, 40);
         assert!((r.all.success_rate - 0.8).abs() < 1e-6);
+        let [lo, hi] = r.all.success_interval_95;
+        assert!(lo < 0.8 && 0.8 < hi, "{lo} {hi}");
         assert!((r.all.average_completion - 0.9).abs() < 1e-5);
         assert_eq!(r.per_weather.len(), 2);
         assert!((r.all.km_per(1).0 - 5.0).abs() < 1e-4);
@@ -596,5 +625,31 @@ mod tests {
                 .to_string()
                 .contains("expected one of straight")
         );
+    }
+
+    #[test]
+    fn wilson_interval_matches_its_closed_form_and_stays_in_the_unit_range() {
+        // 96 of 100: centre 0.94297, half-width 0.04135 (by hand from the formula).
+        let [lo, hi] = wilson_interval(96, 100, Z_95);
+        assert!(
+            (lo - 0.9016).abs() < 1e-3 && (hi - 0.9843).abs() < 1e-3,
+            "{lo} {hi}"
+        );
+        // At the ends it is one-sided: 25 of 25 is 1 above and 25 / (25 + z^2) below.
+        let [lo, hi] = wilson_interval(25, 25, Z_95);
+        assert_eq!(hi, 1.0);
+        assert!(
+            (lo as f64 - 25.0 / (25.0 + Z_95 * Z_95)).abs() < 1e-6,
+            "{lo}"
+        );
+        let [lo, hi] = wilson_interval(0, 25, Z_95);
+        assert!(lo.abs() < 1e-6 && (hi as f64 - Z_95 * Z_95 / (25.0 + Z_95 * Z_95)).abs() < 1e-6);
+        assert_eq!(wilson_interval(0, 0, Z_95), [0.0, 1.0]);
+        // More trials at the same rate narrow it.
+        let w = |k, n| {
+            let [lo, hi] = wilson_interval(k, n, Z_95);
+            hi - lo
+        };
+        assert!(w(96, 100) < w(24, 25));
     }
 }

@@ -209,21 +209,26 @@ impl Evaluation {
             .map(|r| r.all.success_rate)
     }
 
-    /// The paper's table for the Straight task: its baselines and its result beside ours.
+    /// The paper's table for the Straight task: its baselines and its result beside ours, with
+    /// our rate's 95 % interval: the paper's numbers are one run of 50 to 100 episodes too, so a
+    /// point or two either way of them is within what the benchmark can resolve.
     pub fn paper_table(&self) -> String {
         let mut s = String::from(
-            "| condition | MP | IL | RL | paper | ours |\n|---|---|---|---|---|---|\n",
+            "| condition | MP | IL | RL | paper | ours | ours, 95 % interval |\n|---|---|---|---|---|---|---|\n",
         );
         let ours = |c: Condition| {
             self.results
                 .iter()
                 .find(|r| r.task == Task::Straight && r.condition == c)
-                .map_or("-".to_string(), |r| {
+                .map_or("- | -".to_string(), |r| {
+                    let [lo, hi] = r.all.success_interval_95;
                     format!(
-                        "{:.0} ({}/{})",
+                        "{:.0} ({}/{}) | {:.0}-{:.0}",
                         100.0 * r.all.success_rate,
                         r.all.successes,
-                        r.all.episodes
+                        r.all.episodes,
+                        100.0 * lo,
+                        100.0 * hi
                     )
                 })
         };
@@ -470,5 +475,21 @@ mod tests {
         let mut eval = evaluation_failing_pose_7();
         eval.episodes.retain(|x| x.summary.success);
         assert_eq!(eval.failures_table(), "## Failed episodes\n\nNone.\n");
+    }
+
+    #[test]
+    fn paper_table_puts_our_rate_and_its_interval_beside_the_papers() {
+        let table = evaluation_failing_pose_7().paper_table();
+        // 48 of 50: Wilson's 95 % interval is 86.5-98.9 %, which holds the paper's 100.
+        assert!(
+            table.contains("| new-weather | 100 | 98 | 86 | 100 | 96 (48/50) | 87-99 |"),
+            "{table}"
+        );
+        // Conditions not driven read as such, not as 0 %.
+        assert!(
+            table.contains("| new-town | 92 | 97 | 74 | 98 | - | - |"),
+            "{table}"
+        );
+        assert!(!table.contains("| training |"), "{table}");
     }
 }
