@@ -203,6 +203,12 @@ pub struct MemoryEpoch {
     /// The naive predictor's KL on the same held-out windows.
     pub val_naive_kl: f32,
     pub windows_per_s: f32,
+    /// Training windows this epoch, and the optimiser steps they made (one per batch): what
+    /// M's training amounts to scales with the data, not with the epochs alone.
+    #[serde(default)]
+    pub windows: usize,
+    #[serde(default)]
+    pub steps: usize,
 }
 
 /// Trains M and writes `memory.json`, `memory.safetensors` and `train_state.json` into `out`
@@ -287,13 +293,17 @@ pub fn train_memory(
             val_kl,
             val_naive_kl,
             windows_per_s: starts.len() as f32 / t0.elapsed().as_secs_f32().max(1e-9),
+            windows: starts.len(),
+            steps: n,
         };
         tracing::info!(
-            "M epoch {}: train KL {:.4}, held-out KL {:.4} (naive z_t+1 = z_t: {:.4}), {:.1} windows/s",
+            "M epoch {}: train KL {:.4}, held-out KL {:.4} (naive z_t+1 = z_t: {:.4}), {} windows in {} steps, {:.1} windows/s",
             record.epoch,
             record.train_kl,
             record.val_kl,
             record.val_naive_kl,
+            record.windows,
+            record.steps,
             record.windows_per_s
         );
         state.history.push(record);

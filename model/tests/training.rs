@@ -350,6 +350,13 @@ fn memory_beats_the_naive_predictor() {
         last.val_naive_kl
     );
     assert!(last.val_kl < h[0].val_kl, "no progress: {h:?}");
+    // One step per batch of 8 windows, and every epoch the same windows' count.
+    assert!(h[0].windows > 8, "{h:?}");
+    assert!(
+        h.iter()
+            .all(|e| e.windows == h[0].windows && e.steps == e.windows.div_ceil(8)),
+        "{h:?}"
+    );
     model::Memory::load(&out).unwrap();
 
     // Resuming M after 2 of 4 epochs ends where 4 epochs in one go end, bit for bit.

@@ -383,9 +383,10 @@ fn run(cli: Cli) -> Result<()> {
             let h = train_memory(&data, &out, &config, &opts, resume)?;
             if let Some(last) = h.last() {
                 println!(
-                    "trained M: held-out KL {:.4} (naive predictor {:.4}), weights in {}",
+                    "trained M: held-out KL {:.4} (naive predictor {:.4}) after {} optimiser steps, weights in {}",
                     last.val_kl,
                     last.val_naive_kl,
+                    h.iter().map(|e| e.steps).sum::<usize>(),
                     out.display()
                 );
             }

@@ -6,7 +6,7 @@ use super::run_dir::{Stages, fresh};
 use anyhow::{Result, ensure};
 use model::collect::{CollectOptions, collect, frames_for_hours};
 use model::dataset::Dataset;
-use model::train_memory::{MemoryTrainOptions, train_memory};
+use model::train_memory::{MemoryEpoch, MemoryTrainOptions, train_memory};
 use model::train_vae::{VaeTrainOptions, train_vae};
 use model::{Bundle, Memory, MemoryConfig, Vae, VaeConfig};
 use sim::{TownId, Weather};
@@ -84,7 +84,7 @@ pub(super) fn train_models(
         )
         .map(|_| ())
     })?;
-    stages.run("train-memory", say, &mut |_say| {
+    stages.run("train-memory", say, &mut |say| {
         let config = MemoryConfig {
             latent: preset.latent,
             action: 2,
@@ -97,14 +97,15 @@ pub(super) fn train_models(
             ..MemoryTrainOptions::default()
         };
         let resume = run.path("memory").exists();
-        train_memory(
+        let history = train_memory(
             &Dataset::open(&run.path("latents"))?,
             &run.path("memory"),
             &config,
             &opts,
             resume,
-        )
-        .map(|_| ())
+        )?;
+        say(&memory_steps_note(&history, preset.data_hours));
+        Ok(())
     })?;
     stages.run("bundle", say, &mut |_say| {
         fresh(&run.path("bundle"))?;
@@ -128,6 +129,24 @@ pub(super) fn train_models(
     Ok(())
 }
 
+/// The data and the epochs set how many optimiser steps M takes, and a run on less than the
+/// paper's 5 hours of data takes fewer steps at the same epochs: the note says how many, and
+/// how many the paper's data would have given at the paper's 20 epochs.
+fn memory_steps_note(history: &[MemoryEpoch], data_hours: f64) -> String {
+    let steps: usize = history.iter().map(|e| e.steps).sum();
+    let per_epoch = history.last().map_or(0, |e| e.steps);
+    let paper = (per_epoch as f64 * PAPER_DATA_HOURS / data_hours.max(1e-9) * 20.0).round();
+    format!(
+        "[train-memory] M took {steps} optimiser steps in {} epochs ({per_epoch} an epoch on \
+         {data_hours} hours of data); the paper's {PAPER_DATA_HOURS} hours at its 20 epochs \
+         would give about {paper:.0} (--memory-epochs sets the epochs)",
+        history.len()
+    )
+}
+
+/// The hours of expert driving the paper trained V and M on.
+const PAPER_DATA_HOURS: f64 = 5.0;
+
 /// `n` frames spread over a data set, for the reconstruction picture.
 fn pick(dir: &Path, config: &VaeConfig, n: usize) -> Result<Vec<Vec<u8>>> {
     let data = Dataset::open(dir)?;
@@ -140,4 +159,32 @@ fn pick(dir: &Path, config: &VaeConfig, n: usize) -> Result<Vec<Vec<u8>>> {
     Ok((0..n)
         .map(|i| frames[(i * rows / n) * fb..(i * rows / n + 1) * fb].to_vec())
         .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn epoch(steps: usize) -> MemoryEpoch {
+        MemoryEpoch {
+            epoch: 1,
+            train_kl: 1.0,
+            val_kl: 1.0,
+            val_naive_kl: 1.0,
+            windows_per_s: 1.0,
+            windows: steps * 32,
+            steps,
+        }
+    }
+
+    #[test]
+    fn the_memory_note_counts_the_steps_and_scales_them_to_the_papers_data() {
+        // 0.5 hours: 5 steps an epoch, 100 in 20 epochs; ten times the data, ten times the steps.
+        let note = memory_steps_note(&vec![epoch(5); 20], 0.5);
+        assert!(
+            note.contains("M took 100 optimiser steps in 20 epochs"),
+            "{note}"
+        );
+        assert!(note.contains("would give about 1000"), "{note}");
+    }
 }
