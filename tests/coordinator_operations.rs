@@ -60,8 +60,11 @@ async fn metrics_history_plot_and_status_report_the_run() {
     let dir = scratch_dir("ops");
     let mut service = service_config();
     service.metrics_listen = Some("127.0.0.1:0".parse().unwrap());
-    service.history = Some(dir.join("history.jsonl"));
-    service.plot = Some(dir.join("fitness.png"));
+    // The outputs name a folder that does not exist yet: the service makes it at its start
+    // (the history's append once failed there after the first generation, losing the run).
+    let out = dir.join("outputs");
+    service.history = Some(out.join("history.jsonl"));
+    service.plot = Some(out.join("fitness.png"));
     service.plot_every = 5;
     let run = run_config(Objective::Ellipsoid, 6, 12, 2);
     let c = Coordinator::start(run, service).await.unwrap();
@@ -86,12 +89,12 @@ async fn metrics_history_plot_and_status_report_the_run() {
 
     let summary = c.wait().await.unwrap();
     join_all(workers).await;
-    let history = coordinator::service::history::read(&dir.join("history.jsonl")).unwrap();
+    let history = coordinator::service::history::read(&out.join("history.jsonl")).unwrap();
     assert_eq!(history.len(), 12);
     let last = history.last().unwrap();
     assert_eq!(last.evaluations, summary.evaluations);
     assert!(last.best <= last.median && last.median <= last.worst);
     assert_eq!(last.best_ever, summary.best.unwrap().1);
-    let png = std::fs::read(dir.join("fitness.png")).unwrap();
+    let png = std::fs::read(out.join("fitness.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
 }

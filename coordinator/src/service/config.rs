@@ -3,7 +3,7 @@
 
 use crate::cmaes::Options;
 use crate::subspace::Subspace;
-use anyhow::{Result, ensure};
+use anyhow::{Context, Result, ensure};
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -112,6 +112,25 @@ pub struct ServiceConfig {
     pub max_copies: usize,
     pub max_workers: usize,
     pub max_message_bytes: usize,
+}
+
+impl ServiceConfig {
+    /// Creates the folders the checkpoint, history and plot go into. Called when the service
+    /// starts, so that a folder that does not exist yet is made (and one that cannot be made
+    /// fails the start) before any candidate is evaluated, not after the first generation.
+    pub fn create_output_folders(&self) -> Result<()> {
+        for path in [&self.checkpoint, &self.history, &self.plot]
+            .into_iter()
+            .flatten()
+        {
+            if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir).with_context(|| {
+                    format!("creating folder {} for {}", dir.display(), path.display())
+                })?;
+            }
+        }
+        Ok(())
+    }
 }
 
 impl Default for ServiceConfig {

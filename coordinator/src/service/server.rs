@@ -359,6 +359,7 @@ impl Coordinator {
     }
 
     async fn serve(run: Run, config: ServiceConfig) -> Result<Coordinator> {
+        config.create_output_folders()?;
         let bundle = match &config.bundle {
             Some(path) => Some(Bundle::open(path)?),
             None => None,
