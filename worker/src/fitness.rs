@@ -157,6 +157,9 @@ impl DrivingConfig {
         if self.reward.lane != 0.0 {
             s += &format!(",lane={}", self.reward.lane);
         }
+        if let Some(limit) = self.reward.speed_limit_kmh {
+            s += &format!(",speed_limit={limit}");
+        }
         if self.camera_height_jitter != 0.0 {
             s += &format!(",camera_height={}", self.camera_height_jitter);
         }
@@ -182,7 +185,8 @@ impl DrivingConfig {
     }
 
     /// Reads an objective string written by [`DrivingConfig::objective`]; the reward is eq. 1's,
-    /// with the lane term of [`RewardConfig::lane`] where the string has `lane=K`, and the camera
+    /// with the lane term of [`RewardConfig::lane`] where the string has `lane=K` and the speed
+    /// limit of [`RewardConfig::speed_limit_kmh`] where it has `speed_limit=L`, and the camera
     /// height jitter J where it has `camera_height=J`, the weight decay K where it has `l2=K`,
     /// every route of the task where it has `routes=all` (corner routes for half the episodes where
     /// it has `routes=corners`), the material jitter J where it has
@@ -227,6 +231,14 @@ impl DrivingConfig {
                         Ok(k) if k.is_finite() && k >= 0.0 => k,
                         _ => bail!(
                             "objective '{objective}': lane '{value}' is not a non-negative number"
+                        ),
+                    }
+                }
+                "speed_limit" => {
+                    cfg.reward.speed_limit_kmh = match value.parse::<f32>() {
+                        Ok(l) if l.is_finite() && l > 0.0 => Some(l),
+                        _ => bail!(
+                            "objective '{objective}': speed_limit '{value}' is not a positive number of km/h"
                         ),
                     }
                 }
@@ -281,7 +293,7 @@ impl DrivingConfig {
                         .map_err(|e| anyhow::anyhow!("objective '{objective}': {e}"))?
                 }
                 _ => bail!(
-                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane, camera_height, l2, routes, material, pavement, copies, steer_noise)"
+                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane, speed_limit, camera_height, l2, routes, material, pavement, copies, steer_noise)"
                 ),
             }
         }
@@ -404,6 +416,16 @@ mod tests {
             ),
             (
                 DrivingConfig {
+                    reward: RewardConfig {
+                        speed_limit_kmh: Some(30.0),
+                        ..RewardConfig::default()
+                    },
+                    ..cfg.clone()
+                },
+                ",speed_limit=30",
+            ),
+            (
+                DrivingConfig {
                     camera_height_jitter: 0.15,
                     ..cfg.clone()
                 },
@@ -464,7 +486,7 @@ mod tests {
             assert!(s.ends_with(key), "{s} does not end with {key}");
             assert_eq!(&DrivingConfig::from_objective(&s).unwrap(), variant);
         }
-        let decayed = &variants[3].0;
+        let decayed = &variants[4].0;
         assert_eq!(decayed.weight_penalty(&[1.0, -2.0]), 2.5);
         assert_eq!(cfg.weight_penalty(&[1.0, -2.0]), 0.0);
         let e = DrivingConfig::from_objective("driving:l2=-0.1").unwrap_err();
@@ -479,6 +501,8 @@ mod tests {
         assert!(e.to_string().contains("copies '33'"), "{e}");
         let e = DrivingConfig::from_objective("driving:steer_noise=1.5").unwrap_err();
         assert!(e.to_string().contains("steer_noise '1.5'"), "{e}");
+        let e = DrivingConfig::from_objective("driving:speed_limit=0").unwrap_err();
+        assert!(e.to_string().contains("speed_limit '0'"), "{e}");
         let e = DrivingConfig::from_objective("driving:lane=-1").unwrap_err();
         assert!(e.to_string().contains("'-1'"), "{e}");
         let e = DrivingConfig::from_objective("driving:routes=some").unwrap_err();

@@ -87,6 +87,11 @@ struct Cli {
     /// K x l, on top of eq. 1 (default: the preset's; 0 is eq. 1 alone).
     #[arg(long, value_name = "K", value_parser = non_negative)]
     lane_penalty: Option<f32>,
+    /// The fitness's speed limit: each second at v km/h above L costs v - L, on top of eq. 1,
+    /// more than the distance term pays for the km/h, so the best speed is L; the benchmark
+    /// knows no limit (default: the preset's, none).
+    #[arg(long, value_name = "L", value_parser = kmh)]
+    speed_limit: Option<f32>,
     /// The fitness's weight decay: each episode's return is lowered by K |theta|^2, C's
     /// parameters' squared norm (default: the preset's; 0 is eq. 1 alone).
     #[arg(long, value_name = "K", value_parser = non_negative)]
@@ -183,6 +188,13 @@ fn positive(s: &str) -> Result<f64, String> {
     }
 }
 
+fn kmh(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("'{s}' is not a positive speed in km/h")),
+    }
+}
+
 fn non_negative(s: &str) -> Result<f32, String> {
     match s.parse::<f32>() {
         Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
@@ -253,6 +265,9 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.data_hours, cli.data_hours);
     set(&mut preset.sample_z, cli.z);
     set(&mut preset.lane_penalty, cli.lane_penalty);
+    if cli.speed_limit.is_some() {
+        preset.speed_limit_kmh = cli.speed_limit;
+    }
     set(&mut preset.weight_decay, cli.weight_decay);
     set(&mut preset.routes, cli.routes);
     set(&mut preset.controller_inputs, cli.controller_inputs);

@@ -64,6 +64,9 @@ pub struct Preset {
     /// The fitness's lane term (`RewardConfig::lane`): 0 is eq. 1 alone.
     #[serde(default)]
     pub lane_penalty: f32,
+    /// The fitness's speed limit in km/h (`RewardConfig::speed_limit_kmh`): None is eq. 1 alone.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub speed_limit_kmh: Option<f32>,
     /// The fitness's weight decay (`DrivingConfig::weight_decay`): 0 is eq. 1 alone.
     #[serde(default)]
     pub weight_decay: f32,
@@ -192,6 +195,7 @@ impl Preset {
             max_steps: None,
             sample_z: false,
             lane_penalty: 0.0,
+            speed_limit_kmh: None,
             weight_decay: 0.0,
             routes: Routes::Benchmark,
             camera_height_jitter: 0.0,
@@ -326,6 +330,7 @@ impl Preset {
             sample_z: self.sample_z,
             reward: sim::RewardConfig {
                 lane: self.lane_penalty,
+                speed_limit_kmh: self.speed_limit_kmh,
                 ..sim::RewardConfig::default()
             },
             camera_height_jitter: self.camera_height_jitter,
@@ -367,5 +372,29 @@ mod tests {
         let back: Preset = serde_json::from_value(json).unwrap();
         assert_eq!(back.driving().pavement_blend, 0.9);
         assert!(back.driving().objective().ends_with(",pavement=0.9"));
+    }
+
+    #[test]
+    fn a_speed_limit_is_written_only_when_set_and_reaches_the_objective() {
+        let plain = serde_json::to_value(Preset::paper()).unwrap();
+        assert!(plain.get("speed_limit_kmh").is_none(), "{plain}");
+        assert!(
+            !Preset::paper()
+                .driving()
+                .objective()
+                .contains("speed_limit")
+        );
+        let limited = Preset {
+            speed_limit_kmh: Some(30.0),
+            max_steps: Some(600),
+            ..Preset::paper()
+        };
+        let json = serde_json::to_value(&limited).unwrap();
+        let back: Preset = serde_json::from_value(json).unwrap();
+        assert_eq!(back, limited);
+        let objective = back.driving().objective();
+        assert!(objective.contains(",speed_limit=30"), "{objective}");
+        let read = DrivingConfig::from_objective(&objective).unwrap();
+        assert_eq!(read.reward.speed_limit_kmh, Some(30.0));
     }
 }
