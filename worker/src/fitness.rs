@@ -59,6 +59,10 @@ pub struct DrivingConfig {
     /// a new town's road misleads it (0: off).
     #[serde(default)]
     pub steer_noise: f32,
+    /// A speed governor between C and the car ([`DriveOptions::governor_kmh`]): C is evolved
+    /// as the agent it will be on the benchmark, which must then run the same governor.
+    #[serde(default)]
+    pub governor_kmh: Option<f32>,
 }
 
 /// The routes a training episode is drawn from.
@@ -120,6 +124,7 @@ impl Default for DrivingConfig {
             pavement_blend: 0.0,
             town_variants: 0,
             steer_noise: 0.0,
+            governor_kmh: None,
         }
     }
 }
@@ -181,6 +186,9 @@ impl DrivingConfig {
         if self.steer_noise != 0.0 {
             s += &format!(",steer_noise={}", self.steer_noise);
         }
+        if let Some(g) = self.governor_kmh {
+            s += &format!(",governor={g}");
+        }
         s
     }
 
@@ -192,7 +200,8 @@ impl DrivingConfig {
     /// it has `routes=corners`), the material jitter J where it has
     /// `material=J`, the pavement drawn up to B of the way to the asphalt's colour where it has
     /// `pavement=B`, N restyled copies of the town where it has `copies=N`, and a steering
-    /// disturbance of standard deviation S where it has `steer_noise=S`.
+    /// disturbance of standard deviation S where it has `steer_noise=S`, and a speed governor
+    /// at G km/h where it has `governor=G`.
     pub fn from_objective(objective: &str) -> Result<DrivingConfig> {
         let Some(rest) = objective.strip_prefix("driving:") else {
             bail!(
@@ -234,12 +243,16 @@ impl DrivingConfig {
                         ),
                     }
                 }
-                "speed_limit" => {
-                    cfg.reward.speed_limit_kmh = match value.parse::<f32>() {
-                        Ok(l) if l.is_finite() && l > 0.0 => Some(l),
+                "speed_limit" | "governor" => {
+                    let kmh = match value.parse::<f32>() {
+                        Ok(v) if v.is_finite() && v > 0.0 => v,
                         _ => bail!(
-                            "objective '{objective}': speed_limit '{value}' is not a positive number of km/h"
+                            "objective '{objective}': {key} '{value}' is not a positive number of km/h"
                         ),
+                    };
+                    match key {
+                        "governor" => cfg.governor_kmh = Some(kmh),
+                        _ => cfg.reward.speed_limit_kmh = Some(kmh),
                     }
                 }
                 "camera_height" | "material" => {
@@ -293,7 +306,7 @@ impl DrivingConfig {
                         .map_err(|e| anyhow::anyhow!("objective '{objective}': {e}"))?
                 }
                 _ => bail!(
-                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane, speed_limit, camera_height, l2, routes, material, pavement, copies, steer_noise)"
+                    "objective '{objective}': unknown key '{key}' (expected town, task, weathers, max_steps, z, lane, speed_limit, camera_height, l2, routes, material, pavement, copies, steer_noise, governor)"
                 ),
             }
         }
@@ -318,6 +331,7 @@ impl DrivingConfig {
             material_jitter: self.material_jitter,
             pavement_blend: self.pavement_blend,
             steer_noise: self.steer_noise,
+            governor_kmh: self.governor_kmh,
         }
     }
 
@@ -480,6 +494,13 @@ mod tests {
                 },
                 ",steer_noise=0.1",
             ),
+            (
+                DrivingConfig {
+                    governor_kmh: Some(35.0),
+                    ..cfg.clone()
+                },
+                ",governor=35",
+            ),
         ];
         for (variant, key) in &variants {
             let s = variant.objective();
@@ -503,6 +524,8 @@ mod tests {
         assert!(e.to_string().contains("steer_noise '1.5'"), "{e}");
         let e = DrivingConfig::from_objective("driving:speed_limit=0").unwrap_err();
         assert!(e.to_string().contains("speed_limit '0'"), "{e}");
+        let e = DrivingConfig::from_objective("driving:governor=fast").unwrap_err();
+        assert!(e.to_string().contains("governor 'fast'"), "{e}");
         let e = DrivingConfig::from_objective("driving:lane=-1").unwrap_err();
         assert!(e.to_string().contains("'-1'"), "{e}");
         let e = DrivingConfig::from_objective("driving:routes=some").unwrap_err();

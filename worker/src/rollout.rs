@@ -41,6 +41,11 @@ pub struct DriveOptions {
     /// rather than jittering from step to step. M is still fed what C commanded, as it would
     /// be under a crosswind or a camber. 0: off.
     pub steer_noise: f32,
+    /// A speed governor between C and the car, as a road car's limiter: at or above this
+    /// speed (km/h) C's throttle is cut (its braking passes), so the car cannot be driven
+    /// faster however C commands it. M is still fed what C commanded. None: off, as in the
+    /// paper.
+    pub governor_kmh: Option<f32>,
 }
 
 impl DriveOptions {
@@ -54,7 +59,16 @@ impl DriveOptions {
             material_jitter: 0.0,
             pavement_blend: 0.0,
             steer_noise: 0.0,
+            governor_kmh: None,
         }
+    }
+}
+
+/// What a governor at `limit_kmh` lets through of C's `throttle_brake` at `speed_kmh`.
+pub fn governed(throttle_brake: f32, speed_kmh: f32, limit_kmh: Option<f32>) -> f32 {
+    match limit_kmh {
+        Some(limit) if speed_kmh >= limit => throttle_brake.min(0.0),
+        _ => throttle_brake,
     }
 }
 
@@ -159,6 +173,8 @@ pub fn drive(
                 if let Some(n) = &mut noise[i] {
                     a.steer = n.disturb(a.steer);
                 }
+                let speed = envs[i].measurements().map_or(0.0, |m| m.speed_kmh);
+                a.throttle_brake = governed(a.throttle_brake, speed, opts.governor_kmh);
                 envs[i]
                     .step(a.into())
                     .with_context(|| format!("episode {i} (seed {})", plans[i].seed))?;
@@ -184,6 +200,14 @@ pub fn drive(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_governor_cuts_throttle_at_its_limit_and_lets_braking_through() {
+        assert_eq!(governed(0.8, 50.0, None), 0.8);
+        assert_eq!(governed(0.8, 29.9, Some(30.0)), 0.8);
+        assert_eq!(governed(0.8, 30.0, Some(30.0)), 0.0);
+        assert_eq!(governed(-0.4, 45.0, Some(30.0)), -0.4);
+    }
 
     #[test]
     fn the_steering_disturbance_has_its_spread_and_its_memory() {

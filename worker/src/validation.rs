@@ -56,6 +56,8 @@ pub struct ValidationOptions {
     pub batch: usize,
     /// Threads, each driving its own batch.
     pub threads: usize,
+    /// The speed governor the agent drives with ([`DriveOptions::governor_kmh`]).
+    pub governor_kmh: Option<f32>,
 }
 
 impl Default for ValidationOptions {
@@ -66,6 +68,7 @@ impl Default for ValidationOptions {
             other_weather_copies: 0,
             batch: 25,
             threads: 1,
+            governor_kmh: None,
         }
     }
 }
@@ -147,7 +150,10 @@ pub fn validate(
         &plans,
         opts.batch,
         opts.threads,
-        DriveOptions::benchmark(),
+        DriveOptions {
+            governor_kmh: opts.governor_kmh,
+            ..DriveOptions::benchmark()
+        },
         |_, _| {},
     )?;
     let mut copies: Vec<CopyResult> = Vec::new();

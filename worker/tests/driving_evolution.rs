@@ -616,6 +616,7 @@ fn a_traced_episode_is_the_one_evaluated_and_its_twin_is_only_seen() {
         twin: Some(Weather::CLEAR_NOON),
         drawing: Some((&vae, target)),
         picture_every: 25,
+        governor_kmh: None,
     };
     for (e, driven) in episodes.iter().zip(&evaluated) {
         let t = trace(&bundle, &params, e, &seen_at_noon).unwrap();
@@ -656,6 +657,7 @@ fn a_traced_episode_is_the_one_evaluated_and_its_twin_is_only_seen() {
             twin: Some(Weather::CLEAR_SUNSET),
             drawing: None,
             picture_every: 0,
+            governor_kmh: None,
         };
         let same = trace(&bundle, &params, e, &own).unwrap();
         assert!(
@@ -699,4 +701,71 @@ fn image_size(path: &Path) -> (u32, u32) {
     let be = |at: usize| u32::from_be_bytes(bytes[at..at + 4].try_into().unwrap());
     assert_eq!(&bytes[1..4], b"PNG");
     (be(16), be(20))
+}
+
+/// The fastest the car went between two points of a trajectory, km/h.
+fn top_speed_kmh(trajectory: &[sim::geom::Vec2]) -> f32 {
+    trajectory
+        .windows(2)
+        .map(|w| w[0].distance(w[1]) / sim::vehicle::DT * 3.6)
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn a_governor_holds_the_car_at_its_limit_in_training_and_in_a_trace() {
+    use worker::trace::{TraceOptions, select_episodes, trace};
+    let limit = 12.0;
+    let free = DrivingConfig {
+        max_steps: Some(150),
+        ..DrivingConfig::default()
+    };
+    let governed =
+        DrivingConfig::from_objective(&format!("{},governor={limit}", free.objective())).unwrap();
+    assert_eq!(governed.governor_kmh, Some(limit));
+    let dir = temp("governor");
+    let bundle = tiny_bundle(&dir.join("bundle"), 2);
+    let params = steering_controller(bundle.controller_params());
+    let plans: Vec<_> = (0..3).map(|s| free.episode(s)).collect();
+    let refs = vec![params.as_slice(); plans.len()];
+    let tops = |cfg: &DrivingConfig| {
+        worker::rollout::drive(&bundle, &refs, &plans, cfg.drive_options(), &[])
+            .unwrap()
+            .iter()
+            .map(|d| top_speed_kmh(&d.trajectory))
+            .collect::<Vec<_>>()
+    };
+    let (without, with) = (tops(&free), tops(&governed));
+    // One step of full throttle adds about 1 km/h at 10 Hz.
+    assert!(
+        without.iter().all(|&v| v > limit + 3.0),
+        "ungoverned top speeds {without:?}"
+    );
+    assert!(
+        with.iter().all(|&v| v > limit - 3.0 && v < limit + 2.0),
+        "governed top speeds {with:?} against {limit} km/h"
+    );
+    // A trace drives the agent as the benchmark does: with the governor, under it.
+    let episode = select_episodes(Task::Straight, Condition::Training, None, &[0]).unwrap()[0];
+    let opts = TraceOptions {
+        twin: None,
+        drawing: None,
+        picture_every: 0,
+        governor_kmh: Some(limit),
+    };
+    let traced_top = |opts: &TraceOptions| {
+        let t = trace(&bundle, &params, &episode, opts).unwrap();
+        t.steps.iter().map(|s| s.speed_kmh).fold(0.0, f32::max)
+    };
+    let (with, without) = (
+        traced_top(&opts),
+        traced_top(&TraceOptions {
+            governor_kmh: None,
+            ..opts
+        }),
+    );
+    assert!(
+        without > limit + 3.0 && with > limit - 3.0 && with < limit + 2.0,
+        "traced top speeds {with} governed, {without} free, against {limit} km/h"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -92,6 +92,11 @@ struct Cli {
     /// knows no limit (default: the preset's, none).
     #[arg(long, value_name = "L", value_parser = kmh)]
     speed_limit: Option<f32>,
+    /// A speed governor between C and the car: C's throttle is cut at L km/h and above, in
+    /// the evolution, the validation and the evaluation alike, so the agent is C with the
+    /// governor (default: the preset's, none).
+    #[arg(long, value_name = "L", value_parser = kmh)]
+    speed_governor: Option<f32>,
     /// The fitness's weight decay: each episode's return is lowered by K |theta|^2, C's
     /// parameters' squared norm (default: the preset's; 0 is eq. 1 alone).
     #[arg(long, value_name = "K", value_parser = non_negative)]
@@ -267,6 +272,9 @@ fn run(cli: Cli) -> Result<()> {
     set(&mut preset.lane_penalty, cli.lane_penalty);
     if cli.speed_limit.is_some() {
         preset.speed_limit_kmh = cli.speed_limit;
+    }
+    if cli.speed_governor.is_some() {
+        preset.speed_governor_kmh = cli.speed_governor;
     }
     set(&mut preset.weight_decay, cli.weight_decay);
     set(&mut preset.routes, cli.routes);

@@ -95,6 +95,11 @@ enum Command {
         /// colour scaled by its own gains in [1 - J, 1 + J] (here only, not with --serve).
         #[arg(long, value_name = "J", default_value_t = 0.0)]
         material_jitter: f32,
+        /// Drive C with a speed governor: its throttle cut at L km/h and above, its braking
+        /// let through (a controller evolved with `governor=L` in its objective is scored so;
+        /// here only, not with --serve).
+        #[arg(long, value_name = "L", value_parser = kmh)]
+        speed_governor: Option<f32>,
         #[arg(long, default_value = "report")]
         out: PathBuf,
     },
@@ -116,6 +121,9 @@ enum Command {
         /// Episode-driving threads.
         #[arg(long, default_value_t = 2)]
         threads: usize,
+        /// Drive C with a speed governor at L km/h (as `evaluate --speed-governor`).
+        #[arg(long, value_name = "L", value_parser = kmh)]
+        speed_governor: Option<f32>,
         /// Where the validation's JSON goes.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -165,6 +173,9 @@ enum Command {
         /// Episodes followed at once.
         #[arg(long, default_value_t = 2)]
         threads: usize,
+        /// Drive C with a speed governor at L km/h (as `evaluate --speed-governor`).
+        #[arg(long, value_name = "L", value_parser = kmh)]
+        speed_governor: Option<f32>,
         #[arg(long)]
         out: PathBuf,
     },
@@ -262,6 +273,7 @@ fn run(cli: Cli) -> Result<()> {
             tls_key,
             camera_height_jitter,
             material_jitter,
+            speed_governor,
             out,
         } => {
             let (bundle, params) = files.load()?;
@@ -277,10 +289,15 @@ fn run(cli: Cli) -> Result<()> {
                 threads,
                 camera_height_jitter,
                 material_jitter,
+                governor_kmh: speed_governor,
             };
             anyhow::ensure!(
                 serve.is_none() || !opts.stressed(),
                 "--camera-height-jitter and --material-jitter are evaluated here only, not with --serve"
+            );
+            anyhow::ensure!(
+                serve.is_none() || speed_governor.is_none(),
+                "--speed-governor is evaluated here only, not with --serve"
             );
             let progress = |d, n| eprintln!("evaluated {d}/{n} episodes");
             let eval = match serve {
@@ -328,6 +345,7 @@ fn run(cli: Cli) -> Result<()> {
             copies,
             other_weather_copies,
             threads,
+            speed_governor,
             out,
         } => {
             let (bundle, params) = files.load()?;
@@ -336,6 +354,7 @@ fn run(cli: Cli) -> Result<()> {
                 copies,
                 other_weather_copies,
                 threads,
+                governor_kmh: speed_governor,
                 ..ValidationOptions::default()
             };
             let v = worker::validation::validate(&bundle, &params, &opts)?;
@@ -389,6 +408,7 @@ fn run(cli: Cli) -> Result<()> {
             every,
             stretch,
             threads,
+            speed_governor,
             out,
         } => {
             let (bundle, params) = files.load()?;
@@ -402,6 +422,7 @@ fn run(cli: Cli) -> Result<()> {
                 twin,
                 drawing: vae.as_ref().zip(vae_target),
                 picture_every: every,
+                governor_kmh: speed_governor,
             };
             let episodes = worker::trace::select_episodes(task, condition, weather, &poses)?;
             let pool = rayon::ThreadPoolBuilder::new()
@@ -503,6 +524,13 @@ impl ControllerFiles {
 }
 
 /// Sizes rayon's global pool, which the model's encoder runs its batches on.
+fn kmh(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("'{s}' is not a positive speed in km/h")),
+    }
+}
+
 fn rayon_threads(n: usize) -> Result<()> {
     rayon::ThreadPoolBuilder::new()
         .num_threads(n.max(1))

@@ -38,6 +38,9 @@ pub struct EvaluationOptions {
     /// [`sim::EnvConfig::material_jitter`]; both 0 in the benchmark).
     pub camera_height_jitter: f32,
     pub material_jitter: f32,
+    /// The speed governor between C and the car ([`DriveOptions::governor_kmh`]): part of the
+    /// agent, which a controller evolved with one must be evaluated with (None: the paper's C).
+    pub governor_kmh: Option<f32>,
 }
 
 impl Default for EvaluationOptions {
@@ -49,6 +52,7 @@ impl Default for EvaluationOptions {
             threads: 1,
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
+            governor_kmh: None,
         }
     }
 }
@@ -67,6 +71,9 @@ pub struct EpisodeRecord {
 pub struct Evaluation {
     pub results: Vec<ConditionResult>,
     pub episodes: Vec<EpisodeRecord>,
+    /// The speed governor the agent drove with ([`EvaluationOptions::governor_kmh`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub governor_kmh: Option<f32>,
 }
 
 /// Drives every episode of every task x condition with one controller, here.
@@ -139,6 +146,7 @@ impl EvaluationOptions {
         DriveOptions {
             camera_height_jitter: self.camera_height_jitter,
             material_jitter: self.material_jitter,
+            governor_kmh: self.governor_kmh,
             ..DriveOptions::benchmark()
         }
     }
@@ -198,7 +206,11 @@ impl Evaluation {
                 results.push(ConditionResult::from_episodes(t, c, &eps));
             }
         }
-        Evaluation { results, episodes }
+        Evaluation {
+            results,
+            episodes,
+            governor_kmh: opts.governor_kmh,
+        }
     }
 
     /// `task`'s success rate (0 to 1) in `condition`, if that pair was evaluated.
@@ -257,6 +269,12 @@ impl Evaluation {
     /// Markdown: the paper's table, then CARLA-style tables for every task and condition.
     pub fn markdown(&self) -> String {
         let mut s = String::from("## Success rate (%), Straight task\n\n");
+        if let Some(g) = self.governor_kmh {
+            let _ = writeln!(
+                s,
+                "C drove with a speed governor: its throttle cut at {g} km/h and above.\n"
+            );
+        }
         s += &self.paper_table();
         s += "\n## Per task and condition\n\n";
         for r in &self.results {
@@ -446,6 +464,7 @@ mod tests {
                 &pairs,
             )],
             episodes,
+            governor_kmh: None,
         }
     }
 

@@ -172,6 +172,7 @@ mod tests {
         Evaluation {
             results,
             episodes: Vec::new(),
+            governor_kmh: None,
         }
     }
 

@@ -336,6 +336,7 @@ fn evaluate_into(
         conditions: Condition::ALL.to_vec(),
         batch: 25,
         threads: preset.workers.max(1),
+        governor_kmh: preset.speed_governor_kmh,
         ..EvaluationOptions::default()
     };
     let params = crate::controller::read_parameters(controller, bundle.hash())?;
@@ -358,6 +359,7 @@ fn validate_into(
     let opts = ValidationOptions {
         other_weather_copies: preset.validation_other_weather_copies,
         threads: preset.workers.max(1),
+        governor_kmh: preset.speed_governor_kmh,
         ..ValidationOptions::default()
     };
     let params = crate::controller::read_parameters(controller, bundle.hash())?;

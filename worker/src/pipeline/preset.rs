@@ -67,6 +67,10 @@ pub struct Preset {
     /// The fitness's speed limit in km/h (`RewardConfig::speed_limit_kmh`): None is eq. 1 alone.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub speed_limit_kmh: Option<f32>,
+    /// A speed governor between C and the car in km/h (`DrivingConfig::governor_kmh`), in the
+    /// evolution, the validation and the evaluation alike: part of the agent. None: the paper's C.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub speed_governor_kmh: Option<f32>,
     /// The fitness's weight decay (`DrivingConfig::weight_decay`): 0 is eq. 1 alone.
     #[serde(default)]
     pub weight_decay: f32,
@@ -196,6 +200,7 @@ impl Preset {
             sample_z: false,
             lane_penalty: 0.0,
             speed_limit_kmh: None,
+            speed_governor_kmh: None,
             weight_decay: 0.0,
             routes: Routes::Benchmark,
             camera_height_jitter: 0.0,
@@ -340,6 +345,7 @@ impl Preset {
             pavement_blend: self.evolve_pavement_blend,
             town_variants: self.evolve_town_variants,
             steer_noise: self.evolve_steer_noise,
+            governor_kmh: self.speed_governor_kmh,
             ..DrivingConfig::default()
         }
     }
@@ -375,9 +381,10 @@ mod tests {
     }
 
     #[test]
-    fn a_speed_limit_is_written_only_when_set_and_reaches_the_objective() {
+    fn a_speed_limit_and_a_governor_are_written_only_when_set_and_reach_the_objective() {
         let plain = serde_json::to_value(Preset::paper()).unwrap();
         assert!(plain.get("speed_limit_kmh").is_none(), "{plain}");
+        assert!(plain.get("speed_governor_kmh").is_none(), "{plain}");
         assert!(
             !Preset::paper()
                 .driving()
@@ -386,6 +393,7 @@ mod tests {
         );
         let limited = Preset {
             speed_limit_kmh: Some(30.0),
+            speed_governor_kmh: Some(35.0),
             max_steps: Some(600),
             ..Preset::paper()
         };
@@ -396,5 +404,7 @@ mod tests {
         assert!(objective.contains(",speed_limit=30"), "{objective}");
         let read = DrivingConfig::from_objective(&objective).unwrap();
         assert_eq!(read.reward.speed_limit_kmh, Some(30.0));
+        assert!(objective.ends_with(",governor=35"), "{objective}");
+        assert_eq!(read.governor_kmh, Some(35.0));
     }
 }

@@ -30,6 +30,8 @@ pub struct TraceOptions<'a> {
     pub drawing: Option<(&'a Vae, VaeTarget)>,
     /// Keep every n-th step's pictures for [`Trace::write_strip`] (0: none).
     pub picture_every: usize,
+    /// The speed governor between C and the car ([`crate::rollout::DriveOptions::governor_kmh`]).
+    pub governor_kmh: Option<f32>,
 }
 
 /// One step: the state the frame was taken in and what was done on it.
@@ -191,7 +193,15 @@ pub fn trace(
         bundle
             .memory
             .step(&z[..l], [a.steer, a.throttle_brake], &mut state);
-        env.step(a.into())
+        let applied = model::Action {
+            throttle_brake: crate::rollout::governed(
+                a.throttle_brake,
+                m.speed_kmh,
+                opts.governor_kmh,
+            ),
+            ..a
+        };
+        env.step(applied.into())
             .with_context(|| format!("step {} of {episode:?}", m.step))?;
     }
     Ok(Trace {
