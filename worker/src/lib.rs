@@ -3,6 +3,7 @@
 //! paper's tables, a validation town for choosing among evolutions, and the one-process
 //! pipeline that runs the whole paper.
 
+pub mod cli;
 pub mod controller;
 pub mod evaluate;
 pub mod evaluator;

@@ -90,12 +90,12 @@ struct Cli {
     /// The fitness's speed limit: each second at v km/h above L costs v - L, on top of eq. 1,
     /// more than the distance term pays for the km/h, so the best speed is L; the benchmark
     /// knows no limit (default: the preset's, none).
-    #[arg(long, value_name = "L", value_parser = kmh)]
+    #[arg(long, value_name = "L", value_parser = worker::cli::kmh)]
     speed_limit: Option<f32>,
     /// A speed governor between C and the car: C's throttle is cut at L km/h and above, in
     /// the evolution, the validation and the evaluation alike, so the agent is C with the
     /// governor (default: the preset's, none).
-    #[arg(long, value_name = "L", value_parser = kmh)]
+    #[arg(long, value_name = "L", value_parser = worker::cli::kmh)]
     speed_governor: Option<f32>,
     /// The fitness's weight decay: each episode's return is lowered by K |theta|^2, C's
     /// parameters' squared norm (default: the preset's; 0 is eq. 1 alone).
@@ -190,13 +190,6 @@ fn positive(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
         Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
         _ => Err(format!("'{s}' is not a positive number")),
-    }
-}
-
-fn kmh(s: &str) -> Result<f32, String> {
-    match s.parse::<f32>() {
-        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
-        _ => Err(format!("'{s}' is not a positive speed in km/h")),
     }
 }
 

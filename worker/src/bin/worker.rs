@@ -98,7 +98,7 @@ enum Command {
         /// Drive C with a speed governor: its throttle cut at L km/h and above, its braking
         /// let through (a controller evolved with `governor=L` in its objective is scored so;
         /// here only, not with --serve).
-        #[arg(long, value_name = "L", value_parser = kmh)]
+        #[arg(long, value_name = "L", value_parser = worker::cli::kmh)]
         speed_governor: Option<f32>,
         #[arg(long, default_value = "report")]
         out: PathBuf,
@@ -122,7 +122,7 @@ enum Command {
         #[arg(long, default_value_t = 2)]
         threads: usize,
         /// Drive C with a speed governor at L km/h (as `evaluate --speed-governor`).
-        #[arg(long, value_name = "L", value_parser = kmh)]
+        #[arg(long, value_name = "L", value_parser = worker::cli::kmh)]
         speed_governor: Option<f32>,
         /// Where the validation's JSON goes.
         #[arg(long)]
@@ -174,7 +174,7 @@ enum Command {
         #[arg(long, default_value_t = 2)]
         threads: usize,
         /// Drive C with a speed governor at L km/h (as `evaluate --speed-governor`).
-        #[arg(long, value_name = "L", value_parser = kmh)]
+        #[arg(long, value_name = "L", value_parser = worker::cli::kmh)]
         speed_governor: Option<f32>,
         #[arg(long)]
         out: PathBuf,
@@ -524,13 +524,6 @@ impl ControllerFiles {
 }
 
 /// Sizes rayon's global pool, which the model's encoder runs its batches on.
-fn kmh(s: &str) -> Result<f32, String> {
-    match s.parse::<f32>() {
-        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
-        _ => Err(format!("'{s}' is not a positive speed in km/h")),
-    }
-}
-
 fn rayon_threads(n: usize) -> Result<()> {
     rayon::ThreadPoolBuilder::new()
         .num_threads(n.max(1))
