@@ -490,6 +490,32 @@ mod tests {
     }
 
     #[test]
+    fn a_governed_evaluation_says_so_in_its_report_and_its_json() {
+        let plain = evaluation_failing_pose_7();
+        assert!(!plain.markdown().contains("governor"));
+        let json = serde_json::to_value(&plain).unwrap();
+        assert!(json.get("governor_kmh").is_none());
+        let governed = Evaluation {
+            governor_kmh: Some(30.0),
+            ..plain
+        };
+        assert!(
+            governed
+                .markdown()
+                .contains("C drove with a speed governor: its throttle cut at 30 km/h")
+        );
+        let back: Evaluation =
+            serde_json::from_value(serde_json::to_value(&governed).unwrap()).unwrap();
+        assert_eq!(back.governor_kmh, Some(30.0));
+        let opts = EvaluationOptions {
+            governor_kmh: Some(30.0),
+            ..EvaluationOptions::default()
+        };
+        assert_eq!(opts.drive_options().governor_kmh, Some(30.0));
+        assert!(!opts.stressed());
+    }
+
+    #[test]
     fn failures_table_is_empty_without_failures() {
         let mut eval = evaluation_failing_pose_7();
         eval.episodes.retain(|x| x.summary.success);
