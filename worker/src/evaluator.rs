@@ -1,9 +1,9 @@
 //! The driving worker's side of the protocol: each task's parameter vector becomes a controller
 //! on the frozen V + M, and the task's episodes are driven in lockstep. A run's objective says
 //! which episodes its seeds name: training episodes of an evolution ([`DrivingConfig`]) or
-//! benchmark episodes of an evaluation ([`BENCHMARK_OBJECTIVE`]).
+//! benchmark episodes of an evaluation ([`crate::evaluate::distributed::BENCHMARK_OBJECTIVE`]).
 
-use crate::evaluate::distributed::{BENCHMARK_OBJECTIVE, EpisodeDetail, episode_from_seed};
+use crate::evaluate::distributed::{EpisodeDetail, episode_from_seed, read_benchmark_objective};
 use crate::fitness::DrivingConfig;
 use crate::rollout::{self, DriveOptions};
 use anyhow::{Result, bail, ensure};
@@ -17,13 +17,14 @@ use tokio::task::JoinHandle;
 /// What the episode seeds of a run's tasks name, read from its objective.
 enum Episodes {
     Training(DrivingConfig),
-    Benchmark,
+    /// The benchmark's episodes, driven with this speed governor if any.
+    Benchmark(Option<f32>),
 }
 
 impl Episodes {
     fn of(objective: &str) -> Result<Episodes> {
-        if objective == BENCHMARK_OBJECTIVE {
-            return Ok(Episodes::Benchmark);
+        if let Some(governor) = read_benchmark_objective(objective) {
+            return Ok(Episodes::Benchmark(governor?));
         }
         Ok(Episodes::Training(DrivingConfig::from_objective(
             objective,
@@ -89,18 +90,22 @@ impl Evaluator for DrivingEvaluator {
                 (plans, cfg.drive_options())
             }
             // The benchmark as the paper runs it: eq. 1's reward, no cap but the time-out.
-            Episodes::Benchmark => {
+            Episodes::Benchmark(governor_kmh) => {
                 let plans = task
                     .episode_seeds
                     .iter()
                     .map(|&s| episode_from_seed(s).map(|e| crate::evaluate::plan(&e)))
                     .collect::<Result<Vec<_>>>()?;
-                (plans, DriveOptions::benchmark())
+                let opts = DriveOptions {
+                    governor_kmh: *governor_kmh,
+                    ..DriveOptions::benchmark()
+                };
+                (plans, opts)
             }
         };
         let penalty = match &episodes {
             Episodes::Training(cfg) => cfg.weight_penalty(&task.parameters),
-            Episodes::Benchmark => 0.0,
+            Episodes::Benchmark(_) => 0.0,
         };
         let per_episode: Vec<&[f32]> = plans.iter().map(|_| params.as_slice()).collect();
         let driven = rollout::drive(&self.bundle, &per_episode, &plans, opts, &[])?;
@@ -110,7 +115,7 @@ impl Evaluator for DrivingEvaluator {
             .zip(seeds)
             .map(|(d, &seed)| {
                 let detail = match episodes {
-                    Episodes::Benchmark => EpisodeDetail {
+                    Episodes::Benchmark(_) => EpisodeDetail {
                         summary: d.summary.clone(),
                         trajectory: d.trajectory,
                     }

@@ -519,7 +519,21 @@ fn spread_case(name: &str) -> (PathBuf, Arc<Bundle>, EvaluationOptions, ServiceC
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn evaluation_spread_over_workers_matches_the_local_one() {
-    let (dir, bundle, opts, mut service) = spread_case("spread");
+    spread_matches_local("spread", None).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_governed_evaluation_spread_over_workers_matches_the_local_one() {
+    spread_matches_local("spread-governed", Some(10.0)).await;
+}
+
+/// Drives the same episodes here and over two workers in this process, with `governor_kmh`.
+async fn spread_matches_local(name: &str, governor_kmh: Option<f32>) {
+    let (dir, bundle, opts, mut service) = spread_case(name);
+    let opts = EvaluationOptions {
+        governor_kmh,
+        ..opts
+    };
     // A controller that reads the latent and the LSTM state, so batching across episodes counts.
     let n = bundle.controller_params();
     let mut params: Vec<f32> = (0..n).map(|i| 0.3 * (i as f32 * 0.37).sin()).collect();
@@ -550,6 +564,19 @@ async fn evaluation_spread_over_workers_matches_the_local_one() {
     };
     assert_eq!(paths(&spread), paths(&here));
     assert!(here.episodes.iter().any(|r| r.trajectory.len() > 10));
+    assert_eq!(spread.governor_kmh, governor_kmh);
+    if let Some(limit) = governor_kmh {
+        // The workers drove the governed agent: no episode went faster than the limit allows.
+        let top = here
+            .episodes
+            .iter()
+            .map(|r| top_speed_kmh(&r.trajectory))
+            .fold(0.0, f32::max);
+        assert!(
+            top > limit - 3.0 && top < limit + 2.0,
+            "top speed {top} km/h"
+        );
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -97,7 +97,7 @@ enum Command {
         material_jitter: f32,
         /// Drive C with a speed governor: its throttle cut at L km/h and above, its braking
         /// let through (a controller evolved with `governor=L` in its objective is scored so;
-        /// here only, not with --serve).
+        /// with --serve, the workers drive it so).
         #[arg(long, value_name = "L", value_parser = worker::cli::kmh)]
         speed_governor: Option<f32>,
         #[arg(long, default_value = "report")]
@@ -294,10 +294,6 @@ fn run(cli: Cli) -> Result<()> {
             anyhow::ensure!(
                 serve.is_none() || !opts.stressed(),
                 "--camera-height-jitter and --material-jitter are evaluated here only, not with --serve"
-            );
-            anyhow::ensure!(
-                serve.is_none() || speed_governor.is_none(),
-                "--speed-governor is evaluated here only, not with --serve"
             );
             let progress = |d, n| eprintln!("evaluated {d}/{n} episodes");
             let eval = match serve {

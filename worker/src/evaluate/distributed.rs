@@ -24,6 +24,31 @@ use std::time::Duration;
 /// The objective of a benchmark batch: its episode seeds are [`episode_seed`]s.
 pub const BENCHMARK_OBJECTIVE: &str = "benchmark:corl2017";
 
+/// The objective of a benchmark batch driven with a speed governor at `governor_kmh`
+/// ([`crate::rollout::DriveOptions::governor_kmh`]): [`BENCHMARK_OBJECTIVE`] without one.
+pub fn benchmark_objective(governor_kmh: Option<f32>) -> String {
+    match governor_kmh {
+        None => BENCHMARK_OBJECTIVE.to_string(),
+        Some(g) => format!("{BENCHMARK_OBJECTIVE},governor={g}"),
+    }
+}
+
+/// The governor a benchmark objective names (None: none), or None for any other objective.
+pub fn read_benchmark_objective(objective: &str) -> Option<Result<Option<f32>>> {
+    let rest = objective.strip_prefix(BENCHMARK_OBJECTIVE)?;
+    if rest.is_empty() {
+        return Some(Ok(None));
+    }
+    Some(
+        match rest.strip_prefix(",governor=").map(str::parse::<f32>) {
+            Some(Ok(g)) if g.is_finite() && g > 0.0 => Ok(Some(g)),
+            _ => Err(anyhow::anyhow!(
+                "objective '{objective}': after '{BENCHMARK_OBJECTIVE}' only ',governor=L' (L a positive number of km/h) may follow"
+            )),
+        },
+    )
+}
+
 /// Names a benchmark episode in one u64: its task, its condition and its index in
 /// `benchmark::episodes(task, condition)`, 16 bits each.
 pub fn episode_seed(task: Task, condition: Condition, index: usize) -> u64 {
@@ -84,7 +109,7 @@ pub fn batch(run_id: &str, params: &[f32], opts: &EvaluationOptions) -> BatchCon
     let parameters: Vec<f64> = params.iter().map(|&v| v as f64).collect();
     BatchConfig {
         run_id: run_id.to_string(),
-        objective: BENCHMARK_OBJECTIVE.to_string(),
+        objective: benchmark_objective(opts.governor_kmh),
         tasks: seeds
             .chunks(opts.batch.max(1))
             .map(|chunk| BatchTask {
@@ -196,6 +221,31 @@ mod tests {
         let e = episode_from_seed(episode_seed(Task::Straight, Condition::NewTown, n)).unwrap_err();
         assert!(e.to_string().contains("which has"), "{e}");
         assert!(episode_from_seed(9 << 32).is_err());
+    }
+
+    #[test]
+    fn a_benchmark_objective_names_its_governor_and_nothing_else() {
+        assert_eq!(benchmark_objective(None), BENCHMARK_OBJECTIVE);
+        let governed = benchmark_objective(Some(30.0));
+        assert_eq!(governed, "benchmark:corl2017,governor=30");
+        assert_eq!(
+            read_benchmark_objective(&governed).unwrap().unwrap(),
+            Some(30.0)
+        );
+        assert_eq!(
+            read_benchmark_objective(BENCHMARK_OBJECTIVE)
+                .unwrap()
+                .unwrap(),
+            None
+        );
+        assert!(read_benchmark_objective("driving:town=Town01").is_none());
+        for bad in [
+            "benchmark:corl2017,governor=-1",
+            "benchmark:corl2017,speed=3",
+        ] {
+            let e = read_benchmark_objective(bad).unwrap().unwrap_err();
+            assert!(e.to_string().contains("only ',governor=L'"), "{e}");
+        }
     }
 
     #[test]
