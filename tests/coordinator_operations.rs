@@ -1,5 +1,5 @@
 //! End-to-end tests of the coordinator's operations side: TLS, Prometheus metrics, the history
-//! file, the fitness plot and the Status RPC.
+//! file and its CSV, the fitness plot and the Status RPC.
 
 use coordinator::client::{self, BuiltinEvaluator, ClientTls, run_worker};
 use coordinator::service::ServerTls;
@@ -95,6 +95,23 @@ async fn metrics_history_plot_and_status_report_the_run() {
     assert_eq!(last.evaluations, summary.evaluations);
     assert!(last.best <= last.median && last.median <= last.worst);
     assert_eq!(last.best_ever, summary.best.unwrap().1);
+    // The CSV beside the history: its header, then the same generations.
+    let csv = std::fs::read_to_string(out.join("history.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(rows[0], coordinator::service::history::CSV_HEADER);
+    assert_eq!(rows.len(), 1 + history.len());
+    for (row, record) in rows[1..].iter().zip(&history) {
+        assert_eq!(
+            *row,
+            coordinator::service::history::csv_row(record).trim_end()
+        );
+    }
     let png = std::fs::read(out.join("fitness.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
+    // Written atomically: no temporary file is left beside it.
+    let names: Vec<String> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(names.iter().all(|n| !n.contains("tmp")), "{names:?}");
 }

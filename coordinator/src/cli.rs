@@ -142,10 +142,11 @@ pub struct ServeArgs {
     /// Continue the run saved in --checkpoint (its run settings win over the flags above).
     #[arg(long, requires = "checkpoint")]
     pub resume: bool,
-    /// Per-generation history, JSON lines.
+    /// Per-generation history, JSON lines; the same records go to the same path with extension
+    /// .csv.
     #[arg(long)]
     pub history: Option<PathBuf>,
-    /// PNG of the best fitness per generation.
+    /// PNG chart of the best, median and mean fitness per generation (axes, ticks, legend).
     #[arg(long)]
     pub plot: Option<PathBuf>,
     /// When the run finishes (not on SIGTERM), write the final CMA-ES mean and the best sample

@@ -100,9 +100,11 @@ pub struct ServiceConfig {
     pub checkpoint: Option<PathBuf>,
     /// Write a checkpoint every this many generations (and always at the end and on shutdown).
     pub checkpoint_every: u64,
-    /// Per-generation history, JSON lines.
+    /// Per-generation history, JSON lines, with a CSV of the same records beside it
+    /// ([`crate::service::history::csv_path`]).
     pub history: Option<PathBuf>,
-    /// PNG plot of the fitness curve, redrawn every `plot_every` generations and at the end.
+    /// PNG chart of the best, median and mean fitness per generation, redrawn every
+    /// `plot_every` generations and at the end.
     pub plot: Option<PathBuf>,
     pub plot_every: u64,
     /// Prometheus metrics over HTTP (`/metrics`).

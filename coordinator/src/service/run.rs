@@ -7,6 +7,7 @@ use super::checkpoint::{Checkpoint, CheckpointWriter};
 use super::config::{RunConfig, ServiceConfig};
 use super::generation::{CandidateResult, Generation, Lease, WorkerKey};
 use super::history::{self, GenerationRecord};
+use super::plot;
 use super::search::{BatchConfig, Search};
 use crate::cmaes::{CmaEs, Termination};
 use anyhow::{Context, Result};
@@ -62,6 +63,8 @@ pub struct Run {
     pub counters: Counters,
     finished: Option<Termination>,
     best_per_generation: Vec<f64>,
+    /// What the fitness plot shows of each completed generation.
+    curve: Vec<plot::Point>,
     last: Option<GenerationRecord>,
     started: Instant,
     evaluations_at_start: u64,
@@ -79,11 +82,8 @@ impl Run {
         let es = CmaEs::new(config.x0.clone(), config.sigma0, config.cma.clone())
             .context("creating CMA-ES")?;
         if let Some(path) = &service.history {
-            // A fresh run starts a fresh history.
-            if path.exists() {
-                std::fs::remove_file(path)
-                    .with_context(|| format!("removing old history {}", path.display()))?;
-            }
+            // A fresh run starts a fresh history (and CSV).
+            history::remove(path)?;
         }
         let es = Box::new(es);
         Ok(Run::from_parts(
@@ -105,21 +105,45 @@ impl Run {
 
     pub fn resume(checkpoint: Checkpoint, service: ServiceConfig) -> Result<Run> {
         checkpoint.run.validate().context("the checkpoint's run")?;
+        // The history's records give the plot the mean and median of the generations before
+        // the resume (the checkpoint keeps only the best).
+        let mut records = Vec::new();
         if let Some(path) = &service.history {
             history::truncate_after(path, checkpoint.es.generation())?;
+            if path.exists() {
+                records = history::read(path)?;
+            }
         }
         let search = Search::Evolve {
             config: checkpoint.run,
             es: Box::new(checkpoint.es),
         };
-        Ok(Run::from_parts(
-            search,
-            service,
-            checkpoint.best_per_generation,
-        ))
+        let mut run = Run::from_parts(search, service, checkpoint.best_per_generation);
+        for record in records {
+            if let Some(p) = run
+                .curve
+                .get_mut((record.generation as usize).wrapping_sub(1))
+                .filter(|p| p.generation == record.generation)
+            {
+                p.mean = record.mean;
+                p.median = record.median;
+            }
+        }
+        Ok(run)
     }
 
     fn from_parts(search: Search, service: ServiceConfig, best: Vec<f64>) -> Run {
+        // Generation g's best is best[g - 1]; mean and median come from the history, if any.
+        let curve = best
+            .iter()
+            .enumerate()
+            .map(|(i, &best)| plot::Point {
+                generation: i as u64 + 1,
+                best,
+                mean: f64::NAN,
+                median: f64::NAN,
+            })
+            .collect();
         let evaluations_at_start = search.evaluations();
         let evolving = matches!(search, Search::Evolve { .. });
         // A resumed run's checkpoint already holds the generation it resumes from.
@@ -137,6 +161,7 @@ impl Run {
             next_worker: 1,
             counters: Counters::default(),
             best_per_generation: best,
+            curve,
             last: None,
             started: Instant::now(),
             evaluations_at_start,
@@ -445,6 +470,12 @@ impl Run {
         let seconds = generation.started.elapsed().as_secs_f64();
         self.finished = self.search.tell(generation, &fitness);
         self.best_per_generation.push(best);
+        self.curve.push(plot::Point {
+            generation: self.search.generation(),
+            best,
+            mean,
+            median,
+        });
         let es = self.search.es();
         let record = GenerationRecord {
             generation: self.search.generation(),
@@ -496,7 +527,12 @@ impl Run {
         if let Some(path) = &self.service.plot {
             let every = self.service.plot_every.max(1);
             let due = record.generation.is_multiple_of(every) || self.finished.is_some();
-            if due && let Err(e) = super::plot::draw(path, &self.best_per_generation, maximize) {
+            let chart = plot::Chart {
+                run_id: self.search.run_id(),
+                maximize,
+                points: &self.curve,
+            };
+            if due && let Err(e) = plot::draw(path, &chart) {
                 tracing::warn!(error = %e, "could not draw the fitness plot");
             }
         }
