@@ -28,6 +28,8 @@ for a in "$@"; do
   esac
 done
 export WORKERS=${WORKERS:-2} GENERATIONS=${GENERATIONS:-3} POPULATION=${POPULATION:-8}
+# The fitness the workers score: Town01's Straight poses in ClearNoon, 100 steps, eq. 1.
+export OBJECTIVE=${OBJECTIVE:-'driving:{"town":"Town01","weathers":[1],"task":"Straight","max_steps":100,"sample_z":false,"reward":{"distance":1000.0,"speed":0.05,"offroad":2.0,"otherlane":2.0,"collision":0.0},"weight_decay":0.0}'}
 export EPISODES=${EPISODES:-2} GRPC_PORT=${GRPC_PORT:-50051} METRICS_PORT=${METRICS_PORT:-9100}
 TIMEOUT=${TIMEOUT:-900}
 export TOKEN_ENV_FILE=${TOKEN_ENV_FILE:-$here/token.env}
@@ -79,7 +81,7 @@ bundle() {
     echo "the run volume already holds a bundle"
   else
     # An untrained bundle (seeded weights) of the tiny preset's shapes: 64x64 frames, z 16,
-    # LSTM 32. `pipeline --preset tiny --dir /data/tiny` trains a real one the same size.
+    # LSTM 32. `pipeline tiny --dir /data/tiny` trains a real one the same size.
     in_volume model init-bundle --out /data/bundle --image-size 64 --latent 16 \
       --channels 8,16,32,64 --hidden 32 --seed 1 >/dev/null
   fi

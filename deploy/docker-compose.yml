@@ -9,7 +9,8 @@
 # published on 127.0.0.1 only. The run directory (bundle, checkpoint, history, plot) is the
 # named volume `rundir`, mounted at /data.
 #
-# The evolution's settings are variables (defaults: the demo's small run):
+# The evolution's settings are variables (defaults: the demo's small run; OBJECTIVE has none,
+# deploy/demo.sh sets it):
 #   OBJECTIVE, DIMENSION (the bundle's controller parameters), POPULATION, GENERATIONS,
 #   EPISODES, GRPC_PORT, METRICS_PORT, COORDINATOR_IMAGE, WORKER_IMAGE.
 services:
@@ -20,7 +21,8 @@ services:
       - serve
       - --listen=0.0.0.0:50051
       - --metrics-listen=0.0.0.0:9100
-      - --objective=${OBJECTIVE:-driving:town=Town01,task=straight,weathers=1,max_steps=100}
+      # The fitness as typed data (worker::fitness::DrivingConfig in JSON); deploy/demo.sh sets it.
+      - --objective=${OBJECTIVE:?set OBJECTIVE to a driving objective as deploy/demo.sh does}
       - --dimension=${DIMENSION:-147}
       - --population=${POPULATION:-8}
       - --max-generations=${GENERATIONS:-3}

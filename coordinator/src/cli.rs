@@ -58,11 +58,19 @@ pub enum SelectionArg {
 
 #[derive(Args, Debug)]
 pub struct ServeArgs {
+    /// The run as one JSON file (a `RunConfig`: run id, objective, start point, step size,
+    /// CMA-ES options, episodes, subspace), as `pipeline --serve-command` writes it, instead of
+    /// the run flags below.
+    #[arg(long, conflicts_with_all = [
+        "objective", "dimension", "x0_file", "subspace", "population", "separable", "maximize",
+        "target", "max_generations", "max_evaluations", "restarts", "no_active",
+    ])]
+    pub run_config: Option<PathBuf>,
     /// What workers compute; built-in workers know sphere, ellipsoid, rosenbrock, rastrigin.
-    #[arg(long, required_unless_present = "resume")]
+    #[arg(long, required_unless_present_any = ["resume", "run_config"])]
     pub objective: Option<String>,
     /// Length of the parameter vector (ignored with --x0-file or --subspace).
-    #[arg(long, required_unless_present_any = ["x0_file", "resume", "subspace"])]
+    #[arg(long, required_unless_present_any = ["x0_file", "resume", "subspace", "run_config"])]
     pub dimension: Option<usize>,
     /// Start point: every coordinate set to this value.
     #[arg(long, default_value_t = 0.0)]
@@ -253,6 +261,15 @@ pub async fn run(cli: Cli) -> Result<()> {
 }
 
 fn run_config(a: &ServeArgs) -> Result<RunConfig> {
+    if let Some(path) = &a.run_config {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading --run-config {}", path.display()))?;
+        let run: RunConfig = serde_json::from_str(&text)
+            .with_context(|| format!("--run-config {}: not a run configuration", path.display()))?;
+        run.validate()
+            .with_context(|| format!("--run-config {}", path.display()))?;
+        return Ok(run);
+    }
     let subspace = match &a.subspace {
         Some(path) => {
             let text = std::fs::read_to_string(path)
@@ -538,6 +555,52 @@ mod tests {
             Command::Serve(a) => *a,
             other => panic!("parsed {other:?}"),
         }
+    }
+
+    #[test]
+    fn a_run_config_file_is_the_whole_run_and_excludes_the_run_flags() {
+        let dir = std::env::temp_dir().join(format!("cli-run-config-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let want = RunConfig {
+            run_id: "from-a-file".into(),
+            objective: "sphere".into(),
+            episodes_per_candidate: 2,
+            episode_seed: 9,
+            x0: vec![0.5; 3],
+            sigma0: 0.25,
+            cma: Options {
+                separable: true,
+                ..Options::default()
+            },
+            subspace: None,
+        };
+        let path = dir.join("run.json");
+        std::fs::write(&path, serde_json::to_string(&want).unwrap()).unwrap();
+        let parse = |extra: &[&str]| {
+            let mut argv = vec![
+                "coordinator",
+                "serve",
+                "--run-config",
+                path.to_str().unwrap(),
+            ];
+            argv.extend_from_slice(extra);
+            Cli::try_parse_from(argv)
+        };
+        let Command::Serve(a) = parse(&[]).unwrap().command else {
+            panic!("not serve")
+        };
+        assert_eq!(run_config(&a).unwrap(), want);
+        let e = parse(&["--objective", "rastrigin"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("cannot be used with"), "{e}");
+        std::fs::write(&path, "{\"run_id\": 3}").unwrap();
+        let Command::Serve(a) = parse(&[]).unwrap().command else {
+            panic!("not serve")
+        };
+        let e = format!("{:#}", run_config(&a).unwrap_err());
+        assert!(e.contains("not a run configuration"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

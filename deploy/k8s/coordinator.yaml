@@ -20,7 +20,8 @@ metadata:
   name: coordinator-run
 data:
   # The run's settings (a fresh run only: a resumed run takes them from its checkpoint).
-  OBJECTIVE: "driving:town=Town01,task=straight,weathers=1+3+6+8"
+  # The fitness as typed data: worker::fitness::DrivingConfig in JSON behind "driving:".
+  OBJECTIVE: 'driving:{"town":"Town01","weathers":[1,3,6,8],"task":"Straight","sample_z":false,"reward":{"distance":1000.0,"speed":0.05,"offroad":2.0,"otherlane":2.0,"collision":0.0},"weight_decay":0.0}'
   POPULATION: "64"
   GENERATIONS: "300"
   EPISODES: "8"

@@ -1,36 +1,17 @@
 //! The driving worker's side of the protocol: each task's parameter vector becomes a controller
-//! on the frozen V + M, and the task's episodes are driven in lockstep. A run's objective says
-//! which episodes its seeds name: training episodes of an evolution ([`DrivingConfig`]) or
-//! benchmark episodes of an evaluation ([`crate::evaluate::distributed::BENCHMARK_OBJECTIVE`]).
+//! on the frozen V + M, and the task's episodes are driven in lockstep. A run's objective
+//! ([`Objective`]) says which episodes its seeds name; it is read once, when the run is
+//! prepared, and kept for its tasks.
 
-use crate::evaluate::distributed::{EpisodeDetail, episode_from_seed, read_benchmark_objective};
-use crate::fitness::DrivingConfig;
+use crate::objective::{EpisodeDetail, Objective, episode_from_seed};
 use crate::rollout::{self, DriveOptions};
 use anyhow::{Result, bail, ensure};
 use coordinator::client::{ConnectOptions, Evaluator, WorkerOptions, WorkerReport, run_worker};
 use model::Bundle;
 use proto::{EpisodeStats, Task, Welcome};
 use std::collections::HashMap;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use tokio::task::JoinHandle;
-
-/// What the episode seeds of a run's tasks name, read from its objective.
-enum Episodes {
-    Training(DrivingConfig),
-    /// The benchmark's episodes, driven with this speed governor if any.
-    Benchmark(Option<f32>),
-}
-
-impl Episodes {
-    fn of(objective: &str) -> Result<Episodes> {
-        if let Some(governor) = read_benchmark_objective(objective) {
-            return Ok(Episodes::Benchmark(governor?));
-        }
-        Ok(Episodes::Training(DrivingConfig::from_objective(
-            objective,
-        )?))
-    }
-}
 
 /// `n` driving workers in this process for the coordinator `connect` names, holding `bundle`
 /// (whose files hash to `bundle_sha256`); they end when its run does.
@@ -54,17 +35,38 @@ pub fn spawn_local_workers(
 
 pub struct DrivingEvaluator {
     bundle: Arc<Bundle>,
+    /// The objective of the run last prepared, as written and as read.
+    objective: Mutex<Option<(String, Arc<Objective>)>>,
 }
 
 impl DrivingEvaluator {
     pub fn new(bundle: Arc<Bundle>) -> DrivingEvaluator {
-        DrivingEvaluator { bundle }
+        DrivingEvaluator {
+            bundle,
+            objective: Mutex::new(None),
+        }
+    }
+
+    /// `run`'s objective, read the first time it is asked for and kept.
+    fn objective(&self, run: &Welcome) -> Result<Arc<Objective>> {
+        let mut kept = self
+            .objective
+            .lock()
+            .expect("no evaluation panics holding it");
+        if let Some((text, read)) = kept.as_ref()
+            && *text == run.objective
+        {
+            return Ok(read.clone());
+        }
+        let read = Arc::new(Objective::parse(&run.objective)?);
+        *kept = Some((run.objective.clone(), read.clone()));
+        Ok(read)
     }
 }
 
 impl Evaluator for DrivingEvaluator {
     fn prepare(&self, run: &Welcome) -> Result<()> {
-        Episodes::of(&run.objective)?;
+        self.objective(run)?;
         ensure!(
             self.bundle
                 .accepts_controller_params(run.dimension as usize),
@@ -83,29 +85,29 @@ impl Evaluator for DrivingEvaluator {
             bail!("task {} has a non-finite parameter", task.task_id);
         }
         let params: Vec<f32> = task.parameters.iter().map(|&v| v as f32).collect();
-        let episodes = Episodes::of(&run.objective)?;
-        let (plans, opts) = match &episodes {
-            Episodes::Training(cfg) => {
+        let objective = self.objective(run)?;
+        let (plans, opts) = match objective.as_ref() {
+            Objective::Training(cfg) => {
                 let plans: Vec<_> = task.episode_seeds.iter().map(|&s| cfg.episode(s)).collect();
                 (plans, cfg.drive_options())
             }
             // The benchmark as the paper runs it: eq. 1's reward, no cap but the time-out.
-            Episodes::Benchmark(governor_kmh) => {
+            Objective::Benchmark(drive) => {
                 let plans = task
                     .episode_seeds
                     .iter()
                     .map(|&s| episode_from_seed(s).map(|e| crate::evaluate::plan(&e)))
                     .collect::<Result<Vec<_>>>()?;
                 let opts = DriveOptions {
-                    governor_kmh: *governor_kmh,
+                    governor_kmh: drive.governor_kmh,
                     ..DriveOptions::benchmark()
                 };
                 (plans, opts)
             }
         };
-        let penalty = match &episodes {
-            Episodes::Training(cfg) => cfg.weight_penalty(&task.parameters),
-            Episodes::Benchmark(_) => 0.0,
+        let penalty = match objective.as_ref() {
+            Objective::Training(cfg) => cfg.weight_penalty(&task.parameters),
+            Objective::Benchmark(_) => 0.0,
         };
         let per_episode: Vec<&[f32]> = plans.iter().map(|_| params.as_slice()).collect();
         let driven = rollout::drive(&self.bundle, &per_episode, &plans, opts, &[])?;
@@ -114,13 +116,13 @@ impl Evaluator for DrivingEvaluator {
             .into_iter()
             .zip(seeds)
             .map(|(d, &seed)| {
-                let detail = match episodes {
-                    Episodes::Benchmark(_) => EpisodeDetail {
+                let detail = match objective.as_ref() {
+                    Objective::Benchmark(_) => EpisodeDetail {
                         summary: d.summary.clone(),
                         trajectory: d.trajectory,
                     }
                     .to_bytes(),
-                    Episodes::Training(_) => Vec::new(),
+                    Objective::Training(_) => Vec::new(),
                 };
                 let s = d.summary;
                 let completion = s.completion();

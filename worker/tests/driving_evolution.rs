@@ -256,65 +256,6 @@ fn training_episodes_with_sampled_z_are_named_by_their_seeds() {
     assert_named_by_seeds_and_felt("sampled", cfg);
 }
 
-#[test]
-fn training_episodes_with_material_jitter_are_named_by_their_seeds() {
-    let cfg = DrivingConfig {
-        material_jitter: 0.5,
-        ..plain_episodes()
-    };
-    assert_named_by_seeds_and_felt("materials", cfg);
-}
-
-#[test]
-fn training_episodes_with_a_pavement_blend_are_named_by_their_seeds() {
-    let cfg = DrivingConfig {
-        pavement_blend: 0.9,
-        ..plain_episodes()
-    };
-    assert_named_by_seeds_and_felt("pavement-blend", cfg);
-}
-
-#[test]
-fn training_episodes_with_a_steering_disturbance_are_named_by_their_seeds() {
-    let cfg = DrivingConfig {
-        steer_noise: 0.2,
-        ..plain_episodes()
-    };
-    assert_named_by_seeds_and_felt("steer-noise", cfg);
-}
-
-#[test]
-fn training_episodes_in_restyled_copies_are_named_by_their_seeds() {
-    let cfg = DrivingConfig {
-        max_steps: Some(60),
-        town_variants: 4,
-        ..DrivingConfig::default()
-    };
-    let dir = temp("copies");
-    let bundle = tiny_bundle(&dir.join("bundle"), 2);
-    let params = steering_controller(bundle.controller_params());
-    let plans: Vec<_> = (0..4).map(|s| cfg.episode(s)).collect();
-    assert!(plans.iter().any(|p| p.town_variant != 0), "{plans:?}");
-    let refs = vec![params.as_slice(); plans.len()];
-    let drive = || {
-        let driven =
-            worker::rollout::drive(&bundle, &refs, &plans, cfg.drive_options(), &[]).unwrap();
-        driven.into_iter().map(|d| d.trajectory).collect::<Vec<_>>()
-    };
-    let trajectories = drive();
-    assert_eq!(trajectories, drive(), "same seeds, same episodes");
-    // Each episode starts on its copy's spawn point, which is not the town's.
-    for (p, t) in plans.iter().zip(&trajectories) {
-        let copy = sim::Town::variant(p.town, p.town_variant);
-        assert_eq!(t[0], copy.spawn_points()[p.spec.start].pose.position);
-        if p.town_variant != 0 {
-            let own = sim::Town::get(p.town);
-            assert!(own.spawn_points().iter().all(|sp| sp.pose.position != t[0]));
-        }
-    }
-    let _ = std::fs::remove_dir_all(&dir);
-}
-
 /// What a coordinator tells a worker of a run: its objective and the length of its vectors.
 fn welcome(run_id: &str, objective: &str, dimension: usize) -> proto::Welcome {
     proto::Welcome {
@@ -739,29 +680,30 @@ fn top_speed_kmh(trajectory: &[sim::geom::Vec2]) -> f32 {
 }
 
 #[test]
-fn a_governor_holds_the_car_at_its_limit_in_training_and_in_a_trace() {
+fn a_governor_holds_the_car_at_its_limit_in_a_rollout_and_in_a_trace() {
     use worker::trace::{TraceOptions, select_episodes, trace};
     let limit = 12.0;
     let free = DrivingConfig {
         max_steps: Some(150),
         ..DrivingConfig::default()
     };
-    let governed =
-        DrivingConfig::from_objective(&format!("{},governor={limit}", free.objective())).unwrap();
-    assert_eq!(governed.governor_kmh, Some(limit));
     let dir = temp("governor");
     let bundle = tiny_bundle(&dir.join("bundle"), 2);
     let params = steering_controller(bundle.controller_params());
     let plans: Vec<_> = (0..3).map(|s| free.episode(s)).collect();
     let refs = vec![params.as_slice(); plans.len()];
-    let tops = |cfg: &DrivingConfig| {
-        worker::rollout::drive(&bundle, &refs, &plans, cfg.drive_options(), &[])
+    let tops = |governor_kmh| {
+        let opts = worker::rollout::DriveOptions {
+            governor_kmh,
+            ..free.drive_options()
+        };
+        worker::rollout::drive(&bundle, &refs, &plans, opts, &[])
             .unwrap()
             .iter()
             .map(|d| top_speed_kmh(&d.trajectory))
             .collect::<Vec<_>>()
     };
-    let (without, with) = (tops(&free), tops(&governed));
+    let (without, with) = (tops(None), tops(Some(limit)));
     // One step of full throttle adds about 1 km/h at 10 Hz.
     assert!(
         without.iter().all(|&v| v > limit + 3.0),

@@ -1,15 +1,30 @@
-//! The one-command pipeline end to end on the tiny preset: every stage, its outputs, a rerun
-//! that skips what is done, and an ensemble grown on the same run.
+//! The one-command pipeline end to end on the tiny experiment: every stage, its outputs, a
+//! rerun that skips what is done, a changed experiment that reruns only what it touches, and
+//! an ensemble grown on the same run.
 
-use worker::pipeline::{self, ControllerInputs, Preset};
+use worker::experiment::{self, Loaded};
+use worker::pipeline::{self, RunOptions};
+
+/// The tiny experiment with `sets` on top.
+fn tiny(sets: &[&str]) -> Loaded {
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    experiment::load_embedded("tiny", &sets).unwrap()
+}
+
+fn run(dir: &std::path::Path, loaded: &Loaded, said: &mut Vec<String>) -> pipeline::PipelineReport {
+    pipeline::run(dir, loaded, &RunOptions::default(), |l| {
+        said.push(l.to_string())
+    })
+    .unwrap()
+}
 
 #[test]
 fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
     let dir = std::env::temp_dir().join(format!("pipeline-tiny-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let preset = Preset::tiny();
+    let preset = tiny(&[]);
     let mut said = Vec::new();
-    let report = pipeline::run(&dir, &preset, |l| said.push(l.to_string())).unwrap();
+    let report = run(&dir, &preset, &mut said);
     for stage in [
         "collect",
         "train-vae",
@@ -36,6 +51,8 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
         "report/results.md",
         "report/reconstructions.png",
         "evolution/best.json",
+        "experiment.toml",
+        "run.json",
         "bundle/manifest.json",
     ] {
         assert!(dir.join(file).exists(), "{file} missing");
@@ -60,7 +77,7 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
     );
 
     let mut again = Vec::new();
-    let rerun = pipeline::run(&dir, &preset, |l| again.push(l.to_string())).unwrap();
+    let rerun = run(&dir, &preset, &mut again);
     assert_eq!(rerun.bundle_hash, report.bundle_hash);
     assert_eq!(rerun.paper_table, report.paper_table);
     assert_eq!(
@@ -71,22 +88,47 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
         7,
         "{again:?}"
     );
+    assert!(rerun.ran.is_empty(), "{:?}", rerun.ran);
+    // The run directory keeps the experiment as resolved, which loads back as it was.
+    let kept = experiment::load(&dir.join("experiment.toml"), &[]).unwrap();
+    assert_eq!(kept.experiment, preset.experiment);
+    let record: pipeline::RunRecord = model::read_json(&dir.join("run.json")).unwrap();
+    assert_eq!(record.experiment_sha256, preset.experiment.sha256());
 
-    let other = Preset {
-        generations: preset.generations + 1,
-        ..preset.clone()
-    };
-    let e = pipeline::run(&dir, &other, |_| {}).unwrap_err().to_string();
-    assert!(e.contains("other settings"), "{e}");
+    // More generations: the data, V, M and the bundle are kept; the evolution and the
+    // evaluation run again, and the log says why.
+    let longer = tiny(&["evolution.generations=4"]);
+    let mut changed = Vec::new();
+    let report4 = run(&dir, &longer, &mut changed);
+    assert_eq!(report4.ran, ["evolve", "evaluate"], "{changed:?}");
+    assert!(
+        changed.contains(
+            &"[evolve] the experiment changed (evolution.generations 3 -> 4): running again"
+                .to_string()
+        ),
+        "{changed:?}"
+    );
+    assert!(
+        changed.contains(&"[evaluate] evolve changed: running again".to_string()),
+        "{changed:?}"
+    );
+    assert_eq!(report4.bundle_hash, report.bundle_hash);
+    let best4: worker::controller::BestController =
+        model::read_json(&dir.join("evolution/best.json")).unwrap();
+    assert_eq!(best4.generations, 4);
+    // Back to three generations: run again, to the very controller of the first run.
+    let back = run(&dir, &preset, &mut Vec::new());
+    assert_eq!(back.ran, ["evolve", "evaluate"]);
+    let best3: worker::controller::BestController =
+        model::read_json(&dir.join("evolution/best.json")).unwrap();
+    assert_eq!(best3.parameters, best.parameters);
+    assert_eq!(back.paper_table, report.paper_table);
 
     // Growing the ensemble keeps the first evolution, evolves a second member with a seed of
     // its own, and evaluates the average of the two.
-    let two = Preset {
-        ensemble: 2,
-        ..preset
-    };
+    let two = tiny(&["ensemble.members=2"]);
     let mut grown = Vec::new();
-    let ensemble = pipeline::run(&dir, &two, |l| grown.push(l.to_string())).unwrap();
+    let ensemble = run(&dir, &two, &mut grown);
     assert!(
         grown.contains(&"[evolve] done already, skipped".to_string()),
         "{grown:?}"
@@ -166,12 +208,9 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
     assert_ne!(a, b, "the second member drew nothing of its own");
     // Keeping the best member of the two by the validation town: the same members, a new
     // average (the one that drove the copies better), evaluated again.
-    let best_one = Preset {
-        select_members: Some(1),
-        ..two.clone()
-    };
+    let best_one = tiny(&["ensemble.members=2", "ensemble.select=1"]);
     let mut kept = Vec::new();
-    let one = pipeline::run(&dir, &best_one, |l| kept.push(l.to_string())).unwrap();
+    let one = run(&dir, &best_one, &mut kept);
     assert!(kept.contains(&"[evaluate] ...".to_string()), "{kept:?}");
     assert!(
         kept.contains(&"[validate-member-2] done already, skipped".to_string()),
@@ -205,12 +244,13 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
     assert_eq!(table.matches(" * |").count(), 1, "{table}");
     // Validating in other weathers too: each member is driven in the validation town again,
     // with the further copies, and the average chosen and evaluated again.
-    let other_light = Preset {
-        validation_other_weather_copies: 1,
-        ..best_one.clone()
-    };
+    let other_light = tiny(&[
+        "ensemble.members=2",
+        "ensemble.select=1",
+        "ensemble.validation_other_weather_copies=1",
+    ]);
     let mut again = Vec::new();
-    pipeline::run(&dir, &other_light, |l| again.push(l.to_string())).unwrap();
+    run(&dir, &other_light, &mut again);
     for stage in ["validate-member-1", "validate-member-2", "evaluate"] {
         assert!(again.contains(&format!("[{stage}] ...")), "{again:?}");
     }
@@ -230,26 +270,32 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
         2,
         "{served}"
     );
-    let e = pipeline::run(
-        &dir,
-        &Preset {
-            select_members: Some(3),
-            ..two.clone()
-        },
-        |_| {},
+    let e = experiment::load_embedded(
+        "tiny",
+        &["ensemble.members=2".into(), "ensemble.select=3".into()],
     )
-    .unwrap_err()
-    .to_string();
-    assert!(e.contains("the count must be 1 to 2"), "{e}");
-    // The same members as services: one command per member with its seed, then the average.
+    .unwrap_err();
+    assert!(
+        format!("{e:#}").contains("ensemble.select keeps the best 3 of 2 members"),
+        "{e:#}"
+    );
+    // The same members as services: one command per member with its run configuration,
+    // then the average and its evaluation.
     let commands = pipeline::serve_command(&dir, &two).unwrap();
-    let seed2 = worker::controller::member_seed(two.seed, 1);
+    let seed2 = worker::controller::member_seed(two.experiment.seed, 1);
     assert_eq!(
-        commands.matches("coordinator serve").count(),
+        commands.matches("coordinator serve --run-config").count(),
         2,
         "{commands}"
     );
-    assert!(commands.contains(&format!("--seed {seed2} ")), "{commands}");
+    let served: coordinator::RunConfig =
+        model::read_json(&dir.join("evolution-distributed-2/run.json")).unwrap();
+    assert_eq!((served.episode_seed, served.cma.seed), (seed2, seed2));
+    assert_eq!(
+        served.objective,
+        two.experiment.evolution.fitness.objective()
+    );
+    assert!(commands.contains("worker evaluate --bundle"), "{commands}");
     assert!(
         commands.contains("evolution-distributed-2/best.json"),
         "{commands}"
@@ -264,19 +310,12 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
     );
     assert!(keeping.contains(" --keep-best 1 "), "{keeping}");
     // C on z alone: the services search 3 x latent + 3 numbers, under run ids of their own.
-    let on_z = Preset {
-        controller_inputs: ControllerInputs::Z,
-        ..two.clone()
-    };
-    let z_commands = pipeline::serve_command(&dir, &on_z).unwrap();
-    let dimension = format!("--dimension {} ", 3 * two.latent + 3);
-    assert_eq!(z_commands.matches(&dimension).count(), 2, "{z_commands}");
-    assert_eq!(
-        z_commands.matches("-z --objective").count(),
-        1,
-        "{z_commands}"
-    );
-    assert!(!commands.contains(&dimension) && !commands.contains("-z "));
+    let on_z = tiny(&["ensemble.members=2", "evolution.controller.inputs=z"]);
+    pipeline::serve_command(&dir, &on_z).unwrap();
+    let served: coordinator::RunConfig =
+        model::read_json(&dir.join("evolution-distributed-2/run.json")).unwrap();
+    assert_eq!(served.x0.len(), 3 * 16 + 3);
+    assert!(served.run_id.ends_with("-z-m2"), "{}", served.run_id);
     for ((x, y), m) in a.iter().zip(&b).zip(&mean) {
         assert!((m - (x + y) / 2.0).abs() < 1e-12);
     }
@@ -287,19 +326,13 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
 fn a_pipeline_in_a_controller_subspace_evolves_there_and_hands_workers_full_controllers() {
     let dir = std::env::temp_dir().join(format!("pipeline-subspace-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    // With V's auto-exposure too, which the bundle carries to every worker.
-    let preset = Preset {
-        controller_subspace: Some(3),
-        vae_exposure: model::Exposure::Auto,
-        ..Preset::tiny()
-    };
+    let preset = tiny(&["evolution.controller.subspace=3"]);
     let mut said = Vec::new();
-    pipeline::run(&dir, &preset, |l| said.push(l.to_string())).unwrap();
+    run(&dir, &preset, &mut said);
     assert!(dir.join("subspace.done").exists());
     let found: worker::subspace::ControllerSubspace =
         model::read_json(&dir.join("subspace.json")).unwrap();
     let bundle = model::Bundle::load(&dir.join("bundle")).unwrap();
-    assert_eq!(bundle.manifest.vae.exposure, model::Exposure::Auto);
     let space = &found.subspace;
     assert_eq!(found.directions, 3);
     assert_eq!(space.search_dimension(), 3 * 3 + 3);
@@ -404,26 +437,13 @@ fn a_pipeline_in_a_controller_subspace_evolves_there_and_hands_workers_full_cont
         .unwrap_err()
         .to_string();
     assert!(e.contains("weather-blind subspace keeps at most"), "{e}");
-    let e = pipeline::run(
-        &dir.join("blind-without-subspace"),
-        &Preset {
-            subspace_weather_blind: true,
-            ..Preset::tiny()
-        },
-        |_| {},
-    )
-    .unwrap_err()
-    .to_string();
-    assert!(e.contains("needs --controller-subspace"), "{e}");
     // The services read the same file, under run ids of their own.
-    let commands = pipeline::serve_command(&dir, &preset).unwrap();
-    let file = dir.join("subspace.json");
-    assert!(
-        commands.contains(&format!("--subspace {} ", file.display())),
-        "{commands}"
-    );
-    assert!(commands.contains("-s3 --objective"), "{commands}");
-    assert!(!commands.contains("--dimension"), "{commands}");
+    pipeline::serve_command(&dir, &preset).unwrap();
+    let served: coordinator::RunConfig =
+        model::read_json(&dir.join("evolution-distributed/run.json")).unwrap();
+    assert_eq!(served.subspace.as_ref(), Some(&found.subspace));
+    assert_eq!(served.x0.len(), 3 * 3 + 3);
+    assert!(served.run_id.ends_with("-s3"), "{}", served.run_id);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

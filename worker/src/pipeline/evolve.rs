@@ -1,9 +1,9 @@
 //! Evolving C in one process: an in-process coordinator and local driving workers over gRPC,
 //! and what the evolutions' drift says of the result.
 
-use super::Preset;
 use crate::controller::BestController;
 use crate::evaluator::spawn_local_workers;
+use crate::experiment::{Experiment, Parents};
 use anyhow::{Context, Result};
 use coordinator::client::ConnectOptions;
 use coordinator::cmaes::Drift;
@@ -39,26 +39,77 @@ pub(super) fn say_ensemble_drift(
     ));
 }
 
-/// Evolves C: an in-process coordinator on 127.0.0.1 and `preset.workers` local driving
-/// workers, over real gRPC, in `subspace` when there is one. Resumes from
-/// `evo/checkpoint.json` when one is there.
-#[allow(clippy::too_many_arguments)]
-pub(super) fn evolve(
-    evo: &Path,
-    bundle_dir: &Path,
-    bundle: Arc<Bundle>,
-    preset: &Preset,
-    subspace: Option<Subspace>,
+/// Where and how one evolution runs.
+pub(super) struct EvolutionRun<'a> {
+    /// Its directory: checkpoint, history, plot.
+    pub evo: &'a Path,
+    pub bundle_dir: &'a Path,
+    pub bundle: Arc<Bundle>,
+    pub subspace: Option<Subspace>,
+    pub run_id: String,
+    pub seed: u64,
+    /// Local driving workers.
+    pub workers: usize,
+}
+
+/// The coordinator's run of `experiment`'s evolution with `seed`, searching `dimension`
+/// numbers (in `subspace` when there is one).
+pub(super) fn run_config(
+    experiment: &Experiment,
     run_id: &str,
     seed: u64,
+    dimension: usize,
+    subspace: Option<Subspace>,
+) -> RunConfig {
+    let e = &experiment.evolution;
+    RunConfig {
+        run_id: run_id.to_string(),
+        objective: e.fitness.objective(),
+        episodes_per_candidate: e.episodes,
+        episode_seed: seed,
+        x0: vec![0.0; dimension],
+        sigma0: e.sigma0,
+        cma: Options {
+            population: Some(e.population),
+            selection: match e.cma.parents {
+                Parents::Paper => Selection::PAPER,
+                Parents::Standard => Selection::Standard,
+            },
+            direction: Direction::Maximize,
+            separable: e.cma.separable,
+            seed,
+            stop: StopCriteria {
+                max_generations: Some(e.generations),
+                ..StopCriteria::default()
+            },
+            ..Options::default()
+        },
+        subspace,
+    }
+}
+
+/// Evolves C: an in-process coordinator on 127.0.0.1 and local driving workers, over real
+/// gRPC. Resumes from `evo/checkpoint.json` when one is there.
+pub(super) fn evolve(
+    experiment: &Experiment,
+    r: EvolutionRun,
     say: &mut dyn FnMut(&str),
 ) -> Result<BestController> {
+    let EvolutionRun {
+        evo,
+        bundle_dir,
+        bundle,
+        subspace,
+        run_id,
+        seed,
+        workers,
+    } = r;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
     let dimension = subspace
         .as_ref()
-        .map_or(preset.controller_dimension(&bundle), |s| {
+        .map_or(experiment.controller_dimension(&bundle), |s| {
             s.search_dimension()
         });
     let service = ServiceConfig {
@@ -69,31 +120,7 @@ pub(super) fn evolve(
         plot: Some(evo.join("fitness.png")),
         ..ServiceConfig::default()
     };
-    let run = RunConfig {
-        run_id: run_id.to_string(),
-        objective: preset.driving().objective(),
-        episodes_per_candidate: preset.episodes_per_candidate,
-        episode_seed: seed,
-        x0: vec![0.0; dimension],
-        sigma0: preset.sigma0,
-        cma: Options {
-            population: Some(preset.population),
-            selection: if preset.paper_selection {
-                Selection::PAPER
-            } else {
-                Selection::Standard
-            },
-            direction: Direction::Maximize,
-            separable: preset.separable,
-            seed,
-            stop: StopCriteria {
-                max_generations: Some(preset.generations),
-                ..StopCriteria::default()
-            },
-            ..Options::default()
-        },
-        subspace,
-    };
+    let run = run_config(experiment, &run_id, seed, dimension, subspace);
     let bundle_sha = coordinator::service::bundle::hash_path(bundle_dir)?;
     let summary = rt.block_on(async {
         let checkpoint = evo.join("checkpoint.json");
@@ -103,7 +130,7 @@ pub(super) fn evolve(
             Coordinator::start(run, service.clone()).await?
         };
         let connect = ConnectOptions::new(coord.url());
-        let workers = spawn_local_workers(&connect, &bundle_sha, &bundle, preset.workers.max(1));
+        let workers = spawn_local_workers(&connect, &bundle_sha, &bundle, workers.max(1));
         // A resumed run's status has no figures for the generation it restored: say where it
         // resumed instead of printing them as NaN.
         let mut last = coord.status().generation;
@@ -143,8 +170,8 @@ pub(super) fn evolve(
         // A thousand weights scored on a few episodes per candidate: what the training runs
         // did not select steers at random in another town or weather.
         say(
-            "  more of C's move is drift than selection: a larger --population (more samples \
-                 per step) or --ensemble K (an average of K seeds) shrinks the drift",
+            "  more of C's move is drift than selection: a larger evolution.population (more \
+                 samples per step) or ensemble.members K (an average of K seeds) shrinks the drift",
         );
     }
     Ok(BestController {

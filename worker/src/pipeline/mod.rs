@@ -1,23 +1,25 @@
 //! The main job, in one process: collect driving data, train V, encode, train M, freeze the
 //! bundle, evolve C with an in-process coordinator and local driving workers, and evaluate on
-//! the CoRL2017 benchmark (paper Algorithm 1, then its tables).
+//! the CoRL2017 benchmark (paper Algorithm 1, then its tables), as an [`Experiment`] says.
 //!
 //! Everything lands in one run directory:
 //!
 //! ```text
 //! run/
-//!   preset.json          the preset in full (a rerun must use the same one)
+//!   experiment.toml      the experiment as resolved, with its hash
+//!   run.json             its name, hash, sources and the command line
+//!   <stage>.done         each finished stage's key and what it read (run_dir.rs)
 //!   timings.json         seconds per stage
 //!   data/                expert driving frames (Town01, training weathers)
 //!   heldout/             a few frames in the test town and weathers, for the reconstruction picture
 //!   vae/ latents/ memory/  V, the encoded data set, M
 //!   bundle/              frozen V + M, named by its hash
-//!   subspace.json        with `controller_subspace` K: the directions C is searched in
-//!   evolution/           checkpoint.json, history.jsonl, fitness.png, best.json (the controller)
-//!   evolution-2/ ...     with `ensemble` K > 1: members 2..K, as evolution/
+//!   subspace.json        with `evolution.controller.subspace` K: the directions C is searched in
+//!   evolution/           checkpoint.json, history.jsonl, history.csv, fitness.png, best.json
+//!   evolution-2/ ...     with `ensemble.members` K > 1: members 2..K, as evolution/
 //!   evolution*/validation.json  with K > 1: each member in the validation town (Town01's copies)
 //!   ensemble.json        with K > 1: the average of the members' controllers (with
-//!                        `select_members` N, of the N that drove the validation town best),
+//!                        `ensemble.select` N, of the N that drove the validation town best),
 //!                        the one evaluated
 //!   evolution*/report/   with K > 1: each member evaluated alone (results.json, results.md, birdseye_*.png)
 //!   report/              results.json, results.md, reconstructions.png, birdseye_*.png, episode_*.gif,
@@ -26,43 +28,36 @@
 //!                        validation town's row; then each one's successes per weather)
 //! ```
 //!
-//! A stage whose output is complete (its `<stage>.done` marker is there) is skipped, so a rerun
-//! continues where the last one stopped; training and evolution resume from their checkpoints.
+//! A stage whose key is unchanged is skipped, so a rerun continues where the last one stopped
+//! (training and evolution resume from their checkpoints) and a changed experiment reruns
+//! only the stages that read what changed ([`run_dir`]).
 
 mod evolve;
 mod members;
 mod models;
-mod preset;
 mod run_dir;
 mod serve;
 
 pub use crate::controller::BestController;
-pub use preset::{ControllerInputs, Preset};
+pub use run_dir::{EXPERIMENT_FILE, RUN_FILE, RunRecord};
 pub use serve::serve_command;
 
-use crate::controller::{Ensemble, EnsembleMember, member_seed};
+use crate::controller::{Ensemble, EnsembleMember};
 use crate::evaluate::{self, EvaluationOptions};
+use crate::experiment::{ControllerInputs, Experiment, Loaded};
 use crate::subspace::ControllerSubspace;
 use crate::validation::{Validation, ValidationOptions};
 use anyhow::{Context, Result, ensure};
 use coordinator::subspace::Subspace;
 use model::Bundle;
 use model::dataset::Dataset;
-use run_dir::{RunDir, Stages};
+use run_dir::{Reads, RunDir, Stages};
 use serde::{Deserialize, Serialize};
 use sim::benchmark::Condition;
 use std::path::Path;
 use std::sync::Arc;
 
-fn blind(weather_blind: bool) -> &'static str {
-    if weather_blind {
-        " (weather-blind)"
-    } else {
-        ""
-    }
-}
-
-/// The run directory's file of C's search subspace (with `controller_subspace`).
+/// The run directory's file of C's search subspace (with `evolution.controller.subspace`).
 const SUBSPACE_FILE: &str = "subspace.json";
 /// A controller's file of its drive in the validation town, beside its best.json or report.
 const VALIDATION_FILE: &str = "validation.json";
@@ -76,23 +71,37 @@ fn member_names(k: usize) -> (String, String) {
 }
 
 /// The evolution's run id, which its checkpoints carry.
-fn run_id(preset: &Preset, bundle: &Bundle, k: usize) -> String {
-    let inputs = match preset.controller_inputs {
+fn run_id(loaded: &Loaded, bundle: &Bundle, k: usize) -> String {
+    let controller = &loaded.experiment.evolution.controller;
+    let inputs = match controller.inputs {
         ControllerInputs::ZAndH => "",
         ControllerInputs::Z => "-z",
     };
-    let subspace = preset.controller_subspace.map_or(String::new(), |k| {
-        let blind = if preset.subspace_weather_blind {
-            "-wb"
-        } else {
-            ""
-        };
-        format!("-s{k}{blind}")
-    });
-    let base = format!("{}-{}{inputs}{subspace}", preset.name, &bundle.hash()[..12]);
+    let subspace = controller
+        .subspace
+        .map_or(String::new(), |k| format!("-s{k}"));
+    let base = format!("{}-{}{inputs}{subspace}", loaded.name, &bundle.hash()[..12]);
     match k {
         0 => base,
         _ => format!("{base}-m{}", k + 1),
+    }
+}
+
+/// How the pipeline runs, beside what it computes: nothing here changes a result.
+#[derive(Clone, Debug)]
+pub struct RunOptions {
+    /// Local workers during evolution, and threads of the evaluations.
+    pub workers: usize,
+    /// The command line, kept in the run directory.
+    pub command: Vec<String>,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        RunOptions {
+            workers: 2,
+            command: Vec::new(),
+        }
     }
 }
 
@@ -111,81 +120,99 @@ pub struct PipelineReport {
     #[serde(default)]
     pub weathers_table: Option<String>,
     pub timings: Vec<(String, f64)>,
+    /// The stages this call ran, in order (the others were done already).
+    #[serde(default)]
+    pub ran: Vec<String>,
 }
 
-/// Runs (or continues) the whole pipeline in `dir`. `say` receives one line per event.
-pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<PipelineReport> {
-    if let Some(n) = preset.select_members {
-        ensure!(
-            (1..=preset.ensemble).contains(&n),
-            "keeping the best {n} members of an ensemble of {}: the count must be 1 to {}",
-            preset.ensemble,
-            preset.ensemble
-        );
-    }
-    ensure!(
-        !preset.subspace_weather_blind || preset.controller_subspace.is_some(),
-        "a weather-blind subspace is a controller subspace: it needs --controller-subspace K"
-    );
-    let run = RunDir::open(dir, preset, &mut say)?;
+/// Runs (or continues) the whole pipeline of `loaded` in `dir`. `say` receives one line per
+/// event.
+pub fn run(
+    dir: &Path,
+    loaded: &Loaded,
+    options: &RunOptions,
+    mut say: impl FnMut(&str),
+) -> Result<PipelineReport> {
+    let experiment = &loaded.experiment;
+    experiment.check()?;
+    let workers = options.workers.max(1);
+    let run = RunDir::open(dir, loaded, &options.command)?;
     let mut stages = Stages::new(&run)?;
-    models::train_models(&mut stages, preset, &mut say)?;
+    models::train_models(&mut stages, experiment, &mut say)?;
     let bundle = Arc::new(Bundle::load(&run.path("bundle"))?);
     say(&format!(
         "bundle {} ({} controller parameters)",
         bundle.hash(),
-        preset.controller_dimension(&bundle)
+        experiment.controller_dimension(&bundle)
     ));
-    let subspace = search_subspace(&mut stages, &bundle, preset, &mut say)?;
+    let subspace = search_subspace(&mut stages, &bundle, experiment, &mut say)?;
+    let after_models: &[&str] = match subspace {
+        Some(_) => &["bundle", "subspace"],
+        None => &["bundle"],
+    };
 
     let mut members = Vec::new();
-    for k in 0..preset.ensemble.max(1) {
-        let (name, evo) = member_names(k);
-        let evo = run.path(&evo);
-        stages.run(&name, &mut say, &mut |say| {
+    for k in 0..experiment.ensemble.members {
+        let (name, evo_name) = member_names(k);
+        let evo = run.path(&evo_name);
+        let reads = Reads {
+            part: experiment.evolve_part(k),
+            after: after_models,
+            outputs: &[&evo_name],
+        };
+        stages.run(&name, reads, &mut say, &mut |say| {
             std::fs::create_dir_all(&evo)?;
-            let seed = member_seed(preset.seed, k);
-            let id = run_id(preset, &bundle, k);
             let best = evolve::evolve(
-                &evo,
-                &run.path("bundle"),
-                bundle.clone(),
-                preset,
-                subspace.clone(),
-                &id,
-                seed,
+                experiment,
+                evolve::EvolutionRun {
+                    evo: &evo,
+                    bundle_dir: &run.path("bundle"),
+                    bundle: bundle.clone(),
+                    subspace: subspace.clone(),
+                    run_id: run_id(loaded, &bundle, k),
+                    seed: experiment.member_seed(k),
+                    workers,
+                },
                 say,
             )?;
             model::write_json(&evo.join("best.json"), &best)
         })?;
         let best: BestController = model::read_json(&evo.join("best.json"))?;
-        members.push((format!("{}/best.json", member_names(k).1), best));
+        members.push((format!("{evo_name}/best.json"), best));
     }
+    let evolved: Vec<String> = (0..members.len()).map(|k| member_names(k).0).collect();
     // Each member in the validation town, to choose the ones the average keeps without
     // looking at the benchmark.
     let mut validations = Vec::new();
+    let mut validated = Vec::new();
     if members.len() > 1 {
-        for k in 0..members.len() {
-            let evo = run.path(&member_names(k).1);
-            stages.run(
-                &format!("validate-member-{}", k + 1),
-                &mut say,
-                &mut |_say| {
-                    validate_into(
-                        &bundle,
-                        &evo.join("best.json"),
-                        preset,
-                        &evo.join(VALIDATION_FILE),
-                    )
-                },
-            )?;
+        for (k, evolve) in evolved.iter().enumerate() {
+            let evo_name = member_names(k).1;
+            let evo = run.path(&evo_name);
+            let name = format!("validate-member-{}", k + 1);
+            let output = format!("{evo_name}/{VALIDATION_FILE}");
+            let reads = Reads {
+                part: experiment.validate_part(),
+                after: &[evolve],
+                outputs: &[&output],
+            };
+            stages.run(&name, reads, &mut say, &mut |_say| {
+                validate_into(
+                    &bundle,
+                    &evo.join("best.json"),
+                    experiment,
+                    workers,
+                    &evo.join(VALIDATION_FILE),
+                )
+            })?;
+            validated.push(name);
             let v: Validation = model::read_json(&evo.join(VALIDATION_FILE))?;
             validations.push(v);
         }
     }
     let chosen = match members.len() {
         1 => vec![0],
-        _ => crate::validation::keep_best(&validations, preset.select_members),
+        _ => crate::validation::keep_best(&validations, experiment.ensemble.select),
     };
     let kept: Vec<_> = chosen.iter().map(|&k| members[k].clone()).collect();
     let controller = if members.len() == 1 {
@@ -213,31 +240,77 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
         model::write_json(&path, &average)?;
         path
     };
-
-    stages.run("evaluate", &mut say, &mut |_say| {
-        evaluate_into(&bundle, &controller, preset, &run.path("report"), true)
-    })?;
+    // The agent as evaluated reads every member, their validations and the choice.
+    let agent_after: Vec<&str> = evolved
+        .iter()
+        .chain(&validated)
+        .map(String::as_str)
+        .collect();
+    let report_files = ["report/results.json", "report/results.md"];
+    stages.run(
+        "evaluate",
+        Reads {
+            part: experiment.evaluate_average_part(),
+            after: &agent_after,
+            outputs: &report_files,
+        },
+        &mut say,
+        &mut |_say| {
+            evaluate_into(
+                &bundle,
+                &controller,
+                experiment,
+                workers,
+                &run.path("report"),
+                true,
+            )
+        },
+    )?;
     if members.len() > 1 {
-        stages.run("validate", &mut say, &mut |_say| {
-            let out = run.path("report").join(VALIDATION_FILE);
-            validate_into(&bundle, &controller, preset, &out)
-        })?;
+        let output = format!("report/{VALIDATION_FILE}");
+        stages.run(
+            "validate",
+            Reads {
+                part: experiment.average_part(),
+                after: &agent_after,
+                outputs: &[&output],
+            },
+            &mut say,
+            &mut |_say| {
+                let out = run.path("report").join(VALIDATION_FILE);
+                validate_into(&bundle, &controller, experiment, workers, &out)
+            },
+        )?;
     }
     // Each member alone, after the average: whether averaging beat what it averaged.
     let mut scored = Vec::new();
     if members.len() > 1 {
         for (k, validation) in validations.into_iter().enumerate() {
-            let evo = run.path(&member_names(k).1);
+            let evo_name = member_names(k).1;
+            let evo = run.path(&evo_name);
+            let output = format!("{evo_name}/report");
             stages.run(
                 &format!("evaluate-member-{}", k + 1),
+                Reads {
+                    part: experiment.evaluate_part(),
+                    after: &[&evolved[k]],
+                    outputs: &[&output],
+                },
                 &mut say,
                 &mut |_say| {
                     let best = evo.join("best.json");
-                    evaluate_into(&bundle, &best, preset, &evo.join("report"), false)
+                    evaluate_into(
+                        &bundle,
+                        &best,
+                        experiment,
+                        workers,
+                        &evo.join("report"),
+                        false,
+                    )
                 },
             )?;
             scored.push(members::Member {
-                name: member_names(k).1,
+                name: evo_name.clone(),
                 eval: model::read_json(&evo.join("report").join("results.json"))?,
                 validation,
                 chosen: chosen.contains(&k),
@@ -263,35 +336,34 @@ pub fn run(dir: &Path, preset: &Preset, mut say: impl FnMut(&str)) -> Result<Pip
         members_table,
         weathers_table,
         timings: stages.timings(),
+        ran: stages.ran(),
     })
 }
 
-/// With `controller_subspace` K, the stage that measures the K principal directions of C's
-/// inputs C is searched in, and those directions, checked against the run; `None` without.
+/// With `evolution.controller.subspace` K, the stage that measures the K principal directions
+/// of C's inputs C is searched in, and those directions, checked against the run; `None`
+/// without.
 fn search_subspace(
     stages: &mut Stages,
     bundle: &Bundle,
-    preset: &Preset,
+    experiment: &Experiment,
     say: &mut dyn FnMut(&str),
 ) -> Result<Option<Subspace>> {
     let run = stages.dir();
-    let Some(k) = preset.controller_subspace else {
+    let Some(k) = experiment.evolution.controller.subspace else {
         return Ok(None);
     };
-    ensure!(
-        preset.controller_inputs == ControllerInputs::ZAndH,
-        "a controller subspace is measured on C's inputs [z, h]: it needs --controller-inputs zh"
-    );
-    stages.run("subspace", say, &mut |_say| {
-        let data = match preset.subspace_weather_blind {
-            true => Some(Dataset::open(&run.path("data"))?),
-            false => None,
-        };
+    let reads = Reads {
+        part: experiment.subspace_part(),
+        after: &["bundle"],
+        outputs: &[SUBSPACE_FILE],
+    };
+    stages.run("subspace", reads, say, &mut |_say| {
         let found = crate::subspace::controller_subspace(
             bundle,
             &Dataset::open(&run.path("latents"))?,
             k,
-            data.as_ref(),
+            None,
         )?;
         model::write_json(&run.path(SUBSPACE_FILE), &found)
     })?;
@@ -299,44 +371,39 @@ fn search_subspace(
     found.subspace.validate()?;
     ensure!(
         found.directions == k
-            && found.subspace.full_dimension() == preset.controller_dimension(bundle)
-            && found.blind_to_weathers.is_empty() != preset.subspace_weather_blind,
-        "{} holds {} directions for {} parameters{}, the run asks for {k} for {}{}: remove it and its subspace.done to measure it again",
+            && found.subspace.full_dimension() == experiment.controller_dimension(bundle),
+        "{} holds {} directions for {} parameters, the run asks for {k} for {}",
         run.path(SUBSPACE_FILE).display(),
         found.directions,
         found.subspace.full_dimension(),
-        blind(!found.blind_to_weathers.is_empty()),
-        preset.controller_dimension(bundle),
-        blind(preset.subspace_weather_blind)
+        experiment.controller_dimension(bundle),
     );
     say(&format!(
-        "C searched in {} numbers: {k} principal directions of [z, h] per output, {:.1} % of the inputs' variance over {} Town01 frames{}",
+        "C searched in {} numbers: {k} principal directions of [z, h] per output, {:.1} % of the inputs' variance over {} Town01 frames",
         found.subspace.search_dimension(),
         100.0 * found.explained,
         found.frames,
-        match found.blind_to_weathers.as_slice() {
-            [] => String::new(),
-            w => format!(", blind to the mean inputs' differences between weathers {w:?}"),
-        }
     ));
     Ok(Some(found.subspace))
 }
 
-/// Evaluates the controller at `controller` on the preset's tasks in every condition and writes
-/// the tables and bird's-eye pictures to `report` (and, with `gifs`, a GIF per condition).
+/// Evaluates the controller at `controller` as the experiment's agent on its tasks in every
+/// condition and writes the tables and bird's-eye pictures to `report` (and, with `gifs`, a
+/// GIF per condition).
 fn evaluate_into(
     bundle: &Arc<Bundle>,
     controller: &Path,
-    preset: &Preset,
+    experiment: &Experiment,
+    threads: usize,
     report: &Path,
     gifs: bool,
 ) -> Result<()> {
     let opts = EvaluationOptions {
-        tasks: preset.eval_tasks.clone(),
+        tasks: experiment.evaluation.tasks.clone(),
         conditions: Condition::ALL.to_vec(),
         batch: 25,
-        threads: preset.workers.max(1),
-        governor_kmh: preset.speed_governor_kmh,
+        threads,
+        governor_kmh: experiment.agent.governor_kmh,
         ..EvaluationOptions::default()
     };
     let params = crate::controller::read_parameters(controller, bundle.hash())?;
@@ -348,18 +415,19 @@ fn evaluate_into(
     Ok(())
 }
 
-/// Drives the controller at `controller` in the validation copies of Town01 and writes what it
-/// did to `out`.
+/// Drives the controller at `controller` as the experiment's agent in the validation copies of
+/// Town01 and writes what it did to `out`.
 fn validate_into(
     bundle: &Arc<Bundle>,
     controller: &Path,
-    preset: &Preset,
+    experiment: &Experiment,
+    threads: usize,
     out: &Path,
 ) -> Result<()> {
     let opts = ValidationOptions {
-        other_weather_copies: preset.validation_other_weather_copies,
-        threads: preset.workers.max(1),
-        governor_kmh: preset.speed_governor_kmh,
+        other_weather_copies: experiment.ensemble.validation_other_weather_copies,
+        threads,
+        governor_kmh: experiment.agent.governor_kmh,
         ..ValidationOptions::default()
     };
     let params = crate::controller::read_parameters(controller, bundle.hash())?;

@@ -1,8 +1,8 @@
 //! The model stages: collect expert driving, train V, encode the data set, train M, and freeze
 //! V and M into the bundle the evolution and the workers load.
 
-use super::Preset;
-use super::run_dir::{Stages, fresh};
+use super::run_dir::{Reads, Stages, nothing};
+use crate::experiment::Experiment;
 use anyhow::{Result, ensure};
 use model::collect::{CollectOptions, collect, frames_for_hours};
 use model::dataset::Dataset;
@@ -15,52 +15,60 @@ use std::path::Path;
 /// Runs (or skips, where done) every stage up to the frozen bundle in the run directory.
 pub(super) fn train_models(
     stages: &mut Stages,
-    preset: &Preset,
+    experiment: &Experiment,
     say: &mut dyn FnMut(&str),
 ) -> Result<()> {
     let run = stages.dir();
+    let (sizes, seed) = (&experiment.models.sizes, experiment.seed);
     let vae_config = VaeConfig {
-        image_size: preset.image_size,
-        latent: preset.latent,
-        channels: preset.channels,
-        exposure: preset.vae_exposure,
+        image_size: sizes.image_size,
+        latent: sizes.latent,
+        channels: sizes.channels,
+        ..VaeConfig::default()
     };
-    stages.run("collect", say, &mut |_say| {
-        let frames = frames_for_hours(preset.data_hours);
+    let collect_reads = Reads {
+        part: experiment.collect_part(),
+        after: &[],
+        outputs: &["data", "heldout"],
+    };
+    stages.run("collect", collect_reads, say, &mut |_say| {
+        let data = &experiment.models.data;
+        let frames = frames_for_hours(data.hours);
         let opts = CollectOptions {
             frames,
-            image_size: preset.image_size,
+            image_size: sizes.image_size,
             // At least ten shards, so that a validation split and shuffling across shards work.
             shard_rows: (frames / 10).clamp(50, 1000),
-            camera_height_jitter: preset.camera_height_jitter,
-            material_jitter: preset.material_jitter,
-            yellow_markings: preset.yellow_markings,
-            pavement_blend: preset.pavement_blend,
-            town_variants: preset.town_variants,
-            seed: preset.seed,
+            material_jitter: data.material_jitter,
+            pavement_blend: data.pavement_blend,
+            seed,
             ..CollectOptions::default()
         };
-        fresh(&run.path("data"))?;
         collect(&run.path("data"), &opts)?;
         let heldout = CollectOptions {
             town: TownId::Town02,
             weathers: Weather::TEST.to_vec(),
             frames: 400,
-            image_size: preset.image_size,
+            image_size: sizes.image_size,
             shard_rows: 400,
-            seed: preset.seed + 1,
+            seed: seed + 1,
             ..CollectOptions::default()
         };
-        fresh(&run.path("heldout"))?;
         collect(&run.path("heldout"), &heldout).map(|_| ())
     })?;
-    stages.run("train-vae", say, &mut |_say| {
+    let vae_reads = Reads {
+        part: experiment.vae_part(),
+        after: &["collect"],
+        outputs: &["vae"],
+    };
+    stages.run("train-vae", vae_reads, say, &mut |_say| {
+        let vae = &experiment.models.vae;
         let opts = VaeTrainOptions {
-            epochs: preset.vae_epochs,
-            batch: preset.vae_batch,
-            seed: preset.seed,
-            colour_jitter: preset.vae_colour_jitter,
-            target: preset.vae_target,
+            epochs: vae.epochs,
+            batch: vae.batch,
+            seed,
+            colour_jitter: vae.colour_jitter,
+            target: vae.target,
             ..VaeTrainOptions::default()
         };
         let resume = run.path("vae").exists();
@@ -73,8 +81,12 @@ pub(super) fn train_models(
         )
         .map(|_| ())
     })?;
-    stages.run("encode", say, &mut |_say| {
-        fresh(&run.path("latents"))?;
+    let encode_reads = Reads {
+        part: nothing(),
+        after: &["train-vae"],
+        outputs: &["latents"],
+    };
+    stages.run("encode", encode_reads, say, &mut |_say| {
         let vae = Vae::load(&run.path("vae"))?;
         model::encode::encode_dataset(
             &vae,
@@ -84,16 +96,22 @@ pub(super) fn train_models(
         )
         .map(|_| ())
     })?;
-    stages.run("train-memory", say, &mut |say| {
+    let memory_reads = Reads {
+        part: experiment.memory_part(),
+        after: &["encode"],
+        outputs: &["memory"],
+    };
+    stages.run("train-memory", memory_reads, say, &mut |say| {
         let config = MemoryConfig {
-            latent: preset.latent,
+            latent: sizes.latent,
             action: 2,
-            hidden: preset.hidden,
+            hidden: sizes.hidden,
         };
+        let memory = &experiment.models.memory;
         let opts = MemoryTrainOptions {
-            epochs: preset.memory_epochs,
-            seq: preset.memory_seq,
-            seed: preset.seed,
+            epochs: memory.epochs,
+            seq: memory.seq,
+            seed,
             ..MemoryTrainOptions::default()
         };
         let resume = run.path("memory").exists();
@@ -104,11 +122,15 @@ pub(super) fn train_models(
             &opts,
             resume,
         )?;
-        say(&memory_steps_note(&history, preset.data_hours));
+        say(&memory_steps_note(&history, experiment.models.data.hours));
         Ok(())
     })?;
-    stages.run("bundle", say, &mut |_say| {
-        fresh(&run.path("bundle"))?;
+    let bundle_reads = Reads {
+        part: nothing(),
+        after: &["train-vae", "train-memory"],
+        outputs: &["bundle"],
+    };
+    stages.run("bundle", bundle_reads, say, &mut |_say| {
         let vae = Vae::load(&run.path("vae"))?;
         let hash = Bundle::write(
             &run.path("bundle"),
@@ -139,7 +161,7 @@ fn memory_steps_note(history: &[MemoryEpoch], data_hours: f64) -> String {
     format!(
         "[train-memory] M took {steps} optimiser steps in {} epochs ({per_epoch} an epoch on \
          {data_hours} hours of data); the paper's {PAPER_DATA_HOURS} hours at its 20 epochs \
-         would give about {paper:.0} (--memory-epochs sets the epochs)",
+         would give about {paper:.0} (models.memory.epochs sets the epochs)",
         history.len()
     )
 }
