@@ -17,16 +17,6 @@
 //! actions, from zero at each episode's start, exactly as a rollout computes it. The
 //! principal directions are those of the inputs' covariance (the mean is the bias's job).
 //!
-//! # Blind to the training weathers
-//!
-//! Each training weather shifts the mean of `[z, h]` by its own offset `d`, and a linear C
-//! answers a shift of its inputs with a steady `W d`: a steering offset that keeps the car
-//! beside its lane. Town01's fitness never asks `W d` to vanish. With the frames data set
-//! the latents came from ([`controller_subspace`]'s `weather_blind`), the differences between
-//! the weathers' mean inputs are projected out of the covariance before its principal
-//! directions are taken, so every controller in the subspace gives the same output for each
-//! training weather's mean input.
-//!
 //! # The layout
 //!
 //! For `k` directions `u_1..u_k` the subspace has `3 k + 3` orthonormal columns in C's flat
@@ -51,25 +41,17 @@ pub struct ControllerSubspace {
     pub explained: f64,
     /// Input frames the covariance was measured on.
     pub frames: usize,
-    /// The weathers (preset ids) whose mean inputs every controller in the subspace answers
-    /// alike: the span of their differences is left out. Empty unless weather-blind.
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub blind_to_weathers: Vec<u8>,
     /// Flattened, so that the file is one `coordinator serve --subspace` reads.
     #[serde(flatten)]
     pub subspace: Subspace,
 }
 
 /// The `directions` principal directions of C's inputs along the expert's driving in
-/// `latents` (the encoded data set V and M were trained on), laid out as C's subspace. With
-/// `weather_blind`, the frames data set `latents` was encoded from (its `weather` labels each
-/// row), the directions along which the inputs' mean differs between its weathers are
-/// removed first.
+/// `latents` (the encoded data set V and M were trained on), laid out as C's subspace.
 pub fn controller_subspace(
     bundle: &Bundle,
     latents: &Dataset,
     directions: usize,
-    weather_blind: Option<&Dataset>,
 ) -> Result<ControllerSubspace> {
     let (latent, hidden) = (bundle.manifest.memory.latent, bundle.manifest.memory.hidden);
     let n = latent + hidden;
@@ -77,45 +59,16 @@ pub fn controller_subspace(
         (1..=n).contains(&directions),
         "a controller subspace needs 1 to {n} directions (latent {latent} + hidden {hidden}), not {directions}"
     );
-    let weathers = weather_blind
-        .map(|data| weather_labels(latents, data))
-        .transpose()?;
-    let inputs = input_statistics(bundle, latents, weathers.as_deref())?;
+    let inputs = input_statistics(bundle, latents, None)?;
     let frames = inputs.frames;
     ensure!(
         frames > n,
         "{} holds {frames} frames, too few to measure the covariance of {n} controller inputs",
         latents.dir.display()
     );
-    let mut covariance = inputs.covariance;
-    let total = trace(&covariance, n);
-    let mut blind_to_weathers = Vec::new();
-    if let Some(data) = weather_blind {
-        ensure!(
-            inputs.weather_means.len() >= 2,
-            "a weather-blind subspace needs frames of two weathers or more; {} holds only weather {:?}",
-            data.dir.display(),
-            inputs.weather_means.keys().collect::<Vec<_>>()
-        );
-        let means: Vec<&Vec<f64>> = inputs.weather_means.values().map(|m| &m.input).collect();
-        let differences: Vec<Vec<f64>> = means[1..]
-            .iter()
-            .map(|m| m.iter().zip(means[0]).map(|(a, b)| a - b).collect())
-            .collect();
-        let basis = orthonormal_basis(&differences);
-        ensure!(
-            directions <= n - basis.len(),
-            "a weather-blind subspace keeps at most {} directions ({n} inputs less the {} that separate the weathers' means), not {directions}",
-            n - basis.len(),
-            basis.len()
-        );
-        project_off(&mut covariance, n, &basis);
-        blind_to_weathers = inputs.weather_means.keys().copied().collect();
-    }
+    let covariance = inputs.covariance;
     let (top, share) = principal_directions(&covariance, n, directions)
         .context("finding the principal directions of the controller's inputs")?;
-    // The share of the inputs' own variance, not of what the projection left.
-    let explained = share * trace(&covariance, n) / total;
     let full = bundle.controller_params();
     let mut columns = Vec::with_capacity(OUTPUTS * directions + OUTPUTS);
     for r in 0..OUTPUTS {
@@ -132,9 +85,8 @@ pub fn controller_subspace(
     }
     Ok(ControllerSubspace {
         directions,
-        explained,
+        explained: share,
         frames,
-        blind_to_weathers,
         subspace: Subspace::new(columns)?,
     })
 }
@@ -163,7 +115,7 @@ pub fn mean_inputs_by_weather(
 
 /// C's raw outputs `W m_w + b` at each weather's mean input `m_w` (as
 /// [`mean_inputs_by_weather`] measures it, and beside it): the steady part of its answer to
-/// each light, which a weather-blind subspace makes the same for every training weather.
+/// each light.
 pub fn mean_outputs_by_weather(
     bundle: &Bundle,
     controller: &model::Controller,
@@ -205,51 +157,6 @@ fn weather_labels(latents: &Dataset, data: &Dataset) -> Result<Vec<u8>> {
         labels.extend_from_slice(frames.u8("weather")?);
     }
     Ok(labels)
-}
-
-/// An orthonormal basis of the span of `vectors` (Gram-Schmidt, twice for accuracy); a vector
-/// already in the span of those before it adds nothing.
-fn orthonormal_basis(vectors: &[Vec<f64>]) -> Vec<Vec<f64>> {
-    let mut basis: Vec<Vec<f64>> = Vec::new();
-    for v in vectors {
-        let size = dot(v, v).sqrt();
-        let mut r = v.clone();
-        for _ in 0..2 {
-            for q in &basis {
-                let c = dot(&r, q);
-                r.iter_mut().zip(q).for_each(|(a, b)| *a -= c * b);
-            }
-        }
-        let left = dot(&r, &r).sqrt();
-        if size > 0.0 && left > 1e-9 * size {
-            basis.push(r.into_iter().map(|a| a / left).collect());
-        }
-    }
-    basis
-}
-
-/// Replaces the `n x n` covariance `C` by `P C P`, `P = I - sum q q'` for the orthonormal
-/// `basis`: the covariance of the inputs with their parts along the basis taken out.
-fn project_off(covariance: &mut [f64], n: usize, basis: &[Vec<f64>]) {
-    for q in basis {
-        let v: Vec<f64> = (0..n)
-            .map(|a| dot(&covariance[a * n..(a + 1) * n], q))
-            .collect();
-        let s = dot(q, &v);
-        for a in 0..n {
-            for b in 0..n {
-                covariance[a * n + b] += -q[a] * v[b] - v[a] * q[b] + s * q[a] * q[b];
-            }
-        }
-    }
-}
-
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
-}
-
-fn trace(covariance: &[f64], n: usize) -> f64 {
-    (0..n).map(|a| covariance[a * n + a]).sum()
 }
 
 /// What [`controller_subspace`] measures of C's inputs.
@@ -353,62 +260,4 @@ fn input_statistics(
         frames,
         weather_means,
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_basis_is_orthonormal_and_drops_what_is_already_spanned() {
-        let vectors = vec![
-            vec![3.0, 0.0, 4.0],
-            vec![1.0, 1.0, 0.0],
-            vec![6.0, 0.0, 8.0], // along the first
-            vec![4.0, 1.0, 4.0], // the sum of the first two
-        ];
-        let basis = orthonormal_basis(&vectors);
-        assert_eq!(basis.len(), 2);
-        for (i, a) in basis.iter().enumerate() {
-            for (j, b) in basis.iter().enumerate() {
-                let want = if i == j { 1.0 } else { 0.0 };
-                assert!((dot(a, b) - want).abs() < 1e-12, "{basis:?}");
-            }
-        }
-        assert!(orthonormal_basis(&[vec![0.0; 3]]).is_empty());
-    }
-
-    #[test]
-    fn a_projected_covariance_has_no_variance_along_the_basis_and_keeps_the_rest() {
-        // Inputs x = (a, b, a + b) with var a = 4, var b = 1, independent.
-        let n = 3;
-        let c = vec![4.0, 0.0, 4.0, 0.0, 1.0, 1.0, 4.0, 1.0, 5.0];
-        let q = {
-            let s = 2f64.sqrt();
-            vec![1.0 / s, 0.0, 1.0 / s]
-        };
-        let mut p = c.clone();
-        project_off(&mut p, n, std::slice::from_ref(&q));
-        // Along q nothing is left, in both directions of the matrix.
-        for a in 0..n {
-            assert!(dot(&p[a * n..(a + 1) * n], &q).abs() < 1e-12, "{p:?}");
-        }
-        // Along a direction orthogonal to q the variance is the same as before.
-        let u = {
-            let s = 2f64.sqrt();
-            vec![1.0 / s, 0.0, -1.0 / s]
-        };
-        let quad = |m: &[f64], v: &[f64]| {
-            (0..n)
-                .map(|a| v[a] * dot(&m[a * n..(a + 1) * n], v))
-                .sum::<f64>()
-        };
-        assert!((quad(&p, &u) - quad(&c, &u)).abs() < 1e-12);
-        assert!(quad(&c, &q) > 1.0);
-        for a in 0..n {
-            for b in 0..n {
-                assert!((p[a * n + b] - p[b * n + a]).abs() < 1e-12);
-            }
-        }
-    }
 }

@@ -21,8 +21,9 @@
 //! unseen. With both kinds, a controller's [`Validation::score`] weighs the two alike, as the
 //! benchmark's new town and new town & weather are two columns of one table.
 
-use crate::evaluate::{drive_plans, plan};
-use crate::rollout::DriveOptions;
+use crate::driving::rollout::EpisodePlan;
+use crate::evaluate::drive_plans;
+use crate::driving::rollout::DriveOptions;
 use anyhow::{Result, ensure};
 use model::Bundle;
 use serde::{Deserialize, Serialize};
@@ -126,7 +127,7 @@ pub fn plans(opts: &ValidationOptions) -> Result<Vec<crate::EpisodePlan>> {
                     opts.task.name()
                 );
             };
-            let mut p = plan(e);
+            let mut p = EpisodePlan::benchmark(e);
             p.spec.start = s;
             p.spec.goal = g;
             p.town_variant = k;

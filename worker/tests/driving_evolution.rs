@@ -226,7 +226,7 @@ fn assert_named_by_seeds_and_felt(name: &str, cfg: DrivingConfig) {
     assert_eq!(plans, (0..3).map(|s| off.episode(s)).collect::<Vec<_>>());
     let refs = vec![params.as_slice(); plans.len()];
     let drive = |opts| {
-        let driven = worker::rollout::drive(&bundle, &refs, &plans, opts, &[]).unwrap();
+        let driven = worker::driving::rollout::drive(&bundle, &refs, &plans, opts, &[]).unwrap();
         driven.into_iter().map(|d| d.trajectory).collect::<Vec<_>>()
     };
     let on = drive(cfg.drive_options());
@@ -547,7 +547,7 @@ async fn a_spread_evaluation_whose_local_workers_fail_says_why_instead_of_waitin
 #[test]
 fn a_traced_episode_is_the_one_evaluated_and_its_twin_is_only_seen() {
     use sim::Weather;
-    use worker::trace::{TraceOptions, select_episodes, summary_table, trace};
+    use worker::lab::trace::{TraceOptions, select_episodes, summary_table, trace};
     let dir = temp("trace");
     let bundle = tiny_bundle(&dir.join("bundle"), 2);
     let params = steering_controller(bundle.controller_params());
@@ -570,11 +570,11 @@ fn a_traced_episode_is_the_one_evaluated_and_its_twin_is_only_seen() {
         })
         .collect();
     let refs = vec![params.as_slice(); plans.len()];
-    let evaluated = worker::rollout::drive(
+    let evaluated = worker::driving::rollout::drive(
         &bundle,
         &refs,
         &plans,
-        worker::rollout::DriveOptions::benchmark(),
+        worker::driving::rollout::DriveOptions::benchmark(),
         &[],
     )
     .unwrap();
@@ -681,7 +681,7 @@ fn top_speed_kmh(trajectory: &[sim::geom::Vec2]) -> f32 {
 
 #[test]
 fn a_governor_holds_the_car_at_its_limit_in_a_rollout_and_in_a_trace() {
-    use worker::trace::{TraceOptions, select_episodes, trace};
+    use worker::lab::trace::{TraceOptions, select_episodes, trace};
     let limit = 12.0;
     let free = DrivingConfig {
         max_steps: Some(150),
@@ -693,11 +693,11 @@ fn a_governor_holds_the_car_at_its_limit_in_a_rollout_and_in_a_trace() {
     let plans: Vec<_> = (0..3).map(|s| free.episode(s)).collect();
     let refs = vec![params.as_slice(); plans.len()];
     let tops = |governor_kmh| {
-        let opts = worker::rollout::DriveOptions {
+        let opts = worker::driving::rollout::DriveOptions {
             governor_kmh,
             ..free.drive_options()
         };
-        worker::rollout::drive(&bundle, &refs, &plans, opts, &[])
+        worker::driving::rollout::drive(&bundle, &refs, &plans, opts, &[])
             .unwrap()
             .iter()
             .map(|d| top_speed_kmh(&d.trajectory))

@@ -356,87 +356,13 @@ fn a_pipeline_in_a_controller_subspace_evolves_there_and_hands_workers_full_cont
     // Every direction kept holds all of the variance; none is refused with a reason.
     let latents = model::dataset::Dataset::open(&dir.join("latents")).unwrap();
     let n = bundle.manifest.memory.latent + bundle.manifest.memory.hidden;
-    let all = worker::subspace::controller_subspace(&bundle, &latents, n, None).unwrap();
+    let all = worker::subspace::controller_subspace(&bundle, &latents, n).unwrap();
     assert!((all.explained - 1.0).abs() < 1e-9, "{}", all.explained);
     assert!(found.explained < all.explained);
-    let e = worker::subspace::controller_subspace(&bundle, &latents, 0, None)
+    let e = worker::subspace::controller_subspace(&bundle, &latents, 0)
         .unwrap_err()
         .to_string();
     assert!(e.contains(&format!("1 to {n} directions")), "{e}");
-    // Weather-blind needs two weathers, and the tiny data drives one episode in one.
-    let real = model::dataset::Dataset::open(&dir.join("data")).unwrap();
-    let e = worker::subspace::controller_subspace(&bundle, &latents, 3, Some(&real))
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("two weathers or more"), "{e}");
-    // So the run's latents are labelled with two weathers, half their frames each, shard for
-    // shard: every controller in the weather-blind subspace answers each weather's mean input
-    // alike, where the plain subspace's do not.
-    let data = two_weather_labels(&latents, &dir.join("two-weathers"));
-    let blind = worker::subspace::controller_subspace(&bundle, &latents, 3, Some(&data)).unwrap();
-    let means = worker::subspace::mean_inputs_by_weather(&bundle, &latents, &data).unwrap();
-    assert!(
-        means.len() >= 2,
-        "the tiny data drives {} weather(s)",
-        means.len()
-    );
-    assert_eq!(
-        blind.blind_to_weathers,
-        means.keys().copied().collect::<Vec<_>>()
-    );
-    assert_ne!(blind.subspace, found.subspace);
-    assert!(blind.explained > 0.0 && blind.explained <= found.explained + 1e-12);
-    let theta: Vec<f64> = (0..space.search_dimension())
-        .map(|i| ((i * 7919) % 13) as f64 / 13.0 - 0.5)
-        .collect();
-    let outputs = |s: &coordinator::subspace::Subspace, m: &[f64]| -> Vec<f64> {
-        let x = s.expand(&theta);
-        (0..3)
-            .map(|r| x[3 * n + r] + (0..n).map(|i| x[r * n + i] * m[i]).sum::<f64>())
-            .collect()
-    };
-    let spread = |s: &coordinator::subspace::Subspace| -> f64 {
-        let first = outputs(s, &means.values().next().unwrap().input);
-        means
-            .values()
-            .flat_map(|m| outputs(s, &m.input).into_iter().zip(first.clone()))
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f64::max)
-    };
-    assert!(
-        spread(&blind.subspace) < 1e-9,
-        "{}",
-        spread(&blind.subspace)
-    );
-    assert!(spread(space) > 1e-4, "{}", spread(space));
-    // `worker mean-outputs` reports the same outputs, in f32.
-    let c = model::Controller::from_flat(
-        &blind
-            .subspace
-            .expand(&theta)
-            .iter()
-            .map(|&v| v as f32)
-            .collect::<Vec<_>>(),
-        bundle.manifest.memory.latent,
-        bundle.manifest.memory.hidden,
-    )
-    .unwrap();
-    let reported = worker::subspace::mean_outputs_by_weather(&bundle, &c, &latents, &data).unwrap();
-    assert_eq!(reported.len(), means.len());
-    for (w, (mean, o)) in &reported {
-        assert_eq!(mean, &means[w]);
-        let want = outputs(&blind.subspace, &mean.input);
-        for r in 0..3 {
-            assert!(
-                (f64::from(o[r]) - want[r]).abs() < 1e-3,
-                "{w} {o:?} {want:?}"
-            );
-        }
-    }
-    let e = worker::subspace::controller_subspace(&bundle, &latents, n, Some(&data))
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("weather-blind subspace keeps at most"), "{e}");
     // The services read the same file, under run ids of their own.
     pipeline::serve_command(&dir, &preset).unwrap();
     let served: coordinator::RunConfig =
@@ -445,39 +371,4 @@ fn a_pipeline_in_a_controller_subspace_evolves_there_and_hands_workers_full_cont
     assert_eq!(served.x0.len(), 3 * 3 + 3);
     assert!(served.run_id.ends_with("-s3"), "{}", served.run_id);
     let _ = std::fs::remove_dir_all(&dir);
-}
-
-/// A data set of `weather` and `episode` labels for `latents`' frames, shard for shard: the
-/// first half of the frames in ClearNoon, the rest in ClearSunset.
-fn two_weather_labels(
-    latents: &model::dataset::Dataset,
-    out: &std::path::Path,
-) -> model::dataset::Dataset {
-    use model::dataset::{ArraySpec, DatasetWriter, KIND_FRAMES, Value};
-    use model::npy::Dtype;
-    let shard_rows = latents.manifest.shards[0].rows;
-    let mut writer = DatasetWriter::create(
-        out,
-        KIND_FRAMES,
-        vec![
-            ArraySpec::new("episode", Dtype::U32, &[]),
-            ArraySpec::new("weather", Dtype::U8, &[]),
-        ],
-        shard_rows,
-        serde_json::json!({}),
-    )
-    .unwrap();
-    let rows = latents.rows();
-    let mut row = 0;
-    for i in 0..latents.shards() {
-        for id in latents.read_shard(i).unwrap().u32("episode").unwrap() {
-            let weather = if row < rows / 2 { 1u8 } else { 8 };
-            writer
-                .push(&[Value::U32(&[id]), Value::U8(&[weather])])
-                .unwrap();
-            row += 1;
-        }
-    }
-    writer.finish().unwrap();
-    model::dataset::Dataset::open(out).unwrap()
 }

@@ -8,8 +8,8 @@
 //! pictures included, is the one a local evaluation writes.
 
 use super::{Evaluation, EvaluationOptions};
-use crate::evaluator::spawn_local_workers;
-use crate::objective::{BenchmarkDrive, EpisodeDetail, episode_seed};
+use crate::driving::worker::spawn_local_workers;
+use crate::driving::objective::{BenchmarkDrive, EpisodeDetail, episode_seed};
 use anyhow::{Context, Result, ensure};
 use coordinator::client::{ClientTls, ConnectOptions};
 use coordinator::service::{BatchConfig, BatchTask};
@@ -131,7 +131,7 @@ pub async fn evaluate_over_workers(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::objective::episode_from_seed;
+    use crate::driving::objective::episode_from_seed;
     use sim::benchmark::{Condition, Task};
 
     #[test]

@@ -4,8 +4,7 @@
 
 pub mod distributed;
 
-use crate::fitness::EpisodePlan;
-use crate::rollout::{self, DriveOptions, Driven};
+use crate::driving::rollout::{self, DriveOptions, Driven, EpisodePlan};
 use anyhow::{Context, Result};
 use model::Bundle;
 use serde::{Deserialize, Serialize};
@@ -84,7 +83,7 @@ pub fn evaluate(
     progress: impl FnMut(usize, usize),
 ) -> Result<Evaluation> {
     let all = opts.episodes();
-    let plans: Vec<EpisodePlan> = all.iter().map(plan).collect();
+    let plans: Vec<EpisodePlan> = all.iter().map(EpisodePlan::benchmark).collect();
     let driven = drive_plans(
         bundle,
         params,
@@ -166,16 +165,6 @@ impl EvaluationOptions {
                     .flat_map(move |&c| benchmark::episodes(t, c))
             })
             .collect()
-    }
-}
-
-pub(crate) fn plan(e: &BenchmarkEpisode) -> EpisodePlan {
-    EpisodePlan {
-        town: e.condition.town(),
-        weather: e.weather,
-        spec: e.spec,
-        seed: e.seed,
-        town_variant: 0,
     }
 }
 
@@ -402,7 +391,7 @@ pub fn write_gifs(
         let Some(first) = benchmark::episodes(r.task, r.condition).into_iter().next() else {
             continue;
         };
-        let driven = rollout::drive(bundle, &[params], &[plan(&first)], drive, &[0])?;
+        let driven = rollout::drive(bundle, &[params], &[EpisodePlan::benchmark(&first)], drive, &[0])?;
         let name = format!("episode_{}_{}.gif", r.task.name(), r.condition.name());
         picture::save_gif(&driven[0].frames, 5, 2, &dir.join(name))?;
     }

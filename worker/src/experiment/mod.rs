@@ -17,7 +17,7 @@
 pub mod file;
 
 use crate::controller::member_seed;
-use crate::fitness::DrivingConfig;
+use crate::driving::fitness::DrivingConfig;
 use anyhow::{Result, ensure};
 use model::Bundle;
 use model::train_vae::VaeTarget;

@@ -2,7 +2,7 @@
 //! and what the evolutions' drift says of the result.
 
 use crate::controller::BestController;
-use crate::evaluator::spawn_local_workers;
+use crate::driving::worker::spawn_local_workers;
 use crate::experiment::{Experiment, Parents};
 use anyhow::{Context, Result};
 use coordinator::client::ConnectOptions;

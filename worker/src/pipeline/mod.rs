@@ -363,7 +363,6 @@ fn search_subspace(
             bundle,
             &Dataset::open(&run.path("latents"))?,
             k,
-            None,
         )?;
         model::write_json(&run.path(SUBSPACE_FILE), &found)
     })?;

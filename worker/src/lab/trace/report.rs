@@ -333,7 +333,7 @@ pub fn summary_table(traces: &[Trace]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::trace::select_episodes;
+    use crate::lab::trace::select_episodes;
     use sim::{Condition, Env, EnvConfig, Task, Weather};
 
     fn step(step: u32, lane_offset_m: f32, steer: f32, twin_steer: f32) -> TraceStep {

@@ -3,7 +3,7 @@
 //! spread evaluation ([`BenchmarkDrive`]). Either is typed data, sent as JSON behind a prefix
 //! (`driving:` or `benchmark:`) and read once per run.
 
-use crate::fitness::{DRIVING_OBJECTIVE, DrivingConfig};
+use crate::driving::fitness::{DRIVING_OBJECTIVE, DrivingConfig};
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use sim::EpisodeSummary;
@@ -18,7 +18,7 @@ pub const BENCHMARK_OBJECTIVE: &str = "benchmark:";
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BenchmarkDrive {
-    /// The speed governor between C and the car ([`crate::rollout::DriveOptions::governor_kmh`]).
+    /// The speed governor between C and the car ([`crate::driving::rollout::DriveOptions::governor_kmh`]).
     pub governor_kmh: Option<f32>,
 }
 

@@ -7,7 +7,7 @@
 //! and [`DrivingConfig::objective`] / [`DrivingConfig::from_objective`] write and read it, as
 //! this very value in JSON behind the prefix `driving:`.
 
-use crate::rollout::DriveOptions;
+use crate::driving::rollout::{DriveOptions, EpisodePlan};
 use anyhow::{Context, Result, bail, ensure};
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -52,19 +52,6 @@ impl Default for DrivingConfig {
             weight_decay: 0.0,
         }
     }
-}
-
-/// One episode to drive: where, in which weather, with which seed.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub struct EpisodePlan {
-    pub town: TownId,
-    pub weather: Weather,
-    pub spec: EpisodeSpec,
-    pub seed: u64,
-    /// The restyled copy of the town it drives in ([`sim::EnvConfig::town_variant`]; 0: the
-    /// town itself); `spec` names the copy's spawn points.
-    #[serde(default)]
-    pub town_variant: u32,
 }
 
 /// What a driving objective starts with; the JSON of a [`DrivingConfig`] follows.

@@ -30,7 +30,7 @@ pub struct TraceOptions<'a> {
     pub drawing: Option<(&'a Vae, VaeTarget)>,
     /// Keep every n-th step's pictures for [`Trace::write_strip`] (0: none).
     pub picture_every: usize,
-    /// The speed governor between C and the car ([`crate::rollout::DriveOptions::governor_kmh`]).
+    /// The speed governor between C and the car ([`crate::driving::rollout::DriveOptions::governor_kmh`]).
     pub governor_kmh: Option<f32>,
 }
 
@@ -194,7 +194,7 @@ pub fn trace(
             .memory
             .step(&z[..l], [a.steer, a.throttle_brake], &mut state);
         let applied = model::Action {
-            throttle_brake: crate::rollout::governed(
+            throttle_brake: crate::driving::rollout::governed(
                 a.throttle_brake,
                 m.speed_kmh,
                 opts.governor_kmh,

@@ -1,11 +1,39 @@
 //! Rollouts: frozen V + M with one controller per episode, driving several episodes of the
 //! simulator in lockstep so that each step makes one batched V call for all of them.
 
-use crate::fitness::EpisodePlan;
 use anyhow::{Context, Result};
 use model::{BatchedPolicy, Bundle};
 use sim::{CameraConfig, Env, EnvConfig, EpisodeSummary, Frame, RewardConfig};
+use serde::{Deserialize, Serialize};
+use sim::benchmark::BenchmarkEpisode;
+use sim::{EpisodeSpec, TownId, Weather};
 use std::sync::Arc;
+
+/// One episode to drive: where, in which weather, with which seed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EpisodePlan {
+    pub town: TownId,
+    pub weather: Weather,
+    pub spec: EpisodeSpec,
+    pub seed: u64,
+    /// The restyled copy of the town it drives in ([`sim::EnvConfig::town_variant`]; 0: the
+    /// town itself); `spec` names the copy's spawn points.
+    #[serde(default)]
+    pub town_variant: u32,
+}
+
+impl EpisodePlan {
+    /// The benchmark's episode `e`, as the paper drives it: in its condition's town itself.
+    pub fn benchmark(e: &BenchmarkEpisode) -> EpisodePlan {
+        EpisodePlan {
+            town: e.condition.town(),
+            weather: e.weather,
+            spec: e.spec,
+            seed: e.seed,
+            town_variant: 0,
+        }
+    }
+}
 
 /// An episode as driven: the benchmark's summary, and the frames of those asked to be recorded.
 #[derive(Clone, Debug)]

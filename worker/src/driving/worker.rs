@@ -3,8 +3,8 @@
 //! ([`Objective`]) says which episodes its seeds name; it is read once, when the run is
 //! prepared, and kept for its tasks.
 
-use crate::objective::{EpisodeDetail, Objective, episode_from_seed};
-use crate::rollout::{self, DriveOptions};
+use crate::driving::objective::{EpisodeDetail, Objective, episode_from_seed};
+use crate::driving::rollout::{self, DriveOptions, EpisodePlan};
 use anyhow::{Result, bail, ensure};
 use coordinator::client::{ConnectOptions, Evaluator, WorkerOptions, WorkerReport, run_worker};
 use model::Bundle;
@@ -96,7 +96,7 @@ impl Evaluator for DrivingEvaluator {
                 let plans = task
                     .episode_seeds
                     .iter()
-                    .map(|&s| episode_from_seed(s).map(|e| crate::evaluate::plan(&e)))
+                    .map(|&s| episode_from_seed(s).map(|e| EpisodePlan::benchmark(&e)))
                     .collect::<Result<Vec<_>>>()?;
                 let opts = DriveOptions {
                     governor_kmh: drive.governor_kmh,
