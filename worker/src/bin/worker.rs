@@ -2,7 +2,7 @@
 //! controller.
 
 use anyhow::{Context, Result};
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
 use coordinator::client::{ClientTls, ConnectOptions, WorkerOptions, fetch_bundle, run_worker};
 use model::Bundle;
 use sim::benchmark::{Condition, Task};
@@ -26,174 +26,192 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Connect to a coordinator and evaluate its tasks until the run finishes.
-    Run {
-        /// Coordinator URL (https:// with TLS).
-        #[arg(long, default_value = "http://127.0.0.1:50051")]
-        connect: String,
-        #[arg(long, default_value = "COORDINATOR_TOKEN")]
-        token_env: String,
-        #[arg(long)]
-        token_file: Option<PathBuf>,
-        /// CA certificate (PEM) that signed the coordinator's TLS certificate.
-        #[arg(long)]
-        tls_ca: Option<PathBuf>,
-        /// The frozen bundle on local disk; without it the worker fetches the coordinator's.
-        #[arg(long)]
-        bundle: Option<PathBuf>,
-        /// Where a fetched bundle is kept.
-        #[arg(long, default_value = "worker-bundle")]
-        bundle_cache: PathBuf,
-        /// Tasks evaluated at once (each drives its episodes in lockstep on one thread).
-        #[arg(long, default_value_t = 1)]
-        concurrency: u32,
-        /// Threads for the V encoder's batches (default: all cores).
-        #[arg(long)]
-        threads: Option<usize>,
-        /// Defaults to the host name and process id.
-        #[arg(long)]
-        worker_id: Option<String>,
-    },
+    Run(RunArgs),
     /// Evaluate a controller on the CoRL2017 benchmark and write the paper's tables.
-    Evaluate {
-        #[command(flatten)]
-        files: ControllerFiles,
-        /// Tasks to evaluate (default: straight).
-        #[arg(long, value_delimiter = ',', default_value = "straight")]
-        tasks: Vec<Task>,
-        /// Conditions (default: all four).
-        #[arg(long, value_delimiter = ',')]
-        conditions: Vec<Condition>,
-        /// Episode-driving threads here (without --serve).
-        #[arg(long, default_value_t = 2)]
-        threads: usize,
-        /// Episodes driven together in lockstep; with --serve, the episodes of one task.
-        #[arg(long, default_value_t = 25, value_parser = clap::value_parser!(u32).range(1..))]
-        batch: u32,
-        /// Serve the episodes to driving workers on this address (e.g. 0.0.0.0:50052) instead
-        /// of driving them all here: `worker run --connect http://HOST:PORT` joins, fetching
-        /// the bundle; the report is the same as a local evaluation's.
-        #[arg(long)]
-        serve: Option<std::net::SocketAddr>,
-        /// With --serve: driving workers in this process, beside those that connect.
-        #[arg(long, default_value_t = 0)]
-        local_workers: usize,
-        /// With --serve: the variable holding the token workers must present.
-        #[arg(long, default_value = "COORDINATOR_TOKEN")]
-        token_env: String,
-        #[arg(long)]
-        token_file: Option<PathBuf>,
-        /// With --serve: serve https with this certificate (PEM); workers pass --tls-ca.
-        #[arg(long, requires = "tls_key")]
-        tls_cert: Option<PathBuf>,
-        #[arg(long, requires = "tls_cert")]
-        tls_key: Option<PathBuf>,
-        /// A stress test instead of the benchmark: each episode mounts the camera at 1.4 m
-        /// times a factor in [1 - J, 1 + J] (here only, not with --serve).
-        #[arg(long, value_name = "J", default_value_t = 0.0)]
-        camera_height_jitter: f32,
-        /// A stress test instead of the benchmark: each episode draws every surface with its
-        /// colour scaled by its own gains in [1 - J, 1 + J] (here only, not with --serve).
-        #[arg(long, value_name = "J", default_value_t = 0.0)]
-        material_jitter: f32,
-        /// Drive C with a speed governor: its throttle cut at L km/h and above, its braking
-        /// let through (a controller evolved with `governor=L` in its objective is scored so;
-        /// with --serve, the workers drive it so).
-        #[arg(long, value_name = "L", value_parser = worker::cli::kmh)]
-        speed_governor: Option<f32>,
-        #[arg(long, default_value = "report")]
-        out: PathBuf,
-    },
+    Evaluate(EvaluateArgs),
     /// Drive a controller in restyled copies of Town01 that no training run drives in, in the
     /// training weathers: a validation town for choosing among evolutions without Town02.
-    Validate {
-        #[command(flatten)]
-        files: ControllerFiles,
-        /// Task whose poses are driven (default: straight).
-        #[arg(long, default_value = "straight")]
-        task: Task,
-        /// Copies of Town01 driven, 25 episodes each.
-        #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..=64))]
-        copies: u32,
-        /// Further copies, each in one of the weathers that neither training nor the
-        /// benchmark uses, 25 episodes each; the score then weighs both kinds alike.
-        #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=64))]
-        other_weather_copies: u32,
-        /// Episode-driving threads.
-        #[arg(long, default_value_t = 2)]
-        threads: usize,
-        /// Drive C with a speed governor at L km/h (as `evaluate --speed-governor`).
-        #[arg(long, value_name = "L", value_parser = worker::cli::kmh)]
-        speed_governor: Option<f32>,
-        /// Where the validation's JSON goes.
-        #[arg(long)]
-        out: Option<PathBuf>,
-    },
+    Validate(ValidateArgs),
     /// C's outputs at each weather's mean input [z, h] along the expert's driving in a data
     /// set (a town's frames and their latents): the steady steering, throttle and brake it
     /// answers each light with, before tanh and the sigmoids.
-    MeanOutputs {
-        #[command(flatten)]
-        files: ControllerFiles,
-        /// The frames' latents (`model encode --out`).
-        #[arg(long)]
-        latents: PathBuf,
-        /// The frames data set the latents were encoded from (`model collect --out`).
-        #[arg(long)]
-        data: PathBuf,
-    },
+    MeanOutputs(MeanOutputsArgs),
     /// Follow benchmark episodes step by step: the car's place in its lane, C's steer beside
     /// the expert's, V's score on each frame and, with --twin, C's steer had the same moment
     /// been seen in another weather. Writes trace.csv, stretches.md and strip.png per episode.
-    Trace {
-        #[command(flatten)]
-        files: ControllerFiles,
-        #[arg(long, default_value = "straight")]
-        task: Task,
-        #[arg(long)]
-        condition: Condition,
-        /// One of the condition's weathers (id or name); default: each of them.
-        #[arg(long)]
-        weather: Option<sim::Weather>,
-        /// Poses to follow (default: all of the task's).
-        #[arg(long, value_delimiter = ',')]
-        poses: Vec<usize>,
-        /// Also see each moment in this weather (id or name), without driving on it.
-        #[arg(long)]
-        twin: Option<sim::Weather>,
-        /// The target V was trained to draw (`segmentation`, `road` or `surface`): scores its
-        /// drawing of each frame against the simulator's and adds it to the pictures.
-        #[arg(long)]
-        vae_target: Option<model::train_vae::VaeTarget>,
-        /// Keep the pictures of every N-th step for strip.png (0: no pictures).
-        #[arg(long, default_value_t = 10)]
-        every: usize,
-        /// Steps per row of stretches.md.
-        #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u32).range(1..))]
-        stretch: u32,
-        /// Episodes followed at once.
-        #[arg(long, default_value_t = 2)]
-        threads: usize,
-        /// Drive C with a speed governor at L km/h (as `evaluate --speed-governor`).
-        #[arg(long, value_name = "L", value_parser = worker::cli::kmh)]
-        speed_governor: Option<f32>,
-        #[arg(long)]
-        out: PathBuf,
-    },
+    Trace(TraceArgs),
     /// Average several evolutions' controllers (best.json files of one bundle) into one: C is
     /// linear on the shared [z, h], so this averages the members' decisions.
-    Average {
-        /// Where the ensemble's file goes; `worker evaluate --controller` reads it.
-        #[arg(long)]
-        out: PathBuf,
-        /// Average only the N members that drove the validation copies best, as the pipeline's
-        /// --select-members does: each member's `worker validate --out` file must lie beside its
-        /// best.json, as validation.json.
-        #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
-        keep_best: Option<u32>,
-        /// The members' best.json files.
-        #[arg(required = true, num_args = 1..)]
-        members: Vec<PathBuf>,
-    },
+    Average(AverageArgs),
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// Coordinator URL (https:// with TLS).
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    connect: String,
+    #[arg(long, default_value = "COORDINATOR_TOKEN")]
+    token_env: String,
+    #[arg(long)]
+    token_file: Option<PathBuf>,
+    /// CA certificate (PEM) that signed the coordinator's TLS certificate.
+    #[arg(long)]
+    tls_ca: Option<PathBuf>,
+    /// The frozen bundle on local disk; without it the worker fetches the coordinator's.
+    #[arg(long)]
+    bundle: Option<PathBuf>,
+    /// Where a fetched bundle is kept.
+    #[arg(long, default_value = "worker-bundle")]
+    bundle_cache: PathBuf,
+    /// Tasks evaluated at once (each drives its episodes in lockstep on one thread).
+    #[arg(long, default_value_t = 1)]
+    concurrency: u32,
+    /// Threads for the V encoder's batches (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Defaults to the host name and process id.
+    #[arg(long)]
+    worker_id: Option<String>,
+}
+
+#[derive(Args)]
+struct EvaluateArgs {
+    #[command(flatten)]
+    files: ControllerFiles,
+    /// Tasks to evaluate (default: straight).
+    #[arg(long, value_delimiter = ',', default_value = "straight")]
+    tasks: Vec<Task>,
+    /// Conditions (default: all four).
+    #[arg(long, value_delimiter = ',')]
+    conditions: Vec<Condition>,
+    /// Episode-driving threads here (without --serve).
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Episodes driven together in lockstep; with --serve, the episodes of one task.
+    #[arg(long, default_value_t = 25, value_parser = clap::value_parser!(u32).range(1..))]
+    batch: u32,
+    /// Serve the episodes to driving workers on this address (e.g. 0.0.0.0:50052) instead
+    /// of driving them all here: `worker run --connect http://HOST:PORT` joins, fetching
+    /// the bundle; the report is the same as a local evaluation's.
+    #[arg(long)]
+    serve: Option<std::net::SocketAddr>,
+    /// With --serve: driving workers in this process, beside those that connect.
+    #[arg(long, default_value_t = 0)]
+    local_workers: usize,
+    /// With --serve: the variable holding the token workers must present.
+    #[arg(long, default_value = "COORDINATOR_TOKEN")]
+    token_env: String,
+    #[arg(long)]
+    token_file: Option<PathBuf>,
+    /// With --serve: serve https with this certificate (PEM); workers pass --tls-ca.
+    #[arg(long, requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    #[arg(long, requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// A stress test instead of the benchmark: each episode mounts the camera at 1.4 m
+    /// times a factor in [1 - J, 1 + J] (here only, not with --serve).
+    #[arg(long, value_name = "J", default_value_t = 0.0)]
+    camera_height_jitter: f32,
+    /// A stress test instead of the benchmark: each episode draws every surface with its
+    /// colour scaled by its own gains in [1 - J, 1 + J] (here only, not with --serve).
+    #[arg(long, value_name = "J", default_value_t = 0.0)]
+    material_jitter: f32,
+    /// Drive C with a speed governor: its throttle cut at L km/h and above, its braking
+    /// let through (a controller evolved with `governor=L` in its objective is scored so;
+    /// with --serve, the workers drive it so).
+    #[arg(long, value_name = "L", value_parser = worker::cli::kmh)]
+    speed_governor: Option<f32>,
+    #[arg(long, default_value = "report")]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+struct ValidateArgs {
+    #[command(flatten)]
+    files: ControllerFiles,
+    /// Task whose poses are driven (default: straight).
+    #[arg(long, default_value = "straight")]
+    task: Task,
+    /// Copies of Town01 driven, 25 episodes each.
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..=64))]
+    copies: u32,
+    /// Further copies, each in one of the weathers that neither training nor the
+    /// benchmark uses, 25 episodes each; the score then weighs both kinds alike.
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=64))]
+    other_weather_copies: u32,
+    /// Episode-driving threads.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Drive C with a speed governor at L km/h (as `evaluate --speed-governor`).
+    #[arg(long, value_name = "L", value_parser = worker::cli::kmh)]
+    speed_governor: Option<f32>,
+    /// Where the validation's JSON goes.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct MeanOutputsArgs {
+    #[command(flatten)]
+    files: ControllerFiles,
+    /// The frames' latents (`model encode --out`).
+    #[arg(long)]
+    latents: PathBuf,
+    /// The frames data set the latents were encoded from (`model collect --out`).
+    #[arg(long)]
+    data: PathBuf,
+}
+
+#[derive(Args)]
+struct TraceArgs {
+    #[command(flatten)]
+    files: ControllerFiles,
+    #[arg(long, default_value = "straight")]
+    task: Task,
+    #[arg(long)]
+    condition: Condition,
+    /// One of the condition's weathers (id or name); default: each of them.
+    #[arg(long)]
+    weather: Option<sim::Weather>,
+    /// Poses to follow (default: all of the task's).
+    #[arg(long, value_delimiter = ',')]
+    poses: Vec<usize>,
+    /// Also see each moment in this weather (id or name), without driving on it.
+    #[arg(long)]
+    twin: Option<sim::Weather>,
+    /// The target V was trained to draw (`segmentation`, `road` or `surface`): scores its
+    /// drawing of each frame against the simulator's and adds it to the pictures.
+    #[arg(long)]
+    vae_target: Option<model::train_vae::VaeTarget>,
+    /// Keep the pictures of every N-th step for strip.png (0: no pictures).
+    #[arg(long, default_value_t = 10)]
+    every: usize,
+    /// Steps per row of stretches.md.
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u32).range(1..))]
+    stretch: u32,
+    /// Episodes followed at once.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Drive C with a speed governor at L km/h (as `evaluate --speed-governor`).
+    #[arg(long, value_name = "L", value_parser = worker::cli::kmh)]
+    speed_governor: Option<f32>,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+struct AverageArgs {
+    /// Where the ensemble's file goes; `worker evaluate --controller` reads it.
+    #[arg(long)]
+    out: PathBuf,
+    /// Average only the N members that drove the validation copies best, as the pipeline's
+    /// --select-members does: each member's `worker validate --out` file must lie beside its
+    /// best.json, as validation.json.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
+    keep_best: Option<u32>,
+    /// The members' best.json files.
+    #[arg(required = true, num_args = 1..)]
+    members: Vec<PathBuf>,
 }
 
 fn main() {
@@ -204,303 +222,278 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Run {
-            connect,
-            token_env,
-            token_file,
-            tls_ca,
-            bundle,
-            bundle_cache,
-            concurrency,
-            threads,
-            worker_id,
-        } => {
-            if let Some(t) = threads {
-                rayon_threads(t)?;
-            }
-            let mut options = ConnectOptions::new(connect);
-            options.token =
-                coordinator::service::auth::load_token(&token_env, token_file.as_deref())?;
-            options.tls = tls_ca.map(|ca_pem| ClientTls {
-                ca_pem,
-                domain: None,
-            });
-            let rt = tokio::runtime::Builder::new_multi_thread()
-                .enable_all()
-                .build()?;
-            rt.block_on(async move {
-                let dir = match bundle {
-                    Some(dir) => dir,
-                    None => {
-                        let sha = fetch_bundle(&options, &bundle_cache).await.context("fetching the coordinator's bundle")?;
-                        tracing::info!(%sha, dir = %bundle_cache.display(), "fetched bundle");
-                        bundle_cache
-                    }
-                };
-                let loaded = Arc::new(Bundle::load(&dir)?);
-                let id = worker_id.unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
-                let mut w = WorkerOptions::new(options, id.clone());
-                w.concurrency = concurrency;
-                w.bundle_sha256 = coordinator::service::bundle::hash_path(&dir)?;
-                w.max_attempts = None;
-                tracing::info!(worker = %id, bundle = %loaded.hash(), "driving worker starting");
-                let evaluator = Arc::new(worker::DrivingEvaluator::new(loaded));
-                tokio::select! {
-                    report = run_worker(w, evaluator) => {
-                        let r = report?;
-                        tracing::info!(tasks = r.tasks_done, reason = %r.finish_reason, "run finished");
-                    }
-                    signal = coordinator::signal::shutdown() => {
-                        // In-flight tasks are abandoned: the coordinator re-issues them when the
-                        // stream closes, so nothing is lost.
-                        tracing::info!(%signal, "stopping; in-flight tasks go back to the coordinator");
-                    }
-                }
-                anyhow::Ok(())
-            })
-        }
-        Command::Evaluate {
-            files,
-            tasks,
-            conditions,
-            threads,
-            batch,
-            serve,
-            local_workers,
-            token_env,
-            token_file,
-            tls_cert,
-            tls_key,
-            camera_height_jitter,
-            material_jitter,
-            speed_governor,
-            out,
-        } => {
-            let (bundle, params) = files.load()?;
-            let conditions = if conditions.is_empty() {
-                Condition::ALL.to_vec()
-            } else {
-                conditions
-            };
-            let opts = EvaluationOptions {
-                tasks,
-                conditions,
-                batch: batch as usize,
-                threads,
-                camera_height_jitter,
-                material_jitter,
-                governor_kmh: speed_governor,
-            };
-            anyhow::ensure!(
-                serve.is_none() || !opts.stressed(),
-                "--camera-height-jitter and --material-jitter are evaluated here only, not with --serve"
-            );
-            let progress = |d, n| eprintln!("evaluated {d}/{n} episodes");
-            let eval = match serve {
-                None => evaluate::evaluate(&bundle, &params, &opts, progress)?,
-                Some(listen) => {
-                    let service = coordinator::ServiceConfig {
-                        listen,
-                        token: coordinator::service::auth::load_token(
-                            &token_env,
-                            token_file.as_deref(),
-                        )?,
-                        bundle: Some(files.bundle.clone()),
-                        tls: tls_cert.zip(tls_key).map(|(cert_pem, key_pem)| {
-                            coordinator::service::ServerTls { cert_pem, key_pem }
-                        }),
-                        ..coordinator::ServiceConfig::default()
-                    };
-                    let rt = tokio::runtime::Builder::new_multi_thread()
-                        .enable_all()
-                        .build()?;
-                    rt.block_on(evaluate::distributed::evaluate_over_workers(
-                        &bundle,
-                        &params,
-                        &opts,
-                        service,
-                        local_workers,
-                        progress,
-                    ))?
-                }
-            };
-            eval.write(&out)?;
-            evaluate::write_gifs(&bundle, &params, &eval, opts.drive_options(), &out)?;
-            if opts.stressed() {
-                println!(
-                    "A stress test, not the benchmark: camera height jitter {camera_height_jitter}, material jitter {material_jitter}.\n"
-                );
-            }
-            println!("{}", eval.markdown());
-            println!("wrote {}", out.display());
-            Ok(())
-        }
-        Command::Validate {
-            files,
-            task,
-            copies,
-            other_weather_copies,
-            threads,
-            speed_governor,
-            out,
-        } => {
-            let (bundle, params) = files.load()?;
-            let opts = ValidationOptions {
-                task,
-                copies,
-                other_weather_copies,
-                threads,
-                governor_kmh: speed_governor,
-                ..ValidationOptions::default()
-            };
-            let v = worker::validation::validate(&bundle, &params, &opts)?;
-            println!("{}", v.markdown());
-            if let Some(out) = out {
-                model::write_json(&out, &v)?;
-                println!("wrote {}", out.display());
-            }
-            Ok(())
-        }
-        Command::MeanOutputs {
-            files,
-            latents,
-            data,
-        } => {
-            let (bundle, params) = files.load()?;
-            let m = &bundle.manifest.memory;
-            let c = model::Controller::from_flat(&params, m.latent, m.hidden)?;
-            let outputs = worker::subspace::mean_outputs_by_weather(
-                &bundle,
-                &c,
-                &model::dataset::Dataset::open(&latents)?,
-                &model::dataset::Dataset::open(&data)?,
-            )?;
-            println!(
-                "| weather | frames | steer o_0 (tanh) | the expert's mean steer | throttle o_1 | brake o_2 |"
-            );
-            println!("|---|---|---|---|---|---|");
-            for (w, (mean, o)) in outputs {
-                let name = sim::Weather::from_id(w).map_or("?", |w| w.name());
-                println!(
-                    "| {name} ({w}) | {} | {:.3} ({:.3}) | {:.3} | {:.3} | {:.3} |",
-                    mean.frames,
-                    o[0],
-                    o[0].tanh(),
-                    mean.expert[0],
-                    o[1],
-                    o[2]
-                );
-            }
-            Ok(())
-        }
-        Command::Trace {
-            files,
-            task,
-            condition,
-            weather,
-            poses,
-            twin,
-            vae_target,
-            every,
-            stretch,
-            threads,
-            speed_governor,
-            out,
-        } => {
-            let (bundle, params) = files.load()?;
-            let vae = match vae_target {
-                Some(_) => Some(model::Vae::load(&bundle.dir).with_context(|| {
-                    format!("loading V from {} to draw with", bundle.dir.display())
-                })?),
-                None => None,
-            };
-            let opts = worker::trace::TraceOptions {
-                twin,
-                drawing: vae.as_ref().zip(vae_target),
-                picture_every: every,
-                governor_kmh: speed_governor,
-            };
-            let episodes = worker::trace::select_episodes(task, condition, weather, &poses)?;
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads.max(1))
-                .build()
-                .context("starting the tracing threads")?;
-            let traces: Vec<worker::trace::Trace> = pool.install(|| {
-                use rayon::prelude::*;
-                episodes
-                    .par_iter()
-                    .map(|e| worker::trace::trace(&bundle, &params, e, &opts))
-                    .collect::<Result<_>>()
-            })?;
-            for t in &traces {
-                t.write(&out.join(t.dir_name()), stretch as usize)?;
-            }
-            let table = worker::trace::summary_table(&traces);
-            std::fs::create_dir_all(&out)
-                .and_then(|_| std::fs::write(out.join("summary.md"), &table))
-                .with_context(|| format!("writing {}", out.join("summary.md").display()))?;
-            print!("{table}");
-            if let [only] = traces.as_slice() {
-                print!("\n{}", only.table(stretch as usize));
-            }
-            println!(
-                "wrote {} episodes' traces under {}",
-                traces.len(),
-                out.display()
-            );
-            Ok(())
-        }
-        Command::Average {
-            out,
-            keep_best,
-            members,
-        } => {
-            let mut members = members
-                .iter()
-                .map(|p| {
-                    let best: BestController = model::read_json(p)?;
-                    Ok((p.display().to_string(), best))
-                })
-                .collect::<Result<Vec<_>>>()?;
-            if let Some(n) = keep_best {
-                anyhow::ensure!(
-                    n as usize <= members.len(),
-                    "--keep-best {n} of {} members: there are not that many",
-                    members.len()
-                );
-                let validations = members
-                    .iter()
-                    .map(|(p, _)| {
-                        let v = std::path::Path::new(p).with_file_name("validation.json");
-                        model::read_json::<worker::validation::Validation>(&v).with_context(|| {
-                            format!("--keep-best reads {}: write it with `worker validate --controller {p} --out {}`", v.display(), v.display())
-                        })
-                    })
-                    .collect::<Result<Vec<_>>>()?;
-                let kept = worker::validation::keep_best(&validations, Some(n as usize));
-                for &k in &kept {
-                    println!(
-                        "keeping {}: {:.0} % in the validation copies",
-                        members[k].0,
-                        100.0 * validations[k].score()
-                    );
-                }
-                members = kept.into_iter().map(|k| members[k].clone()).collect();
-            }
-            let ensemble = Ensemble::average(&members)?;
-            model::write_json(&out, &ensemble)?;
-            println!(
-                "wrote {}: the average of {} controllers",
-                out.display(),
-                members.len()
-            );
-            Ok(())
-        }
+        Command::Run(a) => run_tasks(a),
+        Command::Evaluate(a) => evaluate(a),
+        Command::Validate(a) => validate(a),
+        Command::MeanOutputs(a) => mean_outputs(a),
+        Command::Trace(a) => trace(a),
+        Command::Average(a) => average(a),
     }
 }
 
+/// `worker run`; not `run`, which is the dispatch above.
+fn run_tasks(a: RunArgs) -> Result<()> {
+    // Taken apart up front: the async block below moves the fields it needs.
+    let RunArgs {
+        connect,
+        token_env,
+        token_file,
+        tls_ca,
+        bundle,
+        bundle_cache,
+        concurrency,
+        threads,
+        worker_id,
+    } = a;
+    if let Some(t) = threads {
+        rayon_threads(t)?;
+    }
+    let mut options = ConnectOptions::new(connect);
+    options.token = coordinator::service::auth::load_token(&token_env, token_file.as_deref())?;
+    options.tls = tls_ca.map(|ca_pem| ClientTls {
+        ca_pem,
+        domain: None,
+    });
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(async move {
+        let dir = match bundle {
+            Some(dir) => dir,
+            None => {
+                let sha = fetch_bundle(&options, &bundle_cache)
+                    .await
+                    .context("fetching the coordinator's bundle")?;
+                tracing::info!(%sha, dir = %bundle_cache.display(), "fetched bundle");
+                bundle_cache
+            }
+        };
+        let loaded = Arc::new(Bundle::load(&dir)?);
+        let id = worker_id.unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
+        let mut w = WorkerOptions::new(options, id.clone());
+        w.concurrency = concurrency;
+        w.bundle_sha256 = coordinator::service::bundle::hash_path(&dir)?;
+        w.max_attempts = None;
+        tracing::info!(worker = %id, bundle = %loaded.hash(), "driving worker starting");
+        let evaluator = Arc::new(worker::DrivingEvaluator::new(loaded));
+        tokio::select! {
+            report = run_worker(w, evaluator) => {
+                let r = report?;
+                tracing::info!(tasks = r.tasks_done, reason = %r.finish_reason, "run finished");
+            }
+            signal = coordinator::signal::shutdown() => {
+                // In-flight tasks are abandoned: the coordinator re-issues them when the
+                // stream closes, so nothing is lost.
+                tracing::info!(%signal, "stopping; in-flight tasks go back to the coordinator");
+            }
+        }
+        anyhow::Ok(())
+    })
+}
+
+fn evaluate(a: EvaluateArgs) -> Result<()> {
+    let (bundle, params) = a.files.load()?;
+    let conditions = if a.conditions.is_empty() {
+        Condition::ALL.to_vec()
+    } else {
+        a.conditions
+    };
+    let opts = EvaluationOptions {
+        tasks: a.tasks,
+        conditions,
+        batch: a.batch as usize,
+        threads: a.threads,
+        camera_height_jitter: a.camera_height_jitter,
+        material_jitter: a.material_jitter,
+        governor_kmh: a.speed_governor,
+    };
+    anyhow::ensure!(
+        a.serve.is_none() || !opts.stressed(),
+        "--camera-height-jitter and --material-jitter are evaluated here only, not with --serve"
+    );
+    let progress = |d, n| eprintln!("evaluated {d}/{n} episodes");
+    let eval = match a.serve {
+        None => evaluate::evaluate(&bundle, &params, &opts, progress)?,
+        Some(listen) => {
+            let service = coordinator::ServiceConfig {
+                listen,
+                token: coordinator::service::auth::load_token(
+                    &a.token_env,
+                    a.token_file.as_deref(),
+                )?,
+                bundle: Some(a.files.bundle.clone()),
+                tls: a.tls_cert.zip(a.tls_key).map(|(cert_pem, key_pem)| {
+                    coordinator::service::ServerTls { cert_pem, key_pem }
+                }),
+                ..coordinator::ServiceConfig::default()
+            };
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()?;
+            rt.block_on(evaluate::distributed::evaluate_over_workers(
+                &bundle,
+                &params,
+                &opts,
+                service,
+                a.local_workers,
+                progress,
+            ))?
+        }
+    };
+    eval.write(&a.out)?;
+    evaluate::write_gifs(&bundle, &params, &eval, opts.drive_options(), &a.out)?;
+    if opts.stressed() {
+        println!(
+            "A stress test, not the benchmark: camera height jitter {}, material jitter {}.\n",
+            a.camera_height_jitter, a.material_jitter
+        );
+    }
+    println!("{}", eval.markdown());
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+fn validate(a: ValidateArgs) -> Result<()> {
+    let (bundle, params) = a.files.load()?;
+    let opts = ValidationOptions {
+        task: a.task,
+        copies: a.copies,
+        other_weather_copies: a.other_weather_copies,
+        threads: a.threads,
+        governor_kmh: a.speed_governor,
+        ..ValidationOptions::default()
+    };
+    let v = worker::validation::validate(&bundle, &params, &opts)?;
+    println!("{}", v.markdown());
+    if let Some(out) = a.out {
+        model::write_json(&out, &v)?;
+        println!("wrote {}", out.display());
+    }
+    Ok(())
+}
+
+fn mean_outputs(a: MeanOutputsArgs) -> Result<()> {
+    let (bundle, params) = a.files.load()?;
+    let m = &bundle.manifest.memory;
+    let c = model::Controller::from_flat(&params, m.latent, m.hidden)?;
+    let outputs = worker::subspace::mean_outputs_by_weather(
+        &bundle,
+        &c,
+        &model::dataset::Dataset::open(&a.latents)?,
+        &model::dataset::Dataset::open(&a.data)?,
+    )?;
+    println!(
+        "| weather | frames | steer o_0 (tanh) | the expert's mean steer | throttle o_1 | brake o_2 |"
+    );
+    println!("|---|---|---|---|---|---|");
+    for (w, (mean, o)) in outputs {
+        let name = sim::Weather::from_id(w).map_or("?", |w| w.name());
+        println!(
+            "| {name} ({w}) | {} | {:.3} ({:.3}) | {:.3} | {:.3} | {:.3} |",
+            mean.frames,
+            o[0],
+            o[0].tanh(),
+            mean.expert[0],
+            o[1],
+            o[2]
+        );
+    }
+    Ok(())
+}
+
+fn trace(a: TraceArgs) -> Result<()> {
+    let (bundle, params) = a.files.load()?;
+    let vae = match a.vae_target {
+        Some(_) => Some(
+            model::Vae::load(&bundle.dir)
+                .with_context(|| format!("loading V from {} to draw with", bundle.dir.display()))?,
+        ),
+        None => None,
+    };
+    let opts = worker::lab::trace::TraceOptions {
+        twin: a.twin,
+        drawing: vae.as_ref().zip(a.vae_target),
+        picture_every: a.every,
+        governor_kmh: a.speed_governor,
+    };
+    let episodes = worker::lab::trace::select_episodes(a.task, a.condition, a.weather, &a.poses)?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(a.threads.max(1))
+        .build()
+        .context("starting the tracing threads")?;
+    let traces: Vec<worker::lab::trace::Trace> = pool.install(|| {
+        use rayon::prelude::*;
+        episodes
+            .par_iter()
+            .map(|e| worker::lab::trace::trace(&bundle, &params, e, &opts))
+            .collect::<Result<_>>()
+    })?;
+    let out = &a.out;
+    for t in &traces {
+        t.write(&out.join(t.dir_name()), a.stretch as usize)?;
+    }
+    let table = worker::lab::trace::summary_table(&traces);
+    std::fs::create_dir_all(out)
+        .and_then(|_| std::fs::write(out.join("summary.md"), &table))
+        .with_context(|| format!("writing {}", out.join("summary.md").display()))?;
+    print!("{table}");
+    if let [only] = traces.as_slice() {
+        print!("\n{}", only.table(a.stretch as usize));
+    }
+    println!(
+        "wrote {} episodes' traces under {}",
+        traces.len(),
+        out.display()
+    );
+    Ok(())
+}
+
+fn average(a: AverageArgs) -> Result<()> {
+    let mut members = a
+        .members
+        .iter()
+        .map(|p| {
+            let best: BestController = model::read_json(p)?;
+            Ok((p.display().to_string(), best))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    if let Some(n) = a.keep_best {
+        anyhow::ensure!(
+            n as usize <= members.len(),
+            "--keep-best {n} of {} members: there are not that many",
+            members.len()
+        );
+        let validations = members
+            .iter()
+            .map(|(p, _)| {
+                let v = std::path::Path::new(p).with_file_name("validation.json");
+                model::read_json::<worker::validation::Validation>(&v).with_context(|| {
+                    format!("--keep-best reads {}: write it with `worker validate --controller {p} --out {}`", v.display(), v.display())
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let kept = worker::validation::keep_best(&validations, Some(n as usize));
+        for &k in &kept {
+            println!(
+                "keeping {}: {:.0} % in the validation copies",
+                members[k].0,
+                100.0 * validations[k].score()
+            );
+        }
+        members = kept.into_iter().map(|k| members[k].clone()).collect();
+    }
+    let ensemble = Ensemble::average(&members)?;
+    model::write_json(&a.out, &ensemble)?;
+    println!(
+        "wrote {}: the average of {} controllers",
+        a.out.display(),
+        members.len()
+    );
+    Ok(())
+}
+
 /// A frozen bundle and a controller of it: what every command that drives one controller reads.
-#[derive(clap::Args)]
+#[derive(Args)]
 struct ControllerFiles {
     /// The frozen V + M bundle's directory.
     #[arg(long)]
