@@ -22,6 +22,7 @@ WORKDIR /src
 # Only the workspace's manifests and crates (not deploy/ or docs), so that editing those does
 # not invalidate the compile step's cache.
 COPY Cargo.toml Cargo.lock ./
+COPY support support
 COPY proto proto
 COPY sim sim
 COPY model model

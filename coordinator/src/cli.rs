@@ -158,8 +158,8 @@ pub struct ServeArgs {
     #[arg(long)]
     pub plot: Option<PathBuf>,
     /// When the run finishes (not on SIGTERM), write the final CMA-ES mean and the best sample
-    /// here as JSON: {"parameters", "fitness", "best_sample", "generations"}, the file that
-    /// `worker evaluate --controller` reads.
+    /// here as JSON (`coordinator::BestFile`: parameters, fitness, best_sample, generations,
+    /// the bundle's SHA-256 and the drift), the file that `worker evaluate --controller` reads.
     #[arg(long)]
     pub best: Option<PathBuf>,
     /// Serve Prometheus metrics at http://ADDR/metrics.
@@ -428,7 +428,13 @@ async fn serve(a: ServeArgs) -> Result<()> {
         l.abort();
     }
     if let (Some(path), true) = (&a.best, finished) {
-        write_best(path, &summary)?;
+        let bundle_sha256 = match &a.bundle {
+            Some(b) => coordinator::service::bundle::hash_path(b)?,
+            None => String::new(),
+        };
+        coordinator::BestFile::of(&summary, &bundle_sha256)
+            .and_then(|best| best.write(path))
+            .with_context(|| format!("--best {}", path.display()))?;
     }
     let best = summary
         .best
@@ -440,25 +446,6 @@ async fn serve(a: ServeArgs) -> Result<()> {
     );
     println!("drift: {}", summary.state.drift());
     Ok(())
-}
-
-/// The run's outcome as a controller file: the final mean (what the distribution converged to)
-/// and the best single sample with its fitness.
-fn write_best(path: &std::path::Path, summary: &coordinator::RunSummary) -> Result<()> {
-    let (best_sample, fitness) = summary
-        .best
-        .clone()
-        .context("the run evaluated no candidate, so there is no best one to write")?;
-    let json = serde_json::json!({
-        "parameters": summary.mean,
-        "fitness": fitness,
-        "best_sample": best_sample,
-        "generations": summary.generations,
-        "drift": summary.state.drift(),
-    });
-    let bytes = serde_json::to_vec_pretty(&json)?;
-    coordinator::service::checkpoint::write_atomic(path, &bytes)
-        .with_context(|| format!("writing --best {}", path.display()))
 }
 
 async fn worker(a: WorkerArgs) -> Result<()> {

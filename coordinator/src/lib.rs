@@ -2,6 +2,7 @@
 //! streams candidate vectors to workers, which send back their fitness. It knows nothing about
 //! what the vectors mean (driving or otherwise): it optimises any vector against any fitness.
 
+pub mod best;
 pub mod client;
 pub mod cmaes;
 pub mod objectives;
@@ -12,4 +13,5 @@ pub mod service;
 pub mod signal;
 pub mod subspace;
 
+pub use best::BestFile;
 pub use service::{Coordinator, RunConfig, RunSummary, ServiceConfig};

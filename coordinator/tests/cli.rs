@@ -139,6 +139,8 @@ fn sigterm_checkpoints_and_resume_finishes_the_run() {
     assert_eq!(best["generations"], 60);
     assert_eq!(best["parameters"].as_array().unwrap().len(), 20);
     assert_eq!(best["best_sample"].as_array().unwrap().len(), 20);
+    // A textbook run serves no bundle, and its best.json says so.
+    assert_eq!(best["bundle_sha256"], "");
     // Sphere from x0 = 1 in 20 dimensions starts at f = 20; 60 generations get well below.
     assert!(best["fitness"].as_f64().unwrap() < 1.0, "{best}");
     // The mean went from x0 = 1 to near the optimum at 0, sqrt(20) away, and the blind walk

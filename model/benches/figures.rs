@@ -32,7 +32,7 @@ fn rate(items: usize, min_secs: f64, mut f: impl FnMut()) -> f64 {
 }
 
 fn main() {
-    model::malloc::keep_large_blocks();
+    support::malloc::keep_large_blocks();
     // `cargo bench` passes `--bench`; a name filter as the first free argument selects figures.
     let filter = std::env::args()
         .skip(1)

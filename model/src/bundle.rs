@@ -112,14 +112,14 @@ impl Bundle {
             files,
             hash: hash.clone(),
         };
-        crate::write_json(&dir.join(MANIFEST), &manifest)?;
+        support::write_json(&dir.join(MANIFEST), &manifest)?;
         Ok(hash)
     }
 
     /// Reads the manifest and checks every file's size and SHA-256 and the bundle hash, without
     /// loading weights. Every mismatch is listed in the error.
     pub fn verify(dir: &Path) -> Result<Manifest> {
-        let manifest: Manifest = crate::read_json(&dir.join(MANIFEST))?;
+        let manifest: Manifest = support::read_json(&dir.join(MANIFEST))?;
         let mut problems = Vec::new();
         if manifest.format != FORMAT || manifest.version != 1 {
             problems.push(format!(
@@ -183,8 +183,8 @@ impl Bundle {
     /// manifest's dimensions, and every tensor's name and shape.
     pub fn load(dir: &Path) -> Result<Self> {
         let manifest = Self::verify(dir)?;
-        let vae_cfg: VaeConfig = crate::read_json(&dir.join(VAE_CONFIG))?;
-        let mem_cfg: MemoryConfig = crate::read_json(&dir.join(MEMORY_CONFIG))?;
+        let vae_cfg: VaeConfig = support::read_json(&dir.join(VAE_CONFIG))?;
+        let mem_cfg: MemoryConfig = support::read_json(&dir.join(MEMORY_CONFIG))?;
         let mut problems = Vec::new();
         if vae_cfg != manifest.vae {
             problems.push(format!(

@@ -63,7 +63,7 @@ fn contiguous_f32<'a>(
 
 thread_local! {
     /// The patch matrix of this thread's last op, kept for its next. At paper sizes they are
-    /// 25-60 MB, above glibc's largest mmap threshold ([`crate::malloc`]), so a fresh one would
+    /// 25-60 MB, above glibc's largest mmap threshold ([`support::malloc`]), so a fresh one would
     /// be mapped and faulted in page by page on every op.
     static PATCHES: Cell<Vec<f32>> = const { Cell::new(Vec::new()) };
 }

@@ -318,7 +318,7 @@ impl Shard {
 impl Dataset {
     /// Opens a data set and checks that every shard file exists with the listed size.
     pub fn open(dir: &Path) -> Result<Self> {
-        let manifest: Manifest = crate::read_json(&dir.join(MANIFEST))?;
+        let manifest: Manifest = support::read_json(&dir.join(MANIFEST))?;
         ensure!(
             manifest.format == FORMAT && manifest.version == 1,
             "{}: format {:?} version {}, expected {FORMAT:?} version 1",

@@ -4,7 +4,6 @@
 //! (`Bundle`, `Policy`, `BatchedPolicy`) that workers drive with. See README.md for the formats.
 
 pub mod bundle;
-pub mod cli;
 pub mod collect;
 pub mod config;
 pub mod controller;
@@ -12,7 +11,6 @@ pub mod conv;
 pub mod dataset;
 pub mod encode;
 pub mod fast;
-pub mod malloc;
 pub mod memory;
 pub mod npy;
 pub mod optim;
@@ -31,23 +29,3 @@ pub use controller::{Action, Controller};
 pub use memory::Memory;
 pub use policy::{BatchedPolicy, Policy};
 pub use vae::Vae;
-
-use std::path::Path;
-
-use anyhow::{Context, Result};
-
-/// Reads a JSON file into `T`, naming the file in any error.
-pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
-}
-
-/// Writes `value` as pretty JSON, atomically (a temporary file renamed over the target), so a
-/// crash never leaves a half-written config or checkpoint record.
-pub fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
-    let text = serde_json::to_string_pretty(value)?;
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, text + "\n").with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
-}

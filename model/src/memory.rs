@@ -69,7 +69,7 @@ impl Memory {
     }
 
     pub fn load(dir: &Path) -> Result<Self> {
-        let config: MemoryConfig = crate::read_json(&dir.join(MEMORY_CONFIG))?;
+        let config: MemoryConfig = support::read_json(&dir.join(MEMORY_CONFIG))?;
         let m = Self::new(&config, 0)
             .with_context(|| format!("config {}", dir.join(MEMORY_CONFIG).display()))?;
         m.params.load(&dir.join(MEMORY_WEIGHTS))?;
@@ -78,7 +78,7 @@ impl Memory {
 
     pub fn save(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        crate::write_json(&dir.join(MEMORY_CONFIG), &self.config)?;
+        support::write_json(&dir.join(MEMORY_CONFIG), &self.config)?;
         self.params.save(&dir.join(MEMORY_WEIGHTS))
     }
 

@@ -246,7 +246,10 @@ pub fn train_memory(
             out.display(),
             m.config
         );
-        (m, crate::read_json::<TrainState<MemoryEpoch>>(&state_path)?)
+        (
+            m,
+            support::read_json::<TrainState<MemoryEpoch>>(&state_path)?,
+        )
     } else {
         (
             Memory::new(config, opts.seed)?,
@@ -310,7 +313,7 @@ pub fn train_memory(
         state.epochs_done = epoch + 1;
         trainer.memory.save(out)?;
         trainer.opt.save(&out.join(OPTIMIZER_STATE))?;
-        crate::write_json(&state_path, &state)?;
+        support::write_json(&state_path, &state)?;
     }
     Ok(state.history)
 }

@@ -336,7 +336,10 @@ pub fn train_vae(
             out.display(),
             vae.config
         );
-        (vae, crate::read_json::<TrainState<VaeEpoch>>(&state_path)?)
+        (
+            vae,
+            support::read_json::<TrainState<VaeEpoch>>(&state_path)?,
+        )
     } else {
         (
             Vae::new(config, opts.seed)?,
@@ -435,7 +438,7 @@ pub fn train_vae(
         state.epochs_done = epoch + 1;
         trainer.vae.save(out)?;
         trainer.opt.save(&out.join(OPTIMIZER_STATE))?;
-        crate::write_json(&state_path, &state)?;
+        support::write_json(&state_path, &state)?;
     }
     Ok(state.history)
 }

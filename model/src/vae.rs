@@ -97,7 +97,7 @@ impl Vae {
 
     /// Reads `vae.json` + `vae.safetensors` from a directory (see [`Vae::save`]).
     pub fn load(dir: &Path) -> Result<Self> {
-        let config: VaeConfig = crate::read_json(&dir.join(VAE_CONFIG))?;
+        let config: VaeConfig = support::read_json(&dir.join(VAE_CONFIG))?;
         let vae = Self::new(&config, 0)
             .with_context(|| format!("config {}", dir.join(VAE_CONFIG).display()))?;
         vae.params.load(&dir.join(VAE_WEIGHTS))?;
@@ -107,7 +107,7 @@ impl Vae {
     /// Writes `vae.json` and `vae.safetensors` into `dir` (created if needed).
     pub fn save(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        crate::write_json(&dir.join(VAE_CONFIG), &self.config)?;
+        support::write_json(&dir.join(VAE_CONFIG), &self.config)?;
         self.params.save(&dir.join(VAE_WEIGHTS))
     }
 

@@ -174,7 +174,7 @@ fn generation_seconds(b: Arc<Bundle>, dir: &Path, workers: usize) -> f64 {
 }
 
 fn main() {
-    model::malloc::keep_large_blocks();
+    support::malloc::keep_large_blocks();
     let steps: usize = std::env::var("WORKER_BENCH_STEPS")
         .ok()
         .and_then(|s| s.parse().ok())

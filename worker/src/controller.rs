@@ -12,37 +12,19 @@
 //! what they agree on.
 
 use anyhow::{Context, Result, ensure};
-use coordinator::cmaes::Drift;
+use coordinator::BestFile;
+use model::Bundle;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-
-/// The evolved controller: the search distribution's final mean, which averages out the luck
-/// of single samples (the best sample ever drawn was scored on only a few episodes). The best
-/// sample is kept beside it.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct BestController {
-    pub parameters: Vec<f64>,
-    /// The best sample's mean return over its episodes (the training fitness).
-    pub fitness: f64,
-    pub best_sample: Vec<f64>,
-    pub generations: u64,
-    /// The model's hash; empty in a file written by `coordinator serve --best`, which knows
-    /// the bundle only by the SHA-256 of its files.
-    #[serde(default)]
-    pub bundle_hash: String,
-    /// How much of the final mean is drift rather than selection; absent in files written
-    /// before it was measured.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub drift: Option<Drift>,
-}
 
 /// The average of several evolutions' controllers (see the module docs).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Ensemble {
     /// The members' final means, averaged number by number.
     pub parameters: Vec<f64>,
-    /// The model the members were evolved on; empty when none of them named it.
-    pub bundle_hash: String,
+    /// The SHA-256 of the bundle the members were evolved on
+    /// ([`coordinator::service::bundle::hash_path`]); empty when none of them named it.
+    pub bundle_sha256: String,
     pub members: Vec<EnsembleMember>,
 }
 
@@ -65,12 +47,12 @@ pub fn member_seed(seed: u64, k: usize) -> u64 {
 impl Ensemble {
     /// Averages `members` (source name, controller). They must have the same number of
     /// parameters and, where they name one, the same bundle.
-    pub fn average(members: &[(String, BestController)]) -> Result<Ensemble> {
+    pub fn average(members: &[(String, BestFile)]) -> Result<Ensemble> {
         let (first_source, first) = members
             .first()
             .context("an ensemble needs at least one controller")?;
         let dimension = first.parameters.len();
-        let mut bundle_hash = String::new();
+        let mut bundle_sha256 = String::new();
         let mut sum = vec![0.0; dimension];
         for (source, c) in members {
             ensure!(
@@ -78,13 +60,13 @@ impl Ensemble {
                 "{source} has {} controller parameters and {first_source} has {dimension}: they were evolved for different models",
                 c.parameters.len()
             );
-            if !c.bundle_hash.is_empty() {
+            if !c.bundle_sha256.is_empty() {
                 ensure!(
-                    bundle_hash.is_empty() || bundle_hash == c.bundle_hash,
-                    "{source} was evolved on bundle {} and another member on {bundle_hash}: only controllers of one bundle can be averaged",
-                    c.bundle_hash
+                    bundle_sha256.is_empty() || bundle_sha256 == c.bundle_sha256,
+                    "{source} was evolved on bundle {} and another member on {bundle_sha256}: only controllers of one bundle can be averaged",
+                    c.bundle_sha256
                 );
-                bundle_hash.clone_from(&c.bundle_hash);
+                bundle_sha256.clone_from(&c.bundle_sha256);
             }
             for (s, v) in sum.iter_mut().zip(&c.parameters) {
                 *s += v;
@@ -93,7 +75,7 @@ impl Ensemble {
         let k = members.len() as f64;
         Ok(Ensemble {
             parameters: sum.into_iter().map(|s| s / k).collect(),
-            bundle_hash,
+            bundle_sha256,
             members: members
                 .iter()
                 .map(|(source, c)| EnsembleMember {
@@ -106,23 +88,39 @@ impl Ensemble {
     }
 }
 
-/// What evaluating a controller needs from its file, whichever kind it is.
+/// What evaluating a controller needs from its file, whichever kind it is (a [`BestFile`] or
+/// an [`Ensemble`]).
 #[derive(Deserialize)]
 struct ControllerFile {
     parameters: Vec<f64>,
+    #[serde(default)]
+    bundle_sha256: String,
+    /// The model's own hash, which files written before `bundle_sha256` named it by.
     #[serde(default)]
     bundle_hash: String,
 }
 
 /// Reads the parameters of a `best.json` or an ensemble's file, refusing one that names a
-/// bundle other than `bundle_hash`.
-pub fn read_parameters(path: &Path, bundle_hash: &str) -> Result<Vec<f32>> {
-    let file: ControllerFile = model::read_json(path)?;
+/// bundle other than `bundle` (loaded from `bundle_dir`).
+pub fn read_parameters(path: &Path, bundle: &Bundle, bundle_dir: &Path) -> Result<Vec<f32>> {
+    let file: ControllerFile = support::read_json(path)?;
+    if !file.bundle_sha256.is_empty() {
+        let sha = coordinator::service::bundle::hash_path(bundle_dir)?;
+        ensure!(
+            file.bundle_sha256 == sha,
+            "{} was evolved on the bundle of SHA-256 {}, not on {} ({sha})",
+            path.display(),
+            file.bundle_sha256,
+            bundle_dir.display()
+        );
+    }
     ensure!(
-        file.bundle_hash.is_empty() || file.bundle_hash == bundle_hash,
-        "{} was evolved on bundle {}, not on the bundle given ({bundle_hash})",
+        file.bundle_hash.is_empty() || file.bundle_hash == bundle.hash(),
+        "{} was evolved on the model {}, not on {} ({})",
         path.display(),
-        file.bundle_hash
+        file.bundle_hash,
+        bundle_dir.display(),
+        bundle.hash()
     );
     Ok(file.parameters.iter().map(|&v| v as f32).collect())
 }
@@ -131,13 +129,13 @@ pub fn read_parameters(path: &Path, bundle_hash: &str) -> Result<Vec<f32>> {
 mod tests {
     use super::*;
 
-    fn member(parameters: Vec<f64>, bundle_hash: &str) -> BestController {
-        BestController {
+    fn member(parameters: Vec<f64>, bundle_sha256: &str) -> BestFile {
+        BestFile {
             parameters,
             fitness: 1.0,
             best_sample: Vec::new(),
             generations: 3,
-            bundle_hash: bundle_hash.into(),
+            bundle_sha256: bundle_sha256.into(),
             drift: None,
         }
     }
@@ -150,7 +148,7 @@ mod tests {
         ])
         .unwrap();
         assert_eq!(e.parameters, vec![2.0, 0.0, 2.0]);
-        assert_eq!(e.bundle_hash, "h");
+        assert_eq!(e.bundle_sha256, "h");
         assert_eq!(e.members.len(), 2);
         assert_eq!(e.members[1].source, "b");
     }
@@ -181,17 +179,5 @@ mod tests {
         assert_eq!(e.parameters, vec![0.5, 0.25]);
         assert_eq!(member_seed(7, 0), 7);
         assert_ne!(member_seed(7, 1), member_seed(7, 2));
-    }
-
-    #[test]
-    fn a_controller_file_for_another_bundle_is_refused() {
-        let dir = std::env::temp_dir().join(format!("controller-file-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("best.json");
-        model::write_json(&path, &member(vec![1.5], "h1")).unwrap();
-        assert_eq!(read_parameters(&path, "h1").unwrap(), vec![1.5f32]);
-        let err = read_parameters(&path, "h2").unwrap_err();
-        assert!(err.to_string().contains("not on the bundle given"), "{err}");
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -21,9 +21,9 @@
 //! unseen. With both kinds, a controller's [`Validation::score`] weighs the two alike, as the
 //! benchmark's new town and new town & weather are two columns of one table.
 
+use crate::driving::rollout::DriveOptions;
 use crate::driving::rollout::EpisodePlan;
 use crate::evaluate::drive_plans;
-use crate::driving::rollout::DriveOptions;
 use anyhow::{Result, ensure};
 use model::Bundle;
 use serde::{Deserialize, Serialize};

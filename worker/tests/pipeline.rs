@@ -64,8 +64,25 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
     let single_run_episodes = single_run["episodes"].clone();
     // The controller file says how far its mean moved from the origin and how far a blind
     // selection would have moved it.
-    let best: worker::controller::BestController =
-        model::read_json(&dir.join("evolution/best.json")).unwrap();
+    let best: coordinator::BestFile = support::read_json(&dir.join("evolution/best.json")).unwrap();
+    // It names the bundle it was evolved against, and a reader with another one refuses it.
+    let bundle_dir = dir.join("bundle");
+    let sha = coordinator::service::bundle::hash_path(&bundle_dir).unwrap();
+    assert_eq!(best.bundle_sha256, sha);
+    let bundle = model::Bundle::load(&bundle_dir).unwrap();
+    let other = coordinator::BestFile {
+        bundle_sha256: "0".repeat(64),
+        ..best.clone()
+    };
+    let elsewhere = dir.join("elsewhere.json");
+    other.write(&elsewhere).unwrap();
+    let e = worker::controller::read_parameters(&elsewhere, &bundle, &bundle_dir)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains(&format!("not on {} ({sha})", bundle_dir.display())),
+        "{e}"
+    );
     let drift = best.drift.expect("best.json measures the drift");
     let norm = best.parameters.iter().map(|p| p * p).sum::<f64>().sqrt();
     assert!((drift.moved - norm).abs() < 1e-9 * norm.max(1.0), "{drift}");
@@ -92,7 +109,7 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
     // The run directory keeps the experiment as resolved, which loads back as it was.
     let kept = experiment::load(&dir.join("experiment.toml"), &[]).unwrap();
     assert_eq!(kept.experiment, preset.experiment);
-    let record: pipeline::RunRecord = model::read_json(&dir.join("run.json")).unwrap();
+    let record: pipeline::RunRecord = support::read_json(&dir.join("run.json")).unwrap();
     assert_eq!(record.experiment_sha256, preset.experiment.sha256());
 
     // More generations: the data, V, M and the bundle are kept; the evolution and the
@@ -113,14 +130,14 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
         "{changed:?}"
     );
     assert_eq!(report4.bundle_hash, report.bundle_hash);
-    let best4: worker::controller::BestController =
-        model::read_json(&dir.join("evolution/best.json")).unwrap();
+    let best4: coordinator::BestFile =
+        support::read_json(&dir.join("evolution/best.json")).unwrap();
     assert_eq!(best4.generations, 4);
     // Back to three generations: run again, to the very controller of the first run.
     let back = run(&dir, &preset, &mut Vec::new());
     assert_eq!(back.ran, ["evolve", "evaluate"]);
-    let best3: worker::controller::BestController =
-        model::read_json(&dir.join("evolution/best.json")).unwrap();
+    let best3: coordinator::BestFile =
+        support::read_json(&dir.join("evolution/best.json")).unwrap();
     assert_eq!(best3.parameters, best.parameters);
     assert_eq!(back.paper_table, report.paper_table);
 
@@ -289,7 +306,7 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
         "{commands}"
     );
     let served: coordinator::RunConfig =
-        model::read_json(&dir.join("evolution-distributed-2/run.json")).unwrap();
+        support::read_json(&dir.join("evolution-distributed-2/run.json")).unwrap();
     assert_eq!((served.episode_seed, served.cma.seed), (seed2, seed2));
     assert_eq!(
         served.objective,
@@ -313,7 +330,7 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
     let on_z = tiny(&["ensemble.members=2", "evolution.controller.inputs=z"]);
     pipeline::serve_command(&dir, &on_z).unwrap();
     let served: coordinator::RunConfig =
-        model::read_json(&dir.join("evolution-distributed-2/run.json")).unwrap();
+        support::read_json(&dir.join("evolution-distributed-2/run.json")).unwrap();
     assert_eq!(served.x0.len(), 3 * 16 + 3);
     assert!(served.run_id.ends_with("-z-m2"), "{}", served.run_id);
     for ((x, y), m) in a.iter().zip(&b).zip(&mean) {
@@ -331,7 +348,7 @@ fn a_pipeline_in_a_controller_subspace_evolves_there_and_hands_workers_full_cont
     run(&dir, &preset, &mut said);
     assert!(dir.join("subspace.done").exists());
     let found: worker::subspace::ControllerSubspace =
-        model::read_json(&dir.join("subspace.json")).unwrap();
+        support::read_json(&dir.join("subspace.json")).unwrap();
     let bundle = model::Bundle::load(&dir.join("bundle")).unwrap();
     let space = &found.subspace;
     assert_eq!(found.directions, 3);
@@ -344,8 +361,7 @@ fn a_pipeline_in_a_controller_subspace_evolves_there_and_hands_workers_full_cont
         "{said:?}"
     );
     // The evolved controller is a full one that lies in the subspace, and it moved.
-    let best: worker::controller::BestController =
-        model::read_json(&dir.join("evolution/best.json")).unwrap();
+    let best: coordinator::BestFile = support::read_json(&dir.join("evolution/best.json")).unwrap();
     assert_eq!(best.parameters.len(), bundle.controller_params());
     let back = space.expand(&space.project(&best.parameters));
     for (a, b) in back.iter().zip(&best.parameters) {
@@ -366,7 +382,7 @@ fn a_pipeline_in_a_controller_subspace_evolves_there_and_hands_workers_full_cont
     // The services read the same file, under run ids of their own.
     pipeline::serve_command(&dir, &preset).unwrap();
     let served: coordinator::RunConfig =
-        model::read_json(&dir.join("evolution-distributed/run.json")).unwrap();
+        support::read_json(&dir.join("evolution-distributed/run.json")).unwrap();
     assert_eq!(served.subspace.as_ref(), Some(&found.subspace));
     assert_eq!(served.x0.len(), 3 * 3 + 3);
     assert!(served.run_id.ends_with("-s3"), "{}", served.run_id);

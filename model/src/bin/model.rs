@@ -257,9 +257,9 @@ struct ScoreVaeArgs {
 }
 
 fn main() {
-    model::malloc::keep_large_blocks();
-    model::cli::init_logging("info");
-    model::cli::exit_on_error(run(Cli::parse()));
+    support::malloc::keep_large_blocks();
+    support::cli::init_logging("info");
+    support::cli::exit_on_error(run(Cli::parse()));
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -484,7 +484,7 @@ fn score_vae(a: ScoreVaeArgs) -> Result<()> {
     let scores = model::score::score_segmentation(&vae, &Dataset::open(&a.data)?, a.target, 64)?;
     print!("{}", model::score::score_table(&scores));
     if let Some(path) = a.json {
-        model::write_json(&path, &scores)?;
+        support::write_json(&path, &scores)?;
     }
     Ok(())
 }

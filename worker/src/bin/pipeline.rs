@@ -39,9 +39,9 @@ struct Cli {
 }
 
 fn main() {
-    model::malloc::keep_large_blocks();
-    model::cli::init_logging("warn,model=info");
-    model::cli::exit_on_error(run(Cli::parse()));
+    support::malloc::keep_large_blocks();
+    support::cli::init_logging("warn,model=info");
+    support::cli::exit_on_error(run(Cli::parse()));
 }
 
 fn run(cli: Cli) -> Result<()> {

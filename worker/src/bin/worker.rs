@@ -3,12 +3,13 @@
 
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
+use coordinator::BestFile;
 use coordinator::client::{ClientTls, ConnectOptions, WorkerOptions, fetch_bundle, run_worker};
 use model::Bundle;
 use sim::benchmark::{Condition, Task};
 use std::path::PathBuf;
 use std::sync::Arc;
-use worker::controller::{BestController, Ensemble};
+use worker::controller::Ensemble;
 use worker::evaluate::{self, EvaluationOptions};
 use worker::validation::ValidationOptions;
 
@@ -215,9 +216,9 @@ struct AverageArgs {
 }
 
 fn main() {
-    model::malloc::keep_large_blocks();
-    model::cli::init_logging("info");
-    model::cli::exit_on_error(run(Cli::parse()));
+    support::malloc::keep_large_blocks();
+    support::cli::init_logging("info");
+    support::cli::exit_on_error(run(Cli::parse()));
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -366,7 +367,7 @@ fn validate(a: ValidateArgs) -> Result<()> {
     let v = worker::validation::validate(&bundle, &params, &opts)?;
     println!("{}", v.markdown());
     if let Some(out) = a.out {
-        model::write_json(&out, &v)?;
+        support::write_json(&out, &v)?;
         println!("wrote {}", out.display());
     }
     Ok(())
@@ -453,7 +454,7 @@ fn average(a: AverageArgs) -> Result<()> {
         .members
         .iter()
         .map(|p| {
-            let best: BestController = model::read_json(p)?;
+            let best = BestFile::read(p)?;
             Ok((p.display().to_string(), best))
         })
         .collect::<Result<Vec<_>>>()?;
@@ -467,7 +468,7 @@ fn average(a: AverageArgs) -> Result<()> {
             .iter()
             .map(|(p, _)| {
                 let v = std::path::Path::new(p).with_file_name("validation.json");
-                model::read_json::<worker::validation::Validation>(&v).with_context(|| {
+                support::read_json::<worker::validation::Validation>(&v).with_context(|| {
                     format!("--keep-best reads {}: write it with `worker validate --controller {p} --out {}`", v.display(), v.display())
                 })
             })
@@ -483,7 +484,7 @@ fn average(a: AverageArgs) -> Result<()> {
         members = kept.into_iter().map(|k| members[k].clone()).collect();
     }
     let ensemble = Ensemble::average(&members)?;
-    model::write_json(&a.out, &ensemble)?;
+    support::write_json(&a.out, &ensemble)?;
     println!(
         "wrote {}: the average of {} controllers",
         a.out.display(),
@@ -507,7 +508,7 @@ impl ControllerFiles {
     /// The bundle and the controller's parameters, refused when the file names another bundle.
     fn load(&self) -> Result<(Arc<Bundle>, Vec<f32>)> {
         let bundle = Arc::new(Bundle::load(&self.bundle)?);
-        let params = worker::controller::read_parameters(&self.controller, bundle.hash())?;
+        let params = worker::controller::read_parameters(&self.controller, &bundle, &self.bundle)?;
         Ok((bundle, params))
     }
 }

@@ -3,9 +3,9 @@
 
 use anyhow::{Context, Result};
 use model::{BatchedPolicy, Bundle};
-use sim::{CameraConfig, Env, EnvConfig, EpisodeSummary, Frame, RewardConfig};
 use serde::{Deserialize, Serialize};
 use sim::benchmark::BenchmarkEpisode;
+use sim::{CameraConfig, Env, EnvConfig, EpisodeSummary, Frame, RewardConfig};
 use sim::{EpisodeSpec, TownId, Weather};
 use std::sync::Arc;
 

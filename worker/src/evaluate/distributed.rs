@@ -8,8 +8,8 @@
 //! pictures included, is the one a local evaluation writes.
 
 use super::{Evaluation, EvaluationOptions};
-use crate::driving::worker::spawn_local_workers;
 use crate::driving::objective::{BenchmarkDrive, EpisodeDetail, episode_seed};
+use crate::driving::worker::spawn_local_workers;
 use anyhow::{Context, Result, ensure};
 use coordinator::client::{ClientTls, ConnectOptions};
 use coordinator::service::{BatchConfig, BatchTask};

@@ -391,7 +391,13 @@ pub fn write_gifs(
         let Some(first) = benchmark::episodes(r.task, r.condition).into_iter().next() else {
             continue;
         };
-        let driven = rollout::drive(bundle, &[params], &[EpisodePlan::benchmark(&first)], drive, &[0])?;
+        let driven = rollout::drive(
+            bundle,
+            &[params],
+            &[EpisodePlan::benchmark(&first)],
+            drive,
+            &[0],
+        )?;
         let name = format!("episode_{}_{}.gif", r.task.name(), r.condition.name());
         picture::save_gif(&driven[0].frames, 5, 2, &dir.join(name))?;
     }

@@ -1,15 +1,14 @@
 //! Evolving C in one process: an in-process coordinator and local driving workers over gRPC,
 //! and what the evolutions' drift says of the result.
 
-use crate::controller::BestController;
 use crate::driving::worker::spawn_local_workers;
 use crate::experiment::{Experiment, Parents};
-use anyhow::{Context, Result};
+use anyhow::Result;
 use coordinator::client::ConnectOptions;
 use coordinator::cmaes::Drift;
 use coordinator::subspace::Subspace;
 use coordinator::{
-    Coordinator, Direction, Options, RunConfig, Selection, ServiceConfig, StopCriteria,
+    BestFile, Coordinator, Direction, Options, RunConfig, Selection, ServiceConfig, StopCriteria,
 };
 use model::Bundle;
 use std::path::Path;
@@ -20,7 +19,7 @@ const DRIFT_WARNING_RATIO: f64 = std::f64::consts::SQRT_2;
 
 /// The average's drift beside its members' (every evolution starts at the origin).
 pub(super) fn say_ensemble_drift(
-    members: &[(String, BestController)],
+    members: &[(String, BestFile)],
     average: &[f64],
     say: &mut impl FnMut(&str),
 ) {
@@ -94,7 +93,7 @@ pub(super) fn evolve(
     experiment: &Experiment,
     r: EvolutionRun,
     say: &mut dyn FnMut(&str),
-) -> Result<BestController> {
+) -> Result<BestFile> {
     let EvolutionRun {
         evo,
         bundle_dir,
@@ -156,9 +155,8 @@ pub(super) fn evolve(
         }
         anyhow::Ok(summary)
     })?;
-    let (best_sample, fitness) = summary
-        .best
-        .context("the evolution evaluated no candidate")?;
+    let best = BestFile::of(&summary, &bundle_sha)?;
+    let fitness = best.fitness;
     say(&format!(
         "evolution ended after {} generations ({}): best return {fitness:.1}",
         summary.generations,
@@ -174,12 +172,5 @@ pub(super) fn evolve(
                  samples per step) or ensemble.members K (an average of K seeds) shrinks the drift",
         );
     }
-    Ok(BestController {
-        parameters: summary.mean,
-        fitness,
-        best_sample,
-        generations: summary.generations,
-        bundle_hash: bundle.hash().to_string(),
-        drift: Some(drift),
-    })
+    Ok(best)
 }

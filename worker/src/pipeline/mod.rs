@@ -38,7 +38,6 @@ mod models;
 mod run_dir;
 mod serve;
 
-pub use crate::controller::BestController;
 pub use run_dir::{EXPERIMENT_FILE, RUN_FILE, RunRecord};
 pub use serve::serve_command;
 
@@ -48,6 +47,7 @@ use crate::experiment::{ControllerInputs, Experiment, Loaded};
 use crate::subspace::ControllerSubspace;
 use crate::validation::{Validation, ValidationOptions};
 use anyhow::{Context, Result, ensure};
+use coordinator::BestFile;
 use coordinator::subspace::Subspace;
 use model::Bundle;
 use model::dataset::Dataset;
@@ -175,9 +175,9 @@ pub fn run(
                 },
                 say,
             )?;
-            model::write_json(&evo.join("best.json"), &best)
+            support::write_json(&evo.join("best.json"), &best)
         })?;
-        let best: BestController = model::read_json(&evo.join("best.json"))?;
+        let best = BestFile::read(&evo.join("best.json"))?;
         members.push((format!("{evo_name}/best.json"), best));
     }
     let evolved: Vec<String> = (0..members.len()).map(|k| member_names(k).0).collect();
@@ -198,7 +198,7 @@ pub fn run(
             };
             stages.run(&name, reads, &mut say, &mut |_say| {
                 validate_into(
-                    &bundle,
+                    (&bundle, &run.path("bundle")),
                     &evo.join("best.json"),
                     experiment,
                     workers,
@@ -206,7 +206,7 @@ pub fn run(
                 )
             })?;
             validated.push(name);
-            let v: Validation = model::read_json(&evo.join(VALIDATION_FILE))?;
+            let v: Validation = support::read_json(&evo.join(VALIDATION_FILE))?;
             validations.push(v);
         }
     }
@@ -237,7 +237,7 @@ pub fn run(
         let path = run.path("ensemble.json");
         let average = Ensemble::average(&kept)?;
         evolve::say_ensemble_drift(&kept, &average.parameters, &mut say);
-        model::write_json(&path, &average)?;
+        support::write_json(&path, &average)?;
         path
     };
     // The agent as evaluated reads every member, their validations and the choice.
@@ -257,7 +257,7 @@ pub fn run(
         &mut say,
         &mut |_say| {
             evaluate_into(
-                &bundle,
+                (&bundle, &run.path("bundle")),
                 &controller,
                 experiment,
                 workers,
@@ -278,7 +278,13 @@ pub fn run(
             &mut say,
             &mut |_say| {
                 let out = run.path("report").join(VALIDATION_FILE);
-                validate_into(&bundle, &controller, experiment, workers, &out)
+                validate_into(
+                    (&bundle, &run.path("bundle")),
+                    &controller,
+                    experiment,
+                    workers,
+                    &out,
+                )
             },
         )?;
     }
@@ -300,7 +306,7 @@ pub fn run(
                 &mut |_say| {
                     let best = evo.join("best.json");
                     evaluate_into(
-                        &bundle,
+                        (&bundle, &run.path("bundle")),
                         &best,
                         experiment,
                         workers,
@@ -311,17 +317,17 @@ pub fn run(
             )?;
             scored.push(members::Member {
                 name: evo_name.clone(),
-                eval: model::read_json(&evo.join("report").join("results.json"))?,
+                eval: support::read_json(&evo.join("report").join("results.json"))?,
                 validation,
                 chosen: chosen.contains(&k),
             });
         }
     }
-    let eval: evaluate::Evaluation = model::read_json(&run.path("report").join("results.json"))?;
+    let eval: evaluate::Evaluation = support::read_json(&run.path("report").join("results.json"))?;
     let (members_table, weathers_table) = if scored.is_empty() {
         (None, None)
     } else {
-        let validation: Validation = model::read_json(&run.path("report").join(VALIDATION_FILE))?;
+        let validation: Validation = support::read_json(&run.path("report").join(VALIDATION_FILE))?;
         let rates = members::members_table(&scored, &eval, &validation);
         let weathers = members::weathers_table(&scored, &eval);
         let path = run.path("report").join("members.md");
@@ -359,14 +365,11 @@ fn search_subspace(
         outputs: &[SUBSPACE_FILE],
     };
     stages.run("subspace", reads, say, &mut |_say| {
-        let found = crate::subspace::controller_subspace(
-            bundle,
-            &Dataset::open(&run.path("latents"))?,
-            k,
-        )?;
-        model::write_json(&run.path(SUBSPACE_FILE), &found)
+        let found =
+            crate::subspace::controller_subspace(bundle, &Dataset::open(&run.path("latents"))?, k)?;
+        support::write_json(&run.path(SUBSPACE_FILE), &found)
     })?;
-    let found: ControllerSubspace = model::read_json(&run.path(SUBSPACE_FILE))?;
+    let found: ControllerSubspace = support::read_json(&run.path(SUBSPACE_FILE))?;
     found.subspace.validate()?;
     ensure!(
         found.directions == k
@@ -390,7 +393,7 @@ fn search_subspace(
 /// condition and writes the tables and bird's-eye pictures to `report` (and, with `gifs`, a
 /// GIF per condition).
 fn evaluate_into(
-    bundle: &Arc<Bundle>,
+    (bundle, bundle_dir): (&Arc<Bundle>, &Path),
     controller: &Path,
     experiment: &Experiment,
     threads: usize,
@@ -405,7 +408,7 @@ fn evaluate_into(
         governor_kmh: experiment.agent.governor_kmh,
         ..EvaluationOptions::default()
     };
-    let params = crate::controller::read_parameters(controller, bundle.hash())?;
+    let params = crate::controller::read_parameters(controller, bundle, bundle_dir)?;
     let eval = evaluate::evaluate(bundle, &params, &opts, say_progress)?;
     eval.write(report)?;
     if gifs {
@@ -417,7 +420,7 @@ fn evaluate_into(
 /// Drives the controller at `controller` as the experiment's agent in the validation copies of
 /// Town01 and writes what it did to `out`.
 fn validate_into(
-    bundle: &Arc<Bundle>,
+    (bundle, bundle_dir): (&Arc<Bundle>, &Path),
     controller: &Path,
     experiment: &Experiment,
     threads: usize,
@@ -429,8 +432,8 @@ fn validate_into(
         governor_kmh: experiment.agent.governor_kmh,
         ..ValidationOptions::default()
     };
-    let params = crate::controller::read_parameters(controller, bundle.hash())?;
-    model::write_json(out, &crate::validation::validate(bundle, &params, &opts)?)
+    let params = crate::controller::read_parameters(controller, bundle, bundle_dir)?;
+    support::write_json(out, &crate::validation::validate(bundle, &params, &opts)?)
 }
 
 fn say_progress(done: usize, all: usize) {

@@ -59,7 +59,7 @@ impl RunDir {
             sources: loaded.sources.clone(),
             command: command.to_vec(),
         };
-        model::write_json(&run.path(RUN_FILE), &record)?;
+        support::write_json(&run.path(RUN_FILE), &record)?;
         Ok(run)
     }
 
@@ -98,7 +98,7 @@ impl<'a> Stages<'a> {
     pub(super) fn new(run: &'a RunDir) -> Result<Stages<'a>> {
         let path = run.path(TIMINGS_FILE);
         let timings = match path.exists() {
-            true => model::read_json(&path)?,
+            true => support::read_json(&path)?,
             false => Vec::new(),
         };
         Ok(Stages {
@@ -163,15 +163,15 @@ impl<'a> Stages<'a> {
             key,
             reads: reads_value,
         };
-        model::write_json(&started, &marker)?;
+        support::write_json(&started, &marker)?;
         say(&format!("[{name}] ..."));
         let t = Instant::now();
         f(say)?;
         let secs = t.elapsed().as_secs_f64();
         self.timings.retain(|(n, _)| n != name);
         self.timings.push((name.to_string(), secs));
-        model::write_json(&self.run.path(TIMINGS_FILE), &self.timings)?;
-        model::write_json(&done, &marker)?;
+        support::write_json(&self.run.path(TIMINGS_FILE), &self.timings)?;
+        support::write_json(&done, &marker)?;
         remove(&started)?;
         self.ran.push(name.to_string());
         say(&format!("[{name}] finished in {secs:.1} s"));

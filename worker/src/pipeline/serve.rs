@@ -25,7 +25,7 @@ pub fn serve_command(dir: &Path, loaded: &Loaded) -> Result<String> {
     })?;
     let subspace = match experiment.evolution.controller.subspace {
         Some(_) => {
-            let found: ControllerSubspace = model::read_json(&dir.join(SUBSPACE_FILE))
+            let found: ControllerSubspace = support::read_json(&dir.join(SUBSPACE_FILE))
                 .with_context(|| {
                     format!(
                         "run the pipeline up to its subspace stage in {} first",
@@ -53,7 +53,7 @@ pub fn serve_command(dir: &Path, loaded: &Loaded) -> Result<String> {
         let id = run_id(loaded, &bundle, k);
         let config = run_config(experiment, &id, seed, dimension, subspace.clone());
         let config_path = evo.join("run.json");
-        model::write_json(&config_path, &config)?;
+        support::write_json(&config_path, &config)?;
         commands.push(format!(
             "coordinator serve --run-config {} --bundle {} \\\n  --checkpoint {} --history {} --plot {} --best {}",
             config_path.display(),
