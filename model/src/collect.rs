@@ -24,20 +24,11 @@ pub struct CollectOptions {
     pub shard_rows: usize,
     pub traffic: TrafficConfig,
     pub noise: NoiseConfig,
-    /// The camera's height jitter per episode ([`EnvConfig::camera_height_jitter`]; 0: off).
-    pub camera_height_jitter: f32,
     /// Each episode's material colour gains ([`EnvConfig::material_jitter`]; 0: off).
     pub material_jitter: f32,
-    /// The probability that an episode paints each kind of lane marking yellow
-    /// ([`EnvConfig::yellow_markings`]; 0: off).
-    pub yellow_markings: f32,
     /// How far, at most, each episode draws the pavement's colour towards the asphalt's
     /// ([`EnvConfig::pavement_blend`]; 0: off).
     pub pavement_blend: f32,
-    /// Restyled copies of the town ([`sim::town::TownStyle::restyled`]) that the episodes
-    /// drive in besides the town itself, each episode in one drawn from its seed (0: the town
-    /// only).
-    pub town_variants: u32,
     pub seed: u64,
 }
 
@@ -56,11 +47,8 @@ impl Default for CollectOptions {
                 pedestrians: 50,
             },
             noise: NoiseConfig::DATA,
-            camera_height_jitter: 0.0,
             material_jitter: 0.0,
-            yellow_markings: 0.0,
             pavement_blend: 0.0,
-            town_variants: 0,
             seed: 0,
         }
     }
@@ -83,29 +71,18 @@ pub struct CollectReport {
 pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
     ensure!(!opts.weathers.is_empty(), "no weather given");
     ensure!(opts.frames > 0, "nothing to collect: 0 frames asked for");
-    ensure!(
-        opts.town_variants <= sim::town::MAX_VARIANTS,
-        "{} restyled copies of the town asked for: at most {} (each is a map of its own in memory)",
-        opts.town_variants,
-        sim::town::MAX_VARIANTS
-    );
     let camera = sim::CameraConfig::sized(opts.image_size, opts.image_size);
-    let env_config = |town_variant| EnvConfig {
+    let env_config = EnvConfig {
         town: opts.town,
         weather: opts.weathers[0],
-        camera: Some(camera.clone()),
+        camera: Some(camera),
         segmentation: true,
-        camera_height_jitter: opts.camera_height_jitter,
         material_jitter: opts.material_jitter,
-        yellow_markings: opts.yellow_markings,
         pavement_blend: opts.pavement_blend,
-        town_variant,
         ..Default::default()
     };
-    // One simulator per copy of the town, started when an episode first drives in it; the
-    // town's own starts now, so that a bad option is reported before anything is written.
-    let mut envs: Vec<Option<Env>> = (0..=opts.town_variants).map(|_| None).collect();
-    envs[0] = Some(Env::new(env_config(0)).context("starting the simulator")?);
+    // Started before anything is written, so that a bad option is reported first.
+    let mut env = Env::new(env_config).context("starting the simulator")?;
     let mut attrs = serde_json::json!({
         "image_size": opts.image_size,
         "town": opts.town.to_string(),
@@ -114,10 +91,7 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
         "measurements": MEASUREMENTS,
         "actions": ["steer", "throttle_brake"],
         "noise": opts.noise,
-        "camera_height_jitter": opts.camera_height_jitter,
         "material_jitter": opts.material_jitter,
-        "yellow_markings": opts.yellow_markings,
-        "town_variants": opts.town_variants,
         "traffic": { "vehicles": opts.traffic.vehicles, "pedestrians": opts.traffic.pedestrians },
         "seed": opts.seed,
     });
@@ -138,16 +112,6 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
     while writer.rows() < opts.frames {
         let weather = opts.weathers[episode as usize % opts.weathers.len()];
         let ep_seed = rng.random::<u64>();
-        // The copy comes from a stream of its own, so that without copies every draw of the
-        // seed is as it was.
-        let copy = match opts.town_variants {
-            0 => 0,
-            n => ChaCha8Rng::seed_from_u64(ep_seed ^ 0xc0b1_e500_0000_0000).random_range(0..=n),
-        };
-        let env = match &mut envs[copy as usize] {
-            Some(env) => env,
-            slot => slot.insert(Env::new(env_config(copy)).context("starting the simulator")?),
-        };
         env.set_weather(weather);
         let spawns = env.town().spawn_points().len();
         ensure!(spawns >= 2, "{} has fewer than 2 spawn points", opts.town);
@@ -179,7 +143,7 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
         let mut expert = Expert::new(opts.noise, ep_seed);
         while !env.done() && writer.rows() < opts.frames {
             let m = *env.measurements().context("episode not running")?;
-            let action = expert.act(env).applied;
+            let action = expert.act(&env).applied;
             let collision = m.collision.map_or(0.0, |c| c.intensity);
             let meas = [
                 m.speed_kmh,

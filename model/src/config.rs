@@ -11,50 +11,15 @@ pub const STRIDE: usize = 2;
 pub const LAST_DECODER_KERNEL: usize = 6;
 
 /// Sizes of V, the VAE. Frames are square RGB images of `image_size` pixels a side.
+/// An unknown key is an error: a bundle from a V of another kind (the auto-exposure V measured
+/// on 20 December and removed, say) is refused by name rather than read as this one.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct VaeConfig {
     pub image_size: usize,
     pub latent: usize,
     /// Filters of the four encoder convolutions (the decoder mirrors them).
     pub channels: [usize; 4],
-    /// How V sets the brightness of what it sees; left out of the JSON when fixed, so that
-    /// bundles made before it existed keep their names.
-    #[serde(default, skip_serializing_if = "Exposure::is_fixed")]
-    pub exposure: Exposure,
-}
-
-/// How V scales a frame's bytes before its first convolution ([`crate::vae::input_pixels`]).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Exposure {
-    /// The bytes as recorded, over 255: the paper's V.
-    #[default]
-    Fixed,
-    /// A camera's auto-exposure, in V: one gain per frame, the same for all three channels,
-    /// brings the lower half of the frame (the ground just ahead) to a set mean brightness.
-    /// A sunset's road is a quarter as bright as noon's, and the kerb of a town with paving
-    /// near the asphalt's colour then differs from it by a few byte levels.
-    Auto,
-}
-
-impl Exposure {
-    pub fn is_fixed(&self) -> bool {
-        *self == Exposure::Fixed
-    }
-}
-
-impl std::str::FromStr for Exposure {
-    type Err = String;
-
-    fn from_str(s: &str) -> std::result::Result<Exposure, String> {
-        match s {
-            "fixed" => Ok(Exposure::Fixed),
-            "auto" => Ok(Exposure::Auto),
-            _ => Err(format!(
-                "exposure '{s}' is neither 'fixed' (the bytes as recorded) nor 'auto' (a gain per frame)"
-            )),
-        }
-    }
 }
 
 impl Default for VaeConfig {
@@ -64,7 +29,6 @@ impl Default for VaeConfig {
             image_size: 128,
             latent: 128,
             channels: [32, 64, 128, 256],
-            exposure: Exposure::Fixed,
         }
     }
 }

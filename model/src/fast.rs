@@ -14,7 +14,7 @@
 use anyhow::{Result, ensure};
 use rayon::prelude::*;
 
-use crate::config::{Exposure, KERNEL, MemoryConfig, STRIDE, VaeConfig};
+use crate::config::{KERNEL, MemoryConfig, STRIDE, VaeConfig};
 use crate::memory::Memory;
 use crate::params::to_vec;
 use crate::vae::{Vae, input_pixels};
@@ -164,7 +164,6 @@ impl ConvLayer {
 pub struct FastEncoder {
     side: usize,
     latent: usize,
-    exposure: Exposure,
     layers: Vec<ConvLayer>,
     /// `[flat, 2 * latent]`: mean columns then log-variance columns; rows in (y, x, channel)
     /// order because our feature maps are NHWC while PyTorch flattens (channel, y, x).
@@ -228,7 +227,6 @@ impl FastEncoder {
         Ok(Self {
             side: cfg.image_size,
             latent: l,
-            exposure: cfg.exposure,
             layers,
             head_w,
             head_b,
@@ -332,7 +330,7 @@ impl FastEncoder {
         let mut bufs = SCRATCH.with_borrow_mut(std::mem::take);
         let [act, col, next] = &mut bufs;
         act.clear();
-        input_pixels(frame, self.exposure, act);
+        input_pixels(frame, act);
         for layer in &self.layers {
             col.resize(layer.rows() * layer.kdim(), 0.0);
             layer.im2col(act, col);

@@ -24,7 +24,7 @@ pub mod train_vae;
 pub mod vae;
 
 pub use bundle::Bundle;
-pub use config::{Exposure, MemoryConfig, VaeConfig};
+pub use config::{MemoryConfig, VaeConfig};
 pub use controller::{Action, Controller};
 pub use memory::Memory;
 pub use policy::{BatchedPolicy, Policy};

@@ -289,9 +289,6 @@ mod tests {
         // A marking drawn as road, and road drawn as a marking: recall 0, IoU 0 of 2.
         let n = count_frame(&drawn(&[road, mark]), &[1, 0], VaeTarget::Road).score(None);
         assert_eq!((n.marking_iou, n.marking_recall), (Some(0.0), Some(0.0)));
-        // The surface target draws markings as road, so there is no marking class to score.
-        let n = count_frame(&drawn(&[road]), &[1], VaeTarget::Surface).score(None);
-        assert_eq!((n.marking_iou, n.marking_recall), (None, None));
         // With the road target the building's truth is the background, whatever V drew.
         let bg = drawn(&[SegClass::Other.palette()]);
         assert_eq!(count_frame(&bg, &[3], VaeTarget::Road).correct, 1);

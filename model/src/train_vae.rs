@@ -28,11 +28,6 @@ pub enum VaeTarget {
     /// The segmentation with buildings, sky and everything else off the road and pavement drawn
     /// as one background: z need keep nothing of the skyline, which differs most between towns.
     Road,
-    /// The road segmentation with lane markings drawn as road: z keeps only the drivable
-    /// surface, the pavement and who is on them. Marking styles differ between towns (Town01:
-    /// a dashed white centre line and white edge lines; Town02: a double yellow one and none at
-    /// the edges), the kerb is where it always was.
-    Surface,
 }
 
 impl VaeTarget {
@@ -41,10 +36,7 @@ impl VaeTarget {
         use sim::SegClass;
         let class = SegClass::ALL[(class as usize).min(7)];
         match (self, class) {
-            (VaeTarget::Road | VaeTarget::Surface, SegClass::Building | SegClass::Sky) => {
-                SegClass::Other.palette()
-            }
-            (VaeTarget::Surface, SegClass::LaneMarking) => SegClass::Road.palette(),
+            (VaeTarget::Road, SegClass::Building | SegClass::Sky) => SegClass::Other.palette(),
             _ => class.palette(),
         }
     }
@@ -57,10 +49,7 @@ impl std::str::FromStr for VaeTarget {
             "frame" => Ok(VaeTarget::Frame),
             "segmentation" => Ok(VaeTarget::Segmentation),
             "road" => Ok(VaeTarget::Road),
-            "surface" => Ok(VaeTarget::Surface),
-            _ => anyhow::bail!(
-                "unknown V target '{s}': expected frame, segmentation, road or surface"
-            ),
+            _ => anyhow::bail!("unknown V target '{s}': expected frame, segmentation or road"),
         }
     }
 }
@@ -478,19 +467,6 @@ mod tests {
             segmentation_colours(&[0, 3], VaeTarget::Road),
             [SegClass::Road.palette(), background].concat()
         );
-    }
-
-    #[test]
-    fn the_surface_target_also_draws_lane_markings_as_road() {
-        use sim::SegClass;
-        let surface = |c: SegClass| VaeTarget::Surface.class_colour(c as u8);
-        assert_eq!(surface(SegClass::LaneMarking), SegClass::Road.palette());
-        for c in SegClass::ALL {
-            if c != SegClass::LaneMarking {
-                assert_eq!(surface(c), VaeTarget::Road.class_colour(c as u8), "{c:?}");
-            }
-        }
-        assert_eq!("surface".parse::<VaeTarget>().unwrap(), VaeTarget::Surface);
     }
 
     #[test]

@@ -14,7 +14,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
-use crate::config::{Exposure, KERNEL, LAST_DECODER_KERNEL, STRIDE, VaeConfig};
+use crate::config::{KERNEL, LAST_DECODER_KERNEL, STRIDE, VaeConfig};
 use crate::params::Params;
 
 pub struct Vae {
@@ -259,12 +259,12 @@ pub fn kl_to_standard_normal(mu: &Tensor, logvar: &Tensor) -> Result<Tensor> {
 /// Frames (`H x W x 3` bytes each, row-major, as the simulator gives them) as the
 /// `[batch, H, W, 3]` (NHWC) tensor in [0, 1], each byte over 255: the decoder's targets.
 pub fn frames_to_tensor(frames: &[&[u8]], side: usize) -> Result<Tensor> {
-    to_tensor(frames, side, Exposure::Fixed)
+    to_tensor(frames, side)
 }
 
 /// Frames as V's encoder takes them (NHWC, see [`input_pixels`]), for [`Vae::encode`].
 pub fn inputs_to_tensor(frames: &[&[u8]], config: &VaeConfig) -> Result<Tensor> {
-    to_tensor(frames, config.image_size, config.exposure)
+    to_tensor(frames, config.image_size)
 }
 
 /// The same inputs as a `[batch, 3, H, W]` (NCHW) tensor, for [`Vae::encode_native`].
@@ -274,7 +274,7 @@ pub fn frames_to_nchw(frames: &[&[u8]], config: &VaeConfig) -> Result<Tensor> {
         .contiguous()?)
 }
 
-fn to_tensor(frames: &[&[u8]], side: usize, exposure: Exposure) -> Result<Tensor> {
+fn to_tensor(frames: &[&[u8]], side: usize) -> Result<Tensor> {
     let n = side * side * 3;
     let mut data = Vec::with_capacity(frames.len() * n);
     for (b, f) in frames.iter().enumerate() {
@@ -283,7 +283,7 @@ fn to_tensor(frames: &[&[u8]], side: usize, exposure: Exposure) -> Result<Tensor
             "frame {b} has {} bytes, expected {side}x{side}x3 = {n}",
             f.len()
         );
-        input_pixels(f, exposure, &mut data);
+        input_pixels(f, &mut data);
     }
     Ok(Tensor::from_vec(
         data,
@@ -292,109 +292,36 @@ fn to_tensor(frames: &[&[u8]], side: usize, exposure: Exposure) -> Result<Tensor
     )?)
 }
 
-/// The mean byte that [`Exposure::Auto`] brings the lower half of a frame to: about what
-/// Town01's ground averages at noon, so that the light V sees most is left as it was.
-pub const EXPOSURE_TARGET: f32 = 80.0;
-/// The largest gain [`Exposure::Auto`] applies, as a camera's exposure range ends: a frame all
-/// but black is not stretched into noise. (Sunsets take about 3 to 4; no frame needs less than
-/// 80 / 255.)
-pub const EXPOSURE_MAX_GAIN: f32 = 4.0;
-
 /// Appends one frame's bytes (`H x W x 3`, row-major, square) to `out` as V's first
-/// convolution sees them. Every inference path and training use this one function so that
-/// they see bit-identical inputs.
-pub fn input_pixels(frame: &[u8], exposure: Exposure, out: &mut Vec<f32>) {
-    match exposure {
-        Exposure::Fixed => out.extend(frame.iter().map(|&v| v as f32 / 255.0)),
-        Exposure::Auto => {
-            let gain = exposure_gain(frame);
-            out.extend(frame.iter().map(|&v| (v as f32 / 255.0 * gain).min(1.0)));
-        }
-    }
-}
-
-/// The gain that brings the mean byte of the frame's lower half of rows to
-/// [`EXPOSURE_TARGET`], at most [`EXPOSURE_MAX_GAIN`]. The camera looks 15 degrees down, so its
-/// lower half is the ground within a few metres: the road and what borders it, never the sky,
-/// whose share of a frame differs from town to town with its buildings' height.
-pub fn exposure_gain(frame: &[u8]) -> f32 {
-    let rows = ((frame.len() / 3) as f64).sqrt() as usize;
-    let lower = &frame[(rows / 2) * rows * 3..];
-    // Integer sum: exact, so the gain is the same whatever the order.
-    let sum: u64 = lower.iter().map(|&v| v as u64).sum();
-    let mean = sum as f32 / lower.len().max(1) as f32;
-    (EXPOSURE_TARGET / mean.max(1.0)).min(EXPOSURE_MAX_GAIN)
+/// convolution sees them, each over 255. Every inference path and training use this one
+/// function so that they see bit-identical inputs.
+pub fn input_pixels(frame: &[u8], out: &mut Vec<f32>) {
+    out.extend(frame.iter().map(|&v| v as f32 / 255.0));
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    /// A 4x4 frame whose lower half (rows 2 and 3) holds `lower` and upper half `upper`.
-    fn frame(upper: u8, lower: u8) -> Vec<u8> {
-        (0..16)
-            .flat_map(|p| [if p < 8 { upper } else { lower }; 3])
-            .collect()
-    }
-
-    fn inputs(f: &[u8], e: Exposure) -> Vec<f32> {
-        let mut out = Vec::new();
-        input_pixels(f, e, &mut out);
-        out
-    }
-
     #[test]
-    fn fixed_exposure_is_the_bytes_over_255() {
+    fn the_inputs_are_the_bytes_over_255() {
         let f: Vec<u8> = (0..=255).collect();
-        let got = inputs(&f, Exposure::Fixed);
+        let mut got = Vec::new();
+        input_pixels(&f, &mut got);
         assert!(got.iter().zip(&f).all(|(&x, &v)| x == v as f32 / 255.0));
     }
 
     #[test]
-    fn auto_exposure_brings_a_dark_frame_to_the_bright_ones_inputs() {
-        // The same scene in light four times weaker: the ground at 20 instead of 80 (the
-        // target), the sky at 50 instead of 200.
-        let (bright, dark) = (frame(200, 80), frame(50, 20));
-        assert_eq!(exposure_gain(&bright), 1.0);
-        assert_eq!(exposure_gain(&dark), 4.0);
-        let (b, d) = (
-            inputs(&bright, Exposure::Auto),
-            inputs(&dark, Exposure::Auto),
-        );
-        assert!(
-            b.iter().zip(&d).all(|(x, y)| (x - y).abs() < 1e-6),
-            "{b:?} vs {d:?}"
-        );
-        // The upper half does not set the gain: a brighter sky leaves the ground as it was.
-        assert_eq!(exposure_gain(&frame(250, 20)), 4.0);
-    }
-
-    #[test]
-    fn auto_exposure_saturates_and_stops_at_its_largest_gain() {
-        // Ground at 40 takes gain 2, which drives a sky at 200 past white: it saturates at 1.
-        let got = inputs(&frame(200, 40), Exposure::Auto);
-        assert_eq!(got[0], 1.0);
-        assert!((got[47] - 80.0 / 255.0).abs() < 1e-6);
-        // A black frame is not stretched without bound.
-        assert_eq!(exposure_gain(&frame(0, 0)), EXPOSURE_MAX_GAIN);
-        assert_eq!(exposure_gain(&frame(0, 5)), EXPOSURE_MAX_GAIN);
-        // A frame brighter than the target is darkened.
-        assert!((exposure_gain(&frame(0, 160)) - 0.5).abs() < 1e-6);
-    }
-
-    #[test]
-    fn fixed_exposure_is_left_out_of_the_config_json_so_old_bundles_keep_their_names() {
-        let fixed = VaeConfig::small();
-        let json = serde_json::to_string(&fixed).unwrap();
-        assert!(!json.contains("exposure"), "{json}");
+    fn a_config_reads_as_old_bundles_wrote_it_and_refuses_a_v_of_another_kind() {
         let old = r#"{"image_size":64,"latent":128,"channels":[32,64,128,256]}"#;
-        assert_eq!(serde_json::from_str::<VaeConfig>(old).unwrap(), fixed);
-        let auto = VaeConfig {
-            exposure: Exposure::Auto,
-            ..fixed
-        };
-        let json = serde_json::to_string(&auto).unwrap();
-        assert!(json.contains(r#""exposure":"auto""#), "{json}");
-        assert_eq!(serde_json::from_str::<VaeConfig>(&json).unwrap(), auto);
+        assert_eq!(
+            serde_json::from_str::<VaeConfig>(old).unwrap(),
+            VaeConfig::small()
+        );
+        let auto = r#"{"image_size":64,"latent":128,"channels":[32,64,128,256],"exposure":"auto"}"#;
+        let e = serde_json::from_str::<VaeConfig>(auto)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("unknown field `exposure`"), "{e}");
     }
 }

@@ -84,11 +84,7 @@ fn collect_records_expert_driving() {
     // Bad options are clear errors, and nothing is written.
     for (flag, value, says) in [
         ("--town", "Town09", "--town Town09"),
-        (
-            "--town-variants",
-            "33",
-            "33 restyled copies of the town asked for: at most 32",
-        ),
+        ("--material-jitter", "1.5", "material jitter"),
     ] {
         let out = root.join(format!("bad{flag}"));
         let (ok, _, err) = model(&["collect", "--out", &out.display().to_string(), flag, value]);
@@ -256,42 +252,4 @@ fn pipeline_from_frames_to_bundle() {
     assert!(e.contains("expected abc"), "{e}");
     let (ok, _, err) = model(&["init-bundle", "--out", &p("bad"), "--channels", "1,2"]);
     assert!(!ok && err.contains("--channels takes 4 numbers"), "{err}");
-}
-
-#[test]
-fn collection_in_restyled_copies_is_named_by_its_seed() {
-    let root = tempdir("collect-copies");
-    let run = |name: &str, copies: &str| {
-        let out = root.join(name);
-        let (ok, _, err) = model(&[
-            "collect",
-            "--out",
-            &out.display().to_string(),
-            "--frames",
-            "150",
-            "--image-size",
-            "32",
-            "--shard-rows",
-            "150",
-            "--town-variants",
-            copies,
-            "--seed",
-            "5",
-        ]);
-        assert!(ok, "{err}");
-        let data = model::dataset::Dataset::open(&out).unwrap();
-        let shard = data.read_shard(0).unwrap();
-        (
-            shard.u8("frames").unwrap().to_vec(),
-            shard.u8("segmentation").unwrap().to_vec(),
-        )
-    };
-    let copies = run("a", "4");
-    assert_eq!(copies, run("b", "4"), "same seed, same copies, same data");
-    let own = run("own", "0");
-    assert_ne!(copies.0, own.0, "the copies' frames are the town's own");
-    assert_ne!(
-        copies.1, own.1,
-        "the copies' segmentation is the town's own"
-    );
 }

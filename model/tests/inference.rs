@@ -7,7 +7,7 @@ use candle_core::{Device, Tensor};
 use common::*;
 use model::fast::{FastEncoder, FastMemory, LstmState};
 use model::vae::{frames_to_nchw, inputs_to_tensor};
-use model::{BatchedPolicy, Bundle, Controller, Exposure, Memory, Policy, Vae, VaeConfig};
+use model::{BatchedPolicy, Bundle, Controller, Memory, Policy, Vae, VaeConfig};
 
 fn max_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
@@ -19,11 +19,7 @@ fn max_diff(a: &[f32], b: &[f32]) -> f32 {
 
 #[test]
 fn fast_encoder_matches_candle() {
-    let auto = VaeConfig {
-        exposure: Exposure::Auto,
-        ..tiny_vae()
-    };
-    for cfg in [tiny_vae(), VaeConfig::small(), auto] {
+    for cfg in [tiny_vae(), VaeConfig::small()] {
         let vae = Vae::new(&cfg, 3).unwrap();
         let frames = random_frames(3, cfg.image_size, 9);
         let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
@@ -50,33 +46,6 @@ fn fast_encoder_matches_candle() {
             "degenerate test: all means zero"
         );
     }
-}
-
-#[test]
-fn auto_exposure_makes_v_see_a_dark_frame_as_the_bright_one() {
-    let frames = random_frames(2, 64, 5);
-    let dark: Vec<Vec<u8>> = frames
-        .iter()
-        .map(|f| f.iter().map(|&v| (v as f32 / 4.0).round() as u8).collect())
-        .collect();
-    let gap = |exposure| {
-        let cfg = VaeConfig {
-            exposure,
-            ..tiny_vae()
-        };
-        let enc = FastEncoder::from_vae(&Vae::new(&cfg, 4).unwrap()).unwrap();
-        let z = |fs: &[Vec<u8>]| {
-            let refs: Vec<&[u8]> = fs.iter().map(|f| f.as_slice()).collect();
-            enc.encode_mean(&refs).unwrap()
-        };
-        max_diff(&z(&frames), &z(&dark))
-    };
-    let (fixed, auto) = (gap(Exposure::Fixed), gap(Exposure::Auto));
-    // Under auto-exposure only the dark copy's rounding to whole bytes is left.
-    assert!(
-        auto < fixed / 10.0,
-        "z of the dark copy differs by {auto} with auto-exposure, {fixed} without"
-    );
 }
 
 #[test]

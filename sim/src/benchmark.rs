@@ -177,20 +177,6 @@ pub fn route_pool(town: TownId, task: Task) -> &'static [(usize, usize)] {
     })
 }
 
-/// Every (start, goal) pair of a town whose route follows the road round one of its corners:
-/// no turn at a junction and Straight's lengths, but more than 45 degrees of the road's own
-/// bend, so that Straight leaves it out. A driver that only keeps its lane must still take
-/// these; Town02's Straight poses start or end inside its tighter corners (11 m against
-/// Town01's 14 m), which no Straight route of Town01 goes far into.
-pub fn corner_pool(town: TownId) -> &'static [(usize, usize)] {
-    static CACHE: [OnceLock<Pairs>; 2] = [const { OnceLock::new() }; 2];
-    CACHE[town as usize].get_or_init(|| {
-        pairs_where(&Town::get(town), Task::Straight, |route| {
-            route.junction_turns == 0 && route.turns > 0
-        })
-    })
-}
-
 /// The spawn-point pairs, in order of start then goal, whose route has the task's length
 /// (checked first, as it needs no route) and whose planned route then passes `keep`.
 fn pairs_where(town: &Town, lengths_of: Task, keep: impl Fn(&Route) -> bool) -> Pairs {
@@ -507,40 +493,6 @@ mod tests {
         for &(a, b) in pool.iter().step_by(7) {
             let r = t.plan(a, b).unwrap();
             assert!(Task::Straight.accepts(r.turns, r.length_m()), "{a}->{b}");
-        }
-    }
-
-    #[test]
-    fn the_corner_pool_follows_the_road_round_corners_without_a_junction_turn() {
-        for town in TownId::ALL {
-            let t = Town::get(town);
-            let corners = corner_pool(town);
-            let straight = route_pool(town, Task::Straight);
-            let mut whole = 0;
-            for &(a, b) in corners {
-                let r = t.plan(a, b).unwrap();
-                let bend = r.bend_rad.to_degrees();
-                assert!(
-                    r.junction_turns == 0 && bend > 45.0,
-                    "{town} {a}->{b}: {bend} deg"
-                );
-                // The planner's length and the drawn path's differ by the connectors' rounding.
-                let len = r.length_m();
-                assert!((40.0..=265.0).contains(&len), "{town} {a}->{b}: {len} m");
-                assert!(
-                    !straight.contains(&(a, b)),
-                    "{town} {a}->{b} is also Straight"
-                );
-                whole += (bend > 80.0) as usize;
-            }
-            eprintln!(
-                "{town}: {} corner routes, {whole} round a whole corner",
-                corners.len()
-            );
-            assert!(
-                whole > 2 * POSES_PER_TASK,
-                "{town}: {whole} round a whole corner"
-            );
         }
     }
 

@@ -56,13 +56,6 @@ pub struct EnvConfig {
     /// cannot tell road from pavement by their colours alone. The segmentation is unchanged.
     #[serde(default)]
     pub material_jitter: f32,
-    /// Yellow paint: each episode each kind of lane marking (centre line, edge lines) is
-    /// painted yellow with this probability, drawn from the episode's seed: red kept, green
-    /// times [0.6, 0.9], blue times [0.05, 0.4] of the town's own colour (then the material
-    /// jitter's gains). Roads are marked in white and in yellow; a V that has only seen white
-    /// lines draws yellow ones as asphalt, so z holds no line to keep a lane by. 0: off.
-    #[serde(default)]
-    pub yellow_markings: f32,
     /// Pavement in the asphalt's colour: each episode draws the pavement's colour a share `u`
     /// of the way towards the asphalt's, `u` drawn from the episode's seed in [0, B] (before
     /// the material jitter's gains; the kerb stone is left as it is). Town01's grey pavement
@@ -91,7 +84,6 @@ impl Default for EnvConfig {
             steering_play: 0.02,
             camera_height_jitter: 0.0,
             material_jitter: 0.0,
-            yellow_markings: 0.0,
             pavement_blend: 0.0,
             town_variant: 0,
         }
@@ -276,12 +268,6 @@ impl Env {
                 value: cfg.pavement_blend,
             });
         }
-        if !(0.0..=1.0).contains(&cfg.yellow_markings) {
-            return Err(SimError::BadProbability {
-                what: "yellow lane markings",
-                value: cfg.yellow_markings,
-            });
-        }
         let renderer = cfg.camera.as_ref().map(Renderer::new).transpose()?;
         let (w, h) = cfg.camera.as_ref().map_or((0, 0), |c| (c.width, c.height));
         Ok(Env {
@@ -376,20 +362,15 @@ impl Env {
         Ok(())
     }
 
-    /// Draws this episode's material gains ([`EnvConfig::material_jitter`]), yellow paint
-    /// ([`EnvConfig::yellow_markings`]) and pavement colour ([`EnvConfig::pavement_blend`]),
-    /// each from a stream of its own, so that turning one on leaves the others' draws as they
-    /// were.
+    /// Draws this episode's material gains ([`EnvConfig::material_jitter`]) and pavement
+    /// colour ([`EnvConfig::pavement_blend`]), each from a stream of its own, so that turning
+    /// one on leaves the other's draws as they were.
     fn dress_town(&mut self, seed: u64) {
-        let (j, yellow, blend) = (
-            self.cfg.material_jitter,
-            self.cfg.yellow_markings,
-            self.cfg.pavement_blend,
-        );
+        let (j, blend) = (self.cfg.material_jitter, self.cfg.pavement_blend);
         let Some(renderer) = self.renderer.as_mut() else {
             return;
         };
-        if j == 0.0 && yellow == 0.0 && blend == 0.0 {
+        if j == 0.0 && blend == 0.0 {
             return;
         }
         use crate::town::Surface;
@@ -401,20 +382,6 @@ impl Env {
             }
             // Lanes and junctions are one asphalt.
             gains[Surface::Junction as usize] = gains[Surface::Lane as usize];
-        }
-        if yellow > 0.0 {
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x9e11_0a17_0000_0000);
-            for line in [Surface::CentreLine, Surface::EdgeLine] {
-                let (paint, g, b) = (
-                    rng.random_bool(f64::from(yellow)),
-                    rng.random_range(0.6f32..=0.9),
-                    rng.random_range(0.05f32..=0.4),
-                );
-                if paint {
-                    gains[line as usize][1] *= g;
-                    gains[line as usize][2] *= b;
-                }
-            }
         }
         if blend > 0.0 {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x9a7e_b1e0_0000_0000);

@@ -187,7 +187,6 @@ fn main() {
                 image_size: 64,
                 latent: 32,
                 channels: [16, 32, 64, 128],
-                ..VaeConfig::default()
             },
             hidden: 64,
         },
@@ -197,7 +196,6 @@ fn main() {
                 image_size: 128,
                 latent: 128,
                 channels: [32, 64, 128, 256],
-                ..VaeConfig::default()
             },
             hidden: 256,
         },

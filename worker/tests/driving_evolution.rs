@@ -18,7 +18,6 @@ fn tiny_bundle(dir: &Path, seed: u64) -> Arc<Bundle> {
         image_size: 64,
         latent: 8,
         channels: [4, 8, 8, 8],
-        ..VaeConfig::default()
     };
     let memory = MemoryConfig {
         latent: 8,

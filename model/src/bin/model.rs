@@ -8,7 +8,7 @@ use clap::{Args, Parser, Subcommand};
 use model::dataset::Dataset;
 use model::train_memory::MemoryTrainOptions;
 use model::train_vae::VaeTrainOptions;
-use model::{Bundle, Exposure, Memory, MemoryConfig, Vae, VaeConfig};
+use model::{Bundle, Memory, MemoryConfig, Vae, VaeConfig};
 
 #[derive(Parser)]
 #[command(
@@ -72,23 +72,13 @@ struct CollectArgs {
     /// Turn the expert's noise injection off.
     #[arg(long)]
     no_noise: bool,
-    /// Each episode puts the camera at its height times a factor in [1 - J, 1 + J].
-    #[arg(long, value_name = "J", default_value_t = 0.0)]
-    camera_height_jitter: f32,
     /// Each episode draws every surface's colour with gains in [1 - J, 1 + J] per channel.
     #[arg(long, value_name = "J", default_value_t = 0.0)]
     material_jitter: f32,
-    /// Each episode paints each kind of lane marking yellow with probability P.
-    #[arg(long, value_name = "P", default_value_t = 0.0)]
-    yellow_markings: f32,
     /// Each episode draws the pavement's colour a share in [0, B] of the way towards the
     /// asphalt's (the kerb stone left as it is), so that V finds the kerb in low contrast.
     #[arg(long, value_name = "B", default_value_t = 0.0)]
     pavement_blend: f32,
-    /// Drive in N restyled copies of the town besides the town itself (other lane,
-    /// pavement and kerb widths, buildings and markings), each episode in one of them.
-    #[arg(long, value_name = "N", default_value_t = 0)]
-    town_variants: u32,
     #[arg(long, default_value_t = 0)]
     seed: u64,
 }
@@ -131,15 +121,9 @@ struct TrainVaeArgs {
     /// Scale each training frame's channels by random gains in [1 - J, 1 + J] (0: off).
     #[arg(long, default_value_t = 0.0)]
     colour_jitter: f32,
-    /// How V sets each frame's brightness before its first convolution: `fixed` (the bytes
-    /// as recorded, the paper's V) or `auto` (one gain per frame brings the ground ahead to
-    /// a set mean brightness, as a camera's auto-exposure).
-    #[arg(long, default_value = "fixed")]
-    exposure: Exposure,
     /// What the decoder learns to draw: `frame` (the paper's VAE), `segmentation` (the
-    /// frame's classes in colours; the data set must hold segmentations), `road` (the
-    /// segmentation with buildings and sky drawn as background) or `surface` (the road
-    /// segmentation with lane markings drawn as road).
+    /// frame's classes in colours; the data set must hold segmentations), or `road` (the
+    /// segmentation with buildings and sky drawn as background).
     #[arg(long, default_value = "frame")]
     target: model::train_vae::VaeTarget,
     /// Continue from the checkpoint in --out.
@@ -291,11 +275,8 @@ fn collect(a: CollectArgs) -> Result<()> {
         frames: a.frames.unwrap_or_else(|| frames_for_hours(a.hours)),
         image_size: a.image_size,
         shard_rows: a.shard_rows,
-        camera_height_jitter: a.camera_height_jitter,
         material_jitter: a.material_jitter,
-        yellow_markings: a.yellow_markings,
         pavement_blend: a.pavement_blend,
-        town_variants: a.town_variants,
         seed: a.seed,
         ..CollectOptions::default()
     };
@@ -330,7 +311,6 @@ fn train_vae(a: TrainVaeArgs) -> Result<()> {
         image_size: a.image_size,
         latent: a.latent,
         channels: four(&a.channels)?,
-        exposure: a.exposure,
     };
     let opts = VaeTrainOptions {
         epochs: a.epochs,
@@ -412,7 +392,6 @@ fn init_bundle(a: InitBundleArgs) -> Result<()> {
         image_size: a.image_size,
         latent: a.latent,
         channels: four(&a.channels)?,
-        ..VaeConfig::default()
     };
     let memory = MemoryConfig {
         latent: a.latent,

@@ -8,7 +8,6 @@ pub fn tiny_vae() -> VaeConfig {
         image_size: 64,
         latent: 8,
         channels: [8, 16, 16, 32],
-        ..VaeConfig::default()
     }
 }
 

@@ -24,7 +24,6 @@ pub(super) fn train_models(
         image_size: sizes.image_size,
         latent: sizes.latent,
         channels: sizes.channels,
-        ..VaeConfig::default()
     };
     let collect_reads = Reads {
         part: experiment.collect_part(),
