@@ -306,7 +306,7 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
         "{commands}"
     );
     let served: coordinator::RunConfig =
-        support::read_json(&dir.join("evolution-distributed-2/run.json")).unwrap();
+        support::read_json(&dir.join("evolution-distributed-2/run-config.json")).unwrap();
     assert_eq!((served.episode_seed, served.cma.seed), (seed2, seed2));
     assert_eq!(
         served.objective,
@@ -330,7 +330,7 @@ fn the_tiny_pipeline_runs_every_stage_and_a_rerun_skips_them() {
     let on_z = tiny(&["ensemble.members=2", "evolution.controller.inputs=z"]);
     pipeline::serve_command(&dir, &on_z).unwrap();
     let served: coordinator::RunConfig =
-        support::read_json(&dir.join("evolution-distributed-2/run.json")).unwrap();
+        support::read_json(&dir.join("evolution-distributed-2/run-config.json")).unwrap();
     assert_eq!(served.x0.len(), 3 * 16 + 3);
     assert!(served.run_id.ends_with("-z-m2"), "{}", served.run_id);
     for ((x, y), m) in a.iter().zip(&b).zip(&mean) {
@@ -379,12 +379,72 @@ fn a_pipeline_in_a_controller_subspace_evolves_there_and_hands_workers_full_cont
         .unwrap_err()
         .to_string();
     assert!(e.contains(&format!("1 to {n} directions")), "{e}");
+    // `worker mean-outputs`: C's raw outputs at each weather's mean input, W m + b, as a
+    // hand computation from the means gives them. The run's latents are labelled with two
+    // weathers, half their frames each, shard for shard.
+    let data = two_weather_labels(&latents, &dir.join("two-weathers"));
+    let means = worker::subspace::mean_inputs_by_weather(&bundle, &latents, &data).unwrap();
+    assert_eq!(means.len(), 2, "{:?}", means.keys().collect::<Vec<_>>());
+    let theta: Vec<f64> = (0..space.search_dimension())
+        .map(|i| ((i * 7919) % 13) as f64 / 13.0 - 0.5)
+        .collect();
+    let x = space.expand(&theta);
+    let c = model::Controller::from_flat(
+        &x.iter().map(|&v| v as f32).collect::<Vec<_>>(),
+        bundle.manifest.memory.latent,
+        bundle.manifest.memory.hidden,
+    )
+    .unwrap();
+    let reported = worker::subspace::mean_outputs_by_weather(&bundle, &c, &latents, &data).unwrap();
+    assert_eq!(reported.len(), means.len());
+    for (w, (mean, o)) in &reported {
+        assert_eq!(mean, &means[w]);
+        for r in 0..3 {
+            let want = x[3 * n + r] + (0..n).map(|i| x[r * n + i] * mean.input[i]).sum::<f64>();
+            assert!((f64::from(o[r]) - want).abs() < 1e-3, "{w} {o:?} {want}");
+        }
+    }
     // The services read the same file, under run ids of their own.
     pipeline::serve_command(&dir, &preset).unwrap();
     let served: coordinator::RunConfig =
-        support::read_json(&dir.join("evolution-distributed/run.json")).unwrap();
+        support::read_json(&dir.join("evolution-distributed/run-config.json")).unwrap();
     assert_eq!(served.subspace.as_ref(), Some(&found.subspace));
     assert_eq!(served.x0.len(), 3 * 3 + 3);
     assert!(served.run_id.ends_with("-s3"), "{}", served.run_id);
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A data set of `weather` and `episode` labels for `latents`' frames, shard for shard: the
+/// first half of the frames in ClearNoon, the rest in ClearSunset.
+fn two_weather_labels(
+    latents: &model::dataset::Dataset,
+    out: &std::path::Path,
+) -> model::dataset::Dataset {
+    use model::dataset::{ArraySpec, DatasetWriter, KIND_FRAMES, Value};
+    use model::npy::Dtype;
+    let shard_rows = latents.manifest.shards[0].rows;
+    let mut writer = DatasetWriter::create(
+        out,
+        KIND_FRAMES,
+        vec![
+            ArraySpec::new("episode", Dtype::U32, &[]),
+            ArraySpec::new("weather", Dtype::U8, &[]),
+        ],
+        shard_rows,
+        serde_json::json!({}),
+    )
+    .unwrap();
+    let rows = latents.rows();
+    let mut row = 0;
+    for i in 0..latents.shards() {
+        for id in latents.read_shard(i).unwrap().u32("episode").unwrap() {
+            let weather = if row < rows / 2 { 1u8 } else { 8 };
+            writer
+                .push(&[Value::U32(&[id]), Value::U8(&[weather])])
+                .unwrap();
+            row += 1;
+        }
+    }
+    writer.finish().unwrap();
+    model::dataset::Dataset::open(out).unwrap()
 }

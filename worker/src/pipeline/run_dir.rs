@@ -124,17 +124,14 @@ impl<'a> Stages<'a> {
         say: &mut dyn FnMut(&str),
         f: &mut StageFn,
     ) -> Result<()> {
-        let after: BTreeMap<&str, &str> = reads
+        let after = reads
             .after
             .iter()
-            .map(|s| {
-                let key = self
-                    .keys
-                    .get(*s)
-                    .unwrap_or_else(|| panic!("stage {name} reads {s}, which has not run"));
-                (*s, key.as_str())
+            .map(|s| match self.keys.get(*s) {
+                Some(key) => Ok((*s, key.as_str())),
+                None => anyhow::bail!("stage {name} reads stage {s}, which has not run before it"),
             })
-            .collect();
+            .collect::<Result<BTreeMap<&str, &str>>>()?;
         let reads_value = json!({ "experiment": reads.part, "stages": after });
         let key = key_of(name, &reads_value);
         let done = self.run.path(&format!("{name}.done"));

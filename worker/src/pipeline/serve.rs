@@ -8,10 +8,10 @@ use anyhow::{Context, Result};
 use model::Bundle;
 use std::path::Path;
 
-/// Writes each evolution's run configuration into `dir` (`evolution-distributed*/run.json`)
-/// and returns the `coordinator serve --run-config` commands that run them as services, for
-/// worker processes started by hand (`worker run --connect ...`): same run, same seeds, same
-/// result. An ensemble's members are served one after the other, then averaged by
+/// Writes each evolution's run configuration into `dir`
+/// (`evolution-distributed*/run-config.json`) and returns the `coordinator serve --run-config`
+/// commands that run them as services, for worker processes started by hand (`worker run
+/// --connect ...`): same run, same seeds, same result. An ensemble's members are served one after the other, then averaged by
 /// `worker average` (with `ensemble.select`, after `worker validate` has driven each in the
 /// validation town).
 pub fn serve_command(dir: &Path, loaded: &Loaded) -> Result<String> {
@@ -52,7 +52,7 @@ pub fn serve_command(dir: &Path, loaded: &Loaded) -> Result<String> {
         let seed = experiment.member_seed(k);
         let id = run_id(loaded, &bundle, k);
         let config = run_config(experiment, &id, seed, dimension, subspace.clone());
-        let config_path = evo.join("run.json");
+        let config_path = evo.join("run-config.json");
         support::write_json(&config_path, &config)?;
         commands.push(format!(
             "coordinator serve --run-config {} --bundle {} \\\n  --checkpoint {} --history {} --plot {} --best {}",
