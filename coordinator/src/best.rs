@@ -12,6 +12,7 @@ use std::path::Path;
 /// An evolution's result: the search distribution's final mean, which averages out the luck of
 /// single samples (the best sample ever drawn was scored on only a few episodes), with the best
 /// sample beside it, and the bundle the workers evaluated both with.
+///
 /// An unknown key is an error, so that a file of another schema is refused by name.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -9,9 +9,8 @@
 //! member with the best training return failed Town02 in every weather. A restyled copy
 //! ([`sim::town::TownStyle::restyled`]) has Town01's roads with other lane, pavement and kerb
 //! widths, markings and buildings, which is how Town02 differs from Town01 too. The copies
-//! used here are numbered above [`MAX_VARIANTS`], past every copy that the training data or
-//! the evolution can drive in (`--town-variants`, `--evolve-town-variants`), so they stay
-//! unseen whatever the preset.
+//! used here are numbered above [`MAX_VARIANTS`], and neither the training data nor the
+//! evolution drives in any copy, so they stay unseen.
 //!
 //! # Other light
 //!

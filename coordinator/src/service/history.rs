@@ -118,20 +118,13 @@ pub fn remove(path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Writes the CSV of `records` (header and one line each) atomically: temp file, then rename.
+/// Writes the CSV of `records` (header and one line each) atomically.
 fn write_csv(path: &Path, records: &[GenerationRecord]) -> Result<()> {
-    let csv = csv_path(path);
     let mut text = format!("{CSV_HEADER}\n");
     for r in records {
         text.push_str(&csv_row(r));
     }
-    let name = csv
-        .file_name()
-        .map_or("history.csv".into(), |n| n.to_string_lossy().into_owned());
-    let tmp = csv.with_file_name(format!(".{name}.tmp"));
-    fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-    fs::rename(&tmp, &csv)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), csv.display()))
+    super::checkpoint::write_atomic(&csv_path(path), text.as_bytes())
 }
 
 /// On resume: keep only the generations the checkpoint covers (a crash may have left later ones

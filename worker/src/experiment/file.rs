@@ -319,30 +319,19 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("experiment-files-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let file = dir.join("mine.toml");
-        std::fs::write(
-            &file,
-            "base = \"tiny\"\n[evolution]\ngenerations = \"four\"\n",
-        )
-        .unwrap();
-        let e = err(file.to_str().unwrap(), &[]);
+        let err_of = |text: &str| {
+            std::fs::write(&file, text).unwrap();
+            err(file.to_str().unwrap(), &[])
+        };
+        let at = |key: &str| format!("{}: {key}", file.display());
+        let e = err_of("base = \"tiny\"\n[evolution]\ngenerations = \"four\"\n");
         assert!(
-            e.contains(&format!(
-                "{}: evolution.generations: invalid type",
-                file.display()
-            )),
+            e.contains(&at("evolution.generations: invalid type")),
             "{e}"
         );
-        std::fs::write(&file, "base = \"tiny\"\n[agent]\ngovernor = 30\n").unwrap();
-        let e = err(file.to_str().unwrap(), &[]);
-        assert!(
-            e.contains(&format!(
-                "{}: agent.governor: unknown field",
-                file.display()
-            )),
-            "{e}"
-        );
-        std::fs::write(&file, "base = \"tiny\"\n[agent\n").unwrap();
-        let e = err(file.to_str().unwrap(), &[]);
+        let e = err_of("base = \"tiny\"\n[agent]\ngovernor = 30\n");
+        assert!(e.contains(&at("agent.governor: unknown field")), "{e}");
+        let e = err_of("base = \"tiny\"\n[agent\n");
         assert!(e.contains(&file.display().to_string()), "{e}");
         // A base by path, relative to the file, then overridden.
         std::fs::write(dir.join("other.toml"), "base = \"mine.toml\"\nseed = 7\n").unwrap();

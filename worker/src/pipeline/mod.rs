@@ -139,7 +139,8 @@ pub fn run(
     let run = RunDir::open(dir, loaded, &options.command)?;
     let mut stages = Stages::new(&run)?;
     models::train_models(&mut stages, experiment, &mut say)?;
-    let bundle = Arc::new(Bundle::load(&run.path("bundle"))?);
+    let bundle_dir = run.path("bundle");
+    let bundle = Arc::new(Bundle::load(&bundle_dir)?);
     say(&format!(
         "bundle {} ({} controller parameters)",
         bundle.hash(),
@@ -166,7 +167,7 @@ pub fn run(
                 experiment,
                 evolve::EvolutionRun {
                     evo: &evo,
-                    bundle_dir: &run.path("bundle"),
+                    bundle_dir: &bundle_dir,
                     bundle: bundle.clone(),
                     subspace: subspace.clone(),
                     run_id: run_id(loaded, &bundle, k),
@@ -175,7 +176,7 @@ pub fn run(
                 },
                 say,
             )?;
-            support::write_json(&evo.join("best.json"), &best)
+            best.write(&evo.join("best.json"))
         })?;
         let best = BestFile::read(&evo.join("best.json"))?;
         members.push((format!("{evo_name}/best.json"), best));
@@ -198,7 +199,8 @@ pub fn run(
             };
             stages.run(&name, reads, &mut say, &mut |_say| {
                 validate_into(
-                    (&bundle, &run.path("bundle")),
+                    &bundle,
+                    &bundle_dir,
                     &evo.join("best.json"),
                     experiment,
                     workers,
@@ -215,6 +217,7 @@ pub fn run(
         _ => crate::validation::keep_best(&validations, experiment.ensemble.select),
     };
     let kept: Vec<_> = chosen.iter().map(|&k| members[k].clone()).collect();
+    let average = Ensemble::average(&kept)?;
     let controller = if members.len() == 1 {
         run.path("evolution").join("best.json")
     } else {
@@ -235,7 +238,6 @@ pub fn run(
             ));
         }
         let path = run.path("ensemble.json");
-        let average = Ensemble::average(&kept)?;
         evolve::say_ensemble_drift(&kept, &average.parameters, &mut say);
         support::write_json(&path, &average)?;
         path
@@ -257,7 +259,8 @@ pub fn run(
         &mut say,
         &mut |_say| {
             evaluate_into(
-                (&bundle, &run.path("bundle")),
+                &bundle,
+                &bundle_dir,
                 &controller,
                 experiment,
                 workers,
@@ -278,13 +281,7 @@ pub fn run(
             &mut say,
             &mut |_say| {
                 let out = run.path("report").join(VALIDATION_FILE);
-                validate_into(
-                    (&bundle, &run.path("bundle")),
-                    &controller,
-                    experiment,
-                    workers,
-                    &out,
-                )
+                validate_into(&bundle, &bundle_dir, &controller, experiment, workers, &out)
             },
         )?;
     }
@@ -306,7 +303,8 @@ pub fn run(
                 &mut |_say| {
                     let best = evo.join("best.json");
                     evaluate_into(
-                        (&bundle, &run.path("bundle")),
+                        &bundle,
+                        &bundle_dir,
                         &best,
                         experiment,
                         workers,
@@ -337,7 +335,7 @@ pub fn run(
     };
     Ok(PipelineReport {
         bundle_hash: bundle.hash().to_string(),
-        evolutions: Ensemble::average(&kept)?.members,
+        evolutions: average.members,
         paper_table: eval.paper_table(),
         members_table,
         weathers_table,
@@ -393,7 +391,8 @@ fn search_subspace(
 /// condition and writes the tables and bird's-eye pictures to `report` (and, with `gifs`, a
 /// GIF per condition).
 fn evaluate_into(
-    (bundle, bundle_dir): (&Arc<Bundle>, &Path),
+    bundle: &Arc<Bundle>,
+    bundle_dir: &Path,
     controller: &Path,
     experiment: &Experiment,
     threads: usize,
@@ -420,7 +419,8 @@ fn evaluate_into(
 /// Drives the controller at `controller` as the experiment's agent in the validation copies of
 /// Town01 and writes what it did to `out`.
 fn validate_into(
-    (bundle, bundle_dir): (&Arc<Bundle>, &Path),
+    bundle: &Arc<Bundle>,
+    bundle_dir: &Path,
     controller: &Path,
     experiment: &Experiment,
     threads: usize,
