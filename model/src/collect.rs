@@ -1,7 +1,8 @@
 //! Data collection (paper Algorithm 1, step 1): the simulator's expert driver, with its noise
 //! injection, drives random routes in the training town under the training weathers. Every
-//! step records the camera frame, the action applied after it, the measurements, the episode
-//! and the frame's semantic segmentation (a target V can be trained to draw).
+//! step records the camera frame, the action applied after it, the measurements, the episode,
+//! the frame's semantic segmentation (a target V can be trained to draw), the planner's command
+//! and the expert's own action before its noise (what imitation learns from, as CIL's data).
 
 use std::path::Path;
 
@@ -90,6 +91,7 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
         "hz": 1.0 / sim::vehicle::DT,
         "measurements": MEASUREMENTS,
         "actions": ["steer", "throttle_brake"],
+        "commands": sim::Command::ALL.iter().map(|c| c.name()).collect::<Vec<_>>(),
         "noise": opts.noise,
         "material_jitter": opts.material_jitter,
         "traffic": { "vehicles": opts.traffic.vehicles, "pedestrians": opts.traffic.pedestrians },
@@ -143,7 +145,8 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
         let mut expert = Expert::new(opts.noise, ep_seed);
         while !env.done() && writer.rows() < opts.frames {
             let m = *env.measurements().context("episode not running")?;
-            let action = expert.act(&env).applied;
+            let act = expert.act(&env);
+            let (action, clean) = (act.applied, act.clean);
             let collision = m.collision.map_or(0.0, |c| c.intensity);
             let meas = [
                 m.speed_kmh,
@@ -163,6 +166,8 @@ pub fn collect(out: &Path, opts: &CollectOptions) -> Result<CollectReport> {
                         .context("no segmentation camera")?
                         .classes,
                 ),
+                Value::U8(&[m.command.index() as u8]),
+                Value::F32(&[clean.steer, clean.throttle_brake]),
             ])?;
             pb.inc(1);
             env.step(action).context("stepping the simulator")?;

@@ -19,6 +19,25 @@
 //! stores it that way, so everything downstream drives either kind alike. Fewer parameters,
 //! and none on M's state, which a new town can take where Town01 never did.
 //!
+//! # A conditional C: one branch per command
+//!
+//! The benchmark's turns need C to know what the route planner says at the next junction
+//! ([`sim::Command`]). A conditional C holds four heads of the layout above, one after the
+//! other in the flat vector: the lane-follow head, then a branch for "turn left", "turn right"
+//! and "go straight" ([`sim::Command::index`] order). The lane-follow head drives whenever the
+//! command is "follow the lane"; under another command, that command's branch is added to it:
+//!
+//! ```text
+//! o = H_follow [z, h]                      (follow the lane)
+//! o = H_follow [z, h] + H_command [z, h]   (turn left, turn right, go straight)
+//! ```
+//!
+//! As CIL branches its network after a shared trunk, the lane keeping is shared and each
+//! branch learns only what its command changes: an evolution started from zero branches starts
+//! from the lane keeper at every junction, and with zero branches a conditional C drives
+//! exactly as the one-head C of its first head. Each branch reads the same inputs as the first
+//! head; a conditional C on z alone is four z-only heads (`4 x (3 x latent + 3)` numbers).
+//!
 //! # From three outputs to the simulator's two commands
 //!
 //! The paper's three outputs are steering, acceleration and brake; the simulator takes steering
@@ -31,6 +50,7 @@
 //! The difference (rather than "whichever is larger") keeps the map smooth, which suits CMA-ES.
 
 use anyhow::{Result, bail};
+use sim::Command;
 
 /// The two commands the simulator takes.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -44,11 +64,17 @@ pub struct Action {
 /// Number of controller outputs (steering, acceleration, brake).
 pub const OUTPUTS: usize = 3;
 
+/// Heads of a conditional C: lane follow, then one branch per junction command.
+pub const BRANCHES: usize = Command::ALL.len();
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct Controller {
     latent: usize,
     hidden: usize,
-    /// `OUTPUTS x (latent + hidden)` row-major, then `OUTPUTS` biases: the flat layout itself.
+    /// 1 (the paper's C) or [`BRANCHES`] (a conditional C).
+    heads: usize,
+    /// Per head, `OUTPUTS x (latent + hidden)` row-major, then `OUTPUTS` biases: the flat
+    /// layout itself.
     params: Vec<f32>,
 }
 
@@ -63,39 +89,57 @@ impl Controller {
         OUTPUTS * latent + OUTPUTS
     }
 
-    /// Whether `n` numbers are a controller for these sizes: on `[z, h]`, or on z alone.
-    pub fn accepts(n: usize, latent: usize, hidden: usize) -> bool {
-        n == Self::param_count(latent, hidden) || n == Self::z_only_param_count(latent)
+    /// The heads and the length of each for a vector of `n` numbers, in the order tried: the
+    /// paper's C on `[z, h]`, on z alone, then the conditional C of each layout.
+    fn layout(n: usize, latent: usize, hidden: usize) -> Option<(usize, usize)> {
+        let (full, z) = (
+            Self::param_count(latent, hidden),
+            Self::z_only_param_count(latent),
+        );
+        [(1, full), (1, z), (BRANCHES, full), (BRANCHES, z)]
+            .into_iter()
+            .find(|&(heads, each)| heads * each == n)
     }
 
-    /// A controller from a flat vector in either layout of this module's docs.
+    /// Whether `n` numbers are a controller for these sizes: on `[z, h]` or on z alone, with
+    /// one head or a branch per command.
+    pub fn accepts(n: usize, latent: usize, hidden: usize) -> bool {
+        Self::layout(n, latent, hidden).is_some()
+    }
+
+    /// A controller from a flat vector in any layout of this module's docs.
     pub fn from_flat(params: &[f32], latent: usize, hidden: usize) -> Result<Self> {
         let want = Self::param_count(latent, hidden);
-        if !Self::accepts(params.len(), latent, hidden) {
+        let Some((heads, each)) = Self::layout(params.len(), latent, hidden) else {
+            let z = Self::z_only_param_count(latent);
             bail!(
-                "controller parameter vector has {} numbers, expected {want} = 3 x ({latent} + {hidden}) + 3 (or {} = 3 x {latent} + 3 for a controller on z alone)",
+                "controller parameter vector has {} numbers, expected {want} = 3 x ({latent} + {hidden}) + 3 (or {z} = 3 x {latent} + 3 for a controller on z alone, or {} or {} for a conditional one of {BRANCHES} heads)",
                 params.len(),
-                Self::z_only_param_count(latent)
+                BRANCHES * want,
+                BRANCHES * z
             );
-        }
+        };
         if let Some(i) = params.iter().position(|v| !v.is_finite()) {
             bail!("controller parameter {i} is {} (not finite)", params[i]);
         }
-        let params = if params.len() == want {
+        let params = if each == want {
             params.to_vec()
         } else {
-            let mut full = vec![0f32; want];
-            for r in 0..OUTPUTS {
-                let row = &params[r * latent..(r + 1) * latent];
-                let at = r * (latent + hidden);
-                full[at..at + latent].copy_from_slice(row);
+            let mut full = vec![0f32; heads * want];
+            for (head, from) in full.chunks_exact_mut(want).zip(params.chunks_exact(each)) {
+                for r in 0..OUTPUTS {
+                    let row = &from[r * latent..(r + 1) * latent];
+                    let at = r * (latent + hidden);
+                    head[at..at + latent].copy_from_slice(row);
+                }
+                head[OUTPUTS * (latent + hidden)..].copy_from_slice(&from[OUTPUTS * latent..]);
             }
-            full[OUTPUTS * (latent + hidden)..].copy_from_slice(&params[OUTPUTS * latent..]);
             full
         };
         Ok(Self {
             latent,
             hidden,
+            heads,
             params,
         })
     }
@@ -104,23 +148,42 @@ impl Controller {
         &self.params
     }
 
-    /// The three raw outputs `W [z, h] + b`.
-    pub fn outputs(&self, z: &[f32], h: &[f32]) -> [f32; OUTPUTS] {
+    /// Whether it has a branch per command (a conditional C), or one head (the paper's C).
+    pub fn is_conditional(&self) -> bool {
+        self.heads > 1
+    }
+
+    /// The three raw outputs under `command` (see the module docs; a one-head C ignores it).
+    pub fn outputs(&self, z: &[f32], h: &[f32], command: Command) -> [f32; OUTPUTS] {
+        let mut out = self.head(0, z, h);
+        if self.is_conditional() && command != Command::LaneFollow {
+            let branch = self.head(command.index(), z, h);
+            for (o, b) in out.iter_mut().zip(branch) {
+                *o += b;
+            }
+        }
+        out
+    }
+
+    /// Head `k`'s `W [z, h] + b`.
+    fn head(&self, k: usize, z: &[f32], h: &[f32]) -> [f32; OUTPUTS] {
         debug_assert_eq!(z.len(), self.latent);
         debug_assert_eq!(h.len(), self.hidden);
         let cols = self.latent + self.hidden;
-        let bias = &self.params[OUTPUTS * cols..];
+        let head = &self.params[k * (OUTPUTS * cols + OUTPUTS)..][..OUTPUTS * cols + OUTPUTS];
+        let bias = &head[OUTPUTS * cols..];
         let mut out = [0f32; OUTPUTS];
         for (r, o) in out.iter_mut().enumerate() {
-            let row = &self.params[r * cols..(r + 1) * cols];
+            let row = &head[r * cols..(r + 1) * cols];
             *o = dot(&row[..self.latent], z) + dot(&row[self.latent..], h) + bias[r];
         }
         out
     }
 
-    /// The action for latent `z_t` and LSTM hidden state `h_{t-1}`.
-    pub fn act(&self, z: &[f32], h: &[f32]) -> Result<Action> {
-        let o = self.outputs(z, h);
+    /// The action for latent `z_t` and LSTM hidden state `h_{t-1}` under the planner's
+    /// `command`.
+    pub fn act(&self, z: &[f32], h: &[f32], command: Command) -> Result<Action> {
+        let o = self.outputs(z, h, command);
         let a = squash(o);
         if !a.steer.is_finite() || !a.throttle_brake.is_finite() {
             bail!("controller produced a non-finite action {a:?} (inputs not finite?)");
@@ -159,11 +222,16 @@ mod tests {
         p[5 + 4] = 2.0; // W[1][4]: throttle reads h[2]
         p[15 + 2] = -1.0; // b[2]: brake bias
         let c = Controller::from_flat(&p, l, h).unwrap();
-        assert_eq!(c.outputs(&[0.0, 0.5], &[0.0, 0.0, 1.0]), [0.5, 2.0, -1.0]);
-        let a = c.act(&[0.0, 0.5], &[0.0, 0.0, 1.0]).unwrap();
+        assert_eq!(
+            c.outputs(&[0.0, 0.5], &[0.0, 0.0, 1.0], Command::LaneFollow),
+            [0.5, 2.0, -1.0]
+        );
+        let a = c.act(&[0.0, 0.5], &[0.0, 0.0, 1.0], Command::Left).unwrap();
         assert!((a.steer - 0.5f32.tanh()).abs() < 1e-6);
         assert!(a.throttle_brake > 0.0 && a.throttle_brake < 1.0);
     }
+
+    const F: Command = Command::LaneFollow;
 
     #[test]
     fn a_controller_on_z_alone_is_the_full_one_with_zero_h_columns() {
@@ -180,10 +248,57 @@ mod tests {
         );
         // The state of M, however large, moves none of its outputs.
         let z = [1.0, 0.5];
-        assert_eq!(c.outputs(&z, &[0.0; 3]), c.outputs(&z, &[9.0, -9.0, 9.0]));
-        assert_eq!(c.outputs(&z, &[0.0; 3]), [9.0, 13.0, 17.0]);
+        assert_eq!(
+            c.outputs(&z, &[0.0; 3], F),
+            c.outputs(&z, &[9.0, -9.0, 9.0], F)
+        );
+        assert_eq!(c.outputs(&z, &[0.0; 3], F), [9.0, 13.0, 17.0]);
         assert!(Controller::accepts(9, l, h) && Controller::accepts(18, l, h));
         assert!(!Controller::accepts(10, l, h));
+    }
+
+    #[test]
+    fn a_branch_adds_to_the_follow_head_under_its_command_only() {
+        let (l, h) = (2, 3);
+        let n = Controller::param_count(l, h);
+        let mut p = vec![0f32; BRANCHES * n];
+        p[15] = 0.25; // the follow head's steering bias
+        p[n + 15] = 1.0; // "turn left" adds 1 to it
+        p[2 * n + 15] = -1.0; // "turn right" takes 1 from it
+        p[3 * n + 16] = 0.5; // "go straight" adds to the throttle instead
+        let c = Controller::from_flat(&p, l, h).unwrap();
+        assert!(c.is_conditional());
+        let o = |cmd| c.outputs(&[0.0; 2], &[0.0; 3], cmd);
+        assert_eq!(o(Command::LaneFollow), [0.25, 0.0, 0.0]);
+        assert_eq!(o(Command::Left), [1.25, 0.0, 0.0]);
+        assert_eq!(o(Command::Right), [-0.75, 0.0, 0.0]);
+        assert_eq!(o(Command::Straight), [0.25, 0.5, 0.0]);
+        // Four z-only heads expand head by head.
+        let z_only = vec![1f32; BRANCHES * Controller::z_only_param_count(l)];
+        let c = Controller::from_flat(&z_only, l, h).unwrap();
+        assert!(c.is_conditional() && c.flat().len() == BRANCHES * n);
+        assert_eq!(c.outputs(&[1.0, 1.0], &[5.0; 3], Command::Right), [6.0; 3]);
+    }
+
+    #[test]
+    fn with_zero_branches_a_conditional_c_is_its_follow_head_bit_for_bit() {
+        let (l, h) = (4, 5);
+        let n = Controller::param_count(l, h);
+        let head: Vec<f32> = (0..n)
+            .map(|i| ((i * 37 % 11) as f32 - 5.0) * 0.13)
+            .collect();
+        let mut branched = head.clone();
+        branched.resize(BRANCHES * n, 0.0);
+        let (one, four) = (
+            Controller::from_flat(&head, l, h).unwrap(),
+            Controller::from_flat(&branched, l, h).unwrap(),
+        );
+        let z = [0.3, -1.7, 2.2, -0.01];
+        let hh = [0.9, -0.4, 0.0, 0.05, -3.0];
+        for cmd in Command::ALL {
+            let (a, b) = (one.outputs(&z, &hh, cmd), four.outputs(&z, &hh, cmd));
+            assert_eq!(a.map(f32::to_bits), b.map(f32::to_bits), "{cmd}");
+        }
     }
 
     #[test]

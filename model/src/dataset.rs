@@ -6,6 +6,8 @@
 //!   shard-00000.frames.npy        uint8   [rows, side, side, 3]
 //!   shard-00000.actions.npy       float32 [rows, 2]      steer, throttle_brake
 //!   ...
+//!   shard-00000.command.npy       uint8   [rows]         the planner's command (sim::Command index)
+//!   shard-00000.clean_actions.npy float32 [rows, 2]      the expert's own action, before its noise
 //! ```
 //!
 //! Every shard holds the same arrays, row-aligned. The manifest lists each file's size and
@@ -93,6 +95,8 @@ pub fn frame_arrays(side: usize) -> Vec<ArraySpec> {
         ArraySpec::new("episode", Dtype::U32, &[]),
         ArraySpec::new("weather", Dtype::U8, &[]),
         ArraySpec::new("segmentation", Dtype::U8, &[side, side]),
+        ArraySpec::new("command", Dtype::U8, &[]),
+        ArraySpec::new("clean_actions", Dtype::F32, &[2]),
     ]
 }
 

@@ -1,6 +1,7 @@
 //! The driving policy: frozen V + M and one controller C, stepped frame by frame.
 //!
-//! Per step t: `z_t` from V(frame_t), `a_t = C(z_t, h_{t-1})`, then M advances its state on
+//! Per step t: `z_t` from V(frame_t), `a_t = C(z_t, h_{t-1})` (under the planner's last
+//! command, for a conditional C), then M advances its state on
 //! `[z_t, a_t]` to give `h_t` for the next step. z is the encoder's mean, or, with
 //! [`BatchedPolicy::sampling_z`], a draw from V's posterior `N(mu, sigma)` as in the paper's
 //! eq. 2, with noise seeded per episode: either way an episode is a pure function of the
@@ -16,12 +17,14 @@ use rand_distr::{Distribution, StandardNormal};
 use crate::bundle::Bundle;
 use crate::controller::{Action, Controller};
 use crate::fast::LstmState;
+use sim::Command;
 
 /// One episode's policy.
 pub struct Policy {
     bundle: Arc<Bundle>,
     controller: Controller,
     state: LstmState,
+    command: Command,
 }
 
 impl Policy {
@@ -33,7 +36,14 @@ impl Policy {
             bundle,
             controller,
             state,
+            command: Command::LaneFollow,
         })
+    }
+
+    /// The planner's command from now on (a one-head C ignores it; "follow the lane" until
+    /// told otherwise).
+    pub fn set_command(&mut self, command: Command) {
+        self.command = command;
     }
 
     /// Starts a new episode (zero LSTM state).
@@ -44,7 +54,14 @@ impl Policy {
     /// The action for one frame (`side x side x 3` bytes, row-major, side = the bundle's size).
     pub fn step(&mut self, frame: &[u8]) -> Result<Action> {
         let z = self.bundle.encoder.encode_mean(&[frame])?;
-        advance(&self.bundle, &self.controller, &mut self.state, &z, 0)
+        advance(
+            &self.bundle,
+            &self.controller,
+            self.command,
+            &mut self.state,
+            &z,
+            0,
+        )
     }
 
     /// [`Policy::step`] on a simulator frame, checking its size first.
@@ -83,6 +100,8 @@ pub struct BatchedPolicy {
     bundle: Arc<Bundle>,
     controllers: Vec<Controller>,
     states: Vec<LstmState>,
+    /// The planner's command per episode, as last given.
+    commands: Vec<Command>,
     /// One noise stream per episode when z is drawn from V's posterior; `None`: z is its mean.
     draws: Option<Vec<ChaCha8Rng>>,
 }
@@ -99,10 +118,12 @@ impl BatchedPolicy {
             );
         }
         let states = vec![LstmState::zeros(bundle.manifest.memory.hidden); params.len()];
+        let commands = vec![Command::LaneFollow; params.len()];
         Ok(Self {
             bundle,
             controllers,
             states,
+            commands,
             draws: None,
         })
     }
@@ -134,9 +155,16 @@ impl BatchedPolicy {
         self.controllers.is_empty()
     }
 
-    /// Starts episode `i` again (zero LSTM state; its noise stream, if any, runs on).
+    /// Starts episode `i` again (zero LSTM state, "follow the lane"; its noise stream, if
+    /// any, runs on).
     pub fn reset(&mut self, i: usize) {
         self.states[i] = LstmState::zeros(self.bundle.manifest.memory.hidden);
+        self.commands[i] = Command::LaneFollow;
+    }
+
+    /// The planner's command for episode `i` from its next step on (a one-head C ignores it).
+    pub fn set_command(&mut self, i: usize, command: Command) {
+        self.commands[i] = command;
     }
 
     /// One step of every episode that has a frame; `None` marks an episode that is over (its
@@ -168,6 +196,7 @@ impl BatchedPolicy {
             let a = advance(
                 &self.bundle,
                 &self.controllers[i],
+                self.commands[i],
                 &mut self.states[i],
                 &z,
                 j,
@@ -192,10 +221,11 @@ impl BatchedPolicy {
     }
 }
 
-/// C on `(z_t, h_{t-1})`, then M's step on `[z_t, a_t]`.
+/// C on `(z_t, h_{t-1})` under `command`, then M's step on `[z_t, a_t]`.
 fn advance(
     bundle: &Bundle,
     c: &Controller,
+    command: Command,
     state: &mut LstmState,
     z: &[f32],
     j: usize,
@@ -206,7 +236,7 @@ fn advance(
         z.iter().all(|v| v.is_finite()),
         "the encoder gave a non-finite latent"
     );
-    let a = c.act(z, &state.h)?;
+    let a = c.act(z, &state.h, command)?;
     bundle.memory.step(z, [a.steer, a.throttle_brake], state);
     Ok(a)
 }

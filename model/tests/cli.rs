@@ -114,6 +114,8 @@ fn pipeline_from_frames_to_bundle() {
             Value::U32(&[(i / 12) as u32]),
             Value::U8(&[1]),
             Value::U8(&synthetic_segmentation(f)),
+            Value::U8(&[0]),
+            Value::F32(&a),
         ])
         .unwrap();
     }

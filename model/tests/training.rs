@@ -57,6 +57,7 @@ fn write_frames(dir: &std::path::Path, frames: &[Vec<u8>], shard_rows: usize, se
         if segmentation {
             row.push(Value::U8(&seg));
         }
+        row.extend([Value::U8(&[0]), Value::F32(&a)]);
         w.push(&row).unwrap();
     }
     assert_eq!(w.finish().unwrap().rows(), frames.len());

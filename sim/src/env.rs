@@ -442,6 +442,7 @@ impl Env {
         m.otherlane = otherlane;
         m.lane_offset_m = pr.lateral;
         m.heading_error_rad = crate::geom::wrap_angle(v.pose.yaw - path.tangent_at(pr.s).angle());
+        m.command = crate::command::command_at(&ep.route, pr.s);
         m
     }
 

@@ -7,6 +7,7 @@
 //! expert's own (clean) command.
 
 use crate::env::Env;
+use crate::town::Polyline;
 use crate::vehicle::{Action, DT};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -67,16 +68,23 @@ impl Expert {
 
     /// The expert's action for the environment's current state (neutral when no episode runs).
     pub fn act(&mut self, env: &Env) -> ExpertAction {
-        let (Some(route), Some(v), Some(m)) = (env.route(), env.vehicle(), env.measurements())
-        else {
+        match (env.route(), env.measurements()) {
+            (Some(route), Some(m)) => self.act_along(env, &route.path, m.route_progress_m),
+            _ => self.act_along(env, &Polyline::default(), 0.0),
+        }
+    }
+
+    /// The expert's action driving along `path` instead of the planned route, the car `s`
+    /// metres along it (a driver that picks its own way at junctions, say). Neutral when no
+    /// episode runs.
+    pub fn act_along(&mut self, env: &Env, path: &Polyline, s: f32) -> ExpertAction {
+        let Some(v) = env.vehicle() else {
             let a = Action::default();
             return ExpertAction {
                 applied: a,
                 clean: a,
             };
         };
-        let path = &route.path;
-        let s = m.route_progress_m;
         let speed = v.speed;
         let lookahead = 3.5 + 0.45 * speed;
         let target = path.point_at(s + lookahead);

@@ -18,6 +18,7 @@
 
 pub mod benchmark;
 pub mod camera;
+pub mod command;
 pub mod env;
 pub mod error;
 pub mod expert;
@@ -34,6 +35,7 @@ pub mod weather;
 
 pub use benchmark::{Condition, Task};
 pub use camera::{CameraConfig, Frame, SegClass, SegFrame};
+pub use command::Command;
 pub use env::{Env, EnvConfig, EpisodeSpec, EpisodeSummary, Outcome, StepResult};
 pub use error::SimError;
 pub use expert::{Expert, ExpertAction, NoiseConfig};

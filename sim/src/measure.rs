@@ -2,6 +2,7 @@
 //! footprint is off the road or in the opposite lane (CARLA's `intersection_offroad` and
 //! `intersection_otherlane`), collisions and where the car sits in its lane.
 
+use crate::command::Command;
 use crate::geom::{OrientedBox, Pose, Vec2};
 use crate::town::{GroundMap, Surface, lane_heading, opposite, quantize_heading};
 use serde::{Deserialize, Serialize};
@@ -54,6 +55,9 @@ pub struct Measurements {
     /// Heading minus the route's heading, radians, positive to the left.
     pub heading_error_rad: f32,
     pub distance_travelled_m: f32,
+    /// The route planner's command for where the car is now ([`crate::command`]).
+    #[serde(default)]
+    pub command: Command,
 }
 
 impl Measurements {

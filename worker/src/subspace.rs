@@ -127,7 +127,7 @@ pub fn mean_outputs_by_weather(
         .into_iter()
         .map(|(w, m)| {
             let x: Vec<f32> = m.input.iter().map(|&v| v as f32).collect();
-            let o = controller.outputs(&x[..latent], &x[latent..]);
+            let o = controller.outputs(&x[..latent], &x[latent..], sim::Command::LaneFollow);
             (w, (m, o))
         })
         .collect())

@@ -14,7 +14,7 @@ pub use ground::{
 };
 pub use network::{Connector, Junction, Lane, Network, Road, SpawnPoint, Turn};
 pub use polyline::{Polyline, Projection};
-pub use route::Route;
+pub use route::{Crossing, Route};
 pub use style::{Rgb, TownId, TownStyle};
 
 use crate::error::SimError;

@@ -24,6 +24,19 @@ pub struct Route {
     /// How far the road itself bends along the route, in radians summed over its curves
     /// (junction connectors not counted).
     pub bend_rad: f32,
+    /// Where the route crosses each junction, in order: what the planner's command
+    /// ([`crate::command`]) is read from.
+    pub crossings: Vec<Crossing>,
+}
+
+/// One junction crossed by a route: the connector's stretch of the route's path and its turn.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Crossing {
+    /// Arc length along the route where the connector starts (the junction's edge), m.
+    pub start_m: f32,
+    /// Arc length where it ends and the next lane begins, m.
+    pub end_m: f32,
+    pub turn: Turn,
 }
 
 impl Route {
@@ -152,6 +165,7 @@ impl Town {
         let net = &self.network;
         let mut path = Polyline::default();
         let mut junction_turns = 0;
+        let mut crossings = Vec::with_capacity(cons.len());
         // The road's own bends, summed over the lanes: a corner may span two lanes' ends.
         let mut bend = 0.0;
         for (i, &l) in lanes.iter().enumerate() {
@@ -165,8 +179,14 @@ impl Town {
             bend += lane.turning(from, to);
             path.extend(&lane.slice(from, to));
             if let Some(&c) = cons.get(i) {
+                let (start_m, turn) = (path.length(), net.connectors[c].turn);
                 path.extend(&net.connectors[c].path);
-                junction_turns += (net.connectors[c].turn != Turn::Straight) as usize;
+                junction_turns += (turn != Turn::Straight) as usize;
+                crossings.push(Crossing {
+                    start_m,
+                    end_m: path.length(),
+                    turn,
+                });
             }
         }
         Route {
@@ -176,6 +196,7 @@ impl Town {
             turns: junction_turns + bends(bend),
             junction_turns,
             bend_rad: bend,
+            crossings,
         }
     }
 }

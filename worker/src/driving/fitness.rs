@@ -1,7 +1,8 @@
 //! The driving fitness: which training episodes a candidate controller is scored on.
 //!
-//! An episode is named by its seed: the seed picks the start/goal pair among the task's 25
-//! training poses and the weather among the training weathers, and seeds the episode's traffic
+//! An episode is named by its seed: the seed picks the task among the training tasks, the
+//! start/goal pair among the task's routes (its 25 training poses, or every route of the town
+//! that fits it) and the weather among the training weathers, and seeds the episode's traffic
 //! and rain. So the return of (controller, seed) depends on nothing else, whichever worker runs
 //! it. The coordinator knows none of this: it passes the run's objective string to the workers,
 //! and [`DrivingConfig::objective`] / [`DrivingConfig::from_objective`] write and read it, as
@@ -23,8 +24,11 @@ pub struct DrivingConfig {
     pub town: TownId,
     /// The training weathers, by CARLA id.
     pub weathers: Vec<Weather>,
-    /// The task whose 25 poses episodes start from (the paper trains for Straight).
-    pub task: Task,
+    /// The tasks whose routes the episodes drive, one drawn per episode (the paper trains for
+    /// Straight alone). Each brings its own traffic ([`Task::traffic`]).
+    pub tasks: Vec<Task>,
+    /// Which of a task's routes.
+    pub routes: Routes,
     /// Caps an episode's length in steps (absent: the CoRL2017 time-out alone). A cap keeps
     /// generations short; the benchmark never caps.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -40,12 +44,24 @@ pub struct DrivingConfig {
     pub weight_decay: f32,
 }
 
+/// Where a task's training routes come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Routes {
+    /// The task's 25 poses in the town ([`benchmark::poses`]): the benchmark's training condition.
+    Poses,
+    /// Every route of the town that fits the task ([`benchmark::route_pool`]): 683 for Straight
+    /// in Town01, 2,019 for One turn, 25,678 for Navigation.
+    Pool,
+}
+
 impl Default for DrivingConfig {
     fn default() -> Self {
         DrivingConfig {
             town: TownId::Town01,
             weathers: Weather::TRAIN.to_vec(),
-            task: Task::Straight,
+            tasks: vec![Task::Straight],
+            routes: Routes::Poses,
             max_steps: None,
             sample_z: false,
             reward: RewardConfig::default(),
@@ -53,6 +69,9 @@ impl Default for DrivingConfig {
         }
     }
 }
+
+/// Keeps the draw of an episode's task apart from the draws of its route and weather.
+const TASK_STREAM: u64 = 0x7a5c_0000_c012_2017;
 
 /// What a driving objective starts with; the JSON of a [`DrivingConfig`] follows.
 pub const DRIVING_OBJECTIVE: &str = "driving:";
@@ -82,6 +101,7 @@ impl DrivingConfig {
     /// What no driving run can use: no weather, a cap of no steps, a negative decay.
     pub fn check(&self) -> Result<()> {
         ensure!(!self.weathers.is_empty(), "it names no weather");
+        ensure!(!self.tasks.is_empty(), "it names no task");
         ensure!(
             self.max_steps != Some(0),
             "max_steps is 0: an episode must drive at least one step"
@@ -111,9 +131,21 @@ impl DrivingConfig {
 
     /// The training episode that `seed` names.
     pub fn episode(&self, seed: u64) -> EpisodePlan {
+        // The task from a stream of its own, so that one task draws its routes and weathers
+        // as the fitness of a single task always has.
+        let task = match self.tasks.as_slice() {
+            [only] => *only,
+            tasks => {
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ TASK_STREAM);
+                tasks[rng.random_range(0..tasks.len())]
+            }
+        };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let poses = benchmark::poses(self.town, self.task);
-        let (start, goal) = poses[rng.random_range(0..poses.len())];
+        let routes = match self.routes {
+            Routes::Poses => benchmark::poses(self.town, task),
+            Routes::Pool => benchmark::route_pool(self.town, task),
+        };
+        let (start, goal) = routes[rng.random_range(0..routes.len())];
         let weather = self.weathers[rng.random_range(0..self.weathers.len())];
         EpisodePlan {
             town: self.town,
@@ -121,7 +153,7 @@ impl DrivingConfig {
             spec: EpisodeSpec {
                 start,
                 goal,
-                traffic: self.task.traffic(self.town),
+                traffic: task.traffic(self.town),
             },
             seed,
             town_variant: 0,
@@ -187,5 +219,48 @@ mod tests {
                 .iter()
                 .all(|p| poses.contains(&(p.spec.start, p.spec.goal)))
         );
+    }
+
+    #[test]
+    fn every_task_of_the_fitness_is_drawn_with_its_routes_and_traffic() {
+        let cfg = DrivingConfig {
+            tasks: Task::ALL.to_vec(),
+            routes: Routes::Pool,
+            ..DrivingConfig::default()
+        };
+        let mut seen = std::collections::BTreeMap::new();
+        for seed in 0..400 {
+            let p = cfg.episode(seed);
+            let task = Task::ALL
+                .iter()
+                .rposition(|t| {
+                    benchmark::route_pool(TownId::Town01, *t)
+                        .contains(&(p.spec.start, p.spec.goal))
+                        && t.traffic(TownId::Town01) == p.spec.traffic
+                })
+                .expect("a route of one of the tasks");
+            *seen.entry(task).or_insert(0) += 1;
+        }
+        // Navigation's pool holds routes of every length, so a drawn route tells the task by
+        // its traffic at least: the dynamic one has cars.
+        assert!(seen.len() >= 3, "{seen:?}");
+        assert!(seen[&3] > 50, "{seen:?}");
+        // One task alone draws exactly as the fitness of one task did.
+        let one = DrivingConfig::default();
+        let both = DrivingConfig {
+            tasks: vec![Task::Straight],
+            ..one.clone()
+        };
+        assert_eq!(one.episode(11), both.episode(11));
+        let e = format!(
+            "{:#}",
+            DrivingConfig {
+                tasks: vec![],
+                ..one
+            }
+            .check()
+            .unwrap_err()
+        );
+        assert!(e.contains("no task"), "{e}");
     }
 }

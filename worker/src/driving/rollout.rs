@@ -1,5 +1,6 @@
 //! Rollouts: frozen V + M with one controller per episode, driving several episodes of the
-//! simulator in lockstep so that each step makes one batched V call for all of them.
+//! simulator in lockstep so that each step makes one batched V call for all of them. Each
+//! controller hears its episode's route command ([`sim::Command`]) at every step.
 
 use anyhow::{Context, Result};
 use model::{BatchedPolicy, Bundle};
@@ -139,6 +140,11 @@ pub fn drive(
             envs.iter().map(|e| running(e).then(|| e.frame())).collect();
         if live.iter().all(Option::is_none) {
             break;
+        }
+        for (i, env) in envs.iter().enumerate() {
+            if let Some(m) = env.measurements() {
+                policy.set_command(i, m.command);
+            }
         }
         let actions = policy.step_frames(&live)?;
         for (i, a) in actions.into_iter().enumerate() {

@@ -8,6 +8,7 @@ use crate::driving::rollout::{self, DriveOptions, EpisodePlan};
 use anyhow::{Result, bail, ensure};
 use coordinator::client::{ConnectOptions, Evaluator, WorkerOptions, WorkerReport, run_worker};
 use model::Bundle;
+use model::controller::BRANCHES;
 use proto::{EpisodeStats, Task, Welcome};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -70,7 +71,7 @@ impl Evaluator for DrivingEvaluator {
         ensure!(
             self.bundle
                 .accepts_controller_params(run.dimension as usize),
-            "run {} evolves vectors of {} numbers, but this worker's bundle {} takes controllers of {} (or {} on z alone)",
+            "run {} evolves vectors of {} numbers, but this worker's bundle {} takes controllers of {} (or {} on z alone, or {BRANCHES} times either for a conditional C)",
             run.run_id,
             run.dimension,
             self.bundle.hash(),

@@ -140,6 +140,10 @@ pub enum Parents {
 pub struct ControllerSpec {
     /// What C reads: `z_and_h` (the paper's `[z, h]`) or `z` (V's z alone).
     pub inputs: ControllerInputs,
+    /// Whether C hears the route planner's command: `ignored` (the paper's C) or `branches`
+    /// (a conditional C, a branch per command added to the lane-follow head:
+    /// [`model::controller`]), which has four times the numbers.
+    pub commands: Commands,
     /// Search C only in the span of the top K principal directions of its inputs in Town01,
     /// per output ([`crate::subspace`]): 3 K + 3 numbers. Absent: the whole space.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -155,6 +159,16 @@ pub enum ControllerInputs {
     ZAndH,
     /// `W z_t + b`, the World Models ablation's "V model only".
     Z,
+}
+
+/// What C makes of the planner's command ([`sim::Command`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Commands {
+    /// The paper's C: it drives the same under any command.
+    Ignored,
+    /// A conditional C: the lane-follow head, plus one branch per junction command.
+    Branches,
 }
 
 /// Several evolutions of C on the same V and M, averaged ([`crate::controller::Ensemble`]).
@@ -259,6 +273,10 @@ impl Experiment {
                 e.controller.inputs == ControllerInputs::ZAndH,
                 "evolution.controller.subspace is measured on C's inputs [z, h]: it needs evolution.controller.inputs = \"z_and_h\""
             );
+            ensure!(
+                e.controller.commands == Commands::Ignored,
+                "evolution.controller.subspace spans one head: it needs evolution.controller.commands = \"ignored\""
+            );
         }
         e.fitness
             .check()
@@ -291,9 +309,13 @@ impl Experiment {
 
     /// The length of the vectors the evolution searches for `bundle` (before any subspace).
     pub fn controller_dimension(&self, bundle: &Bundle) -> usize {
-        match self.evolution.controller.inputs {
+        let head = match self.evolution.controller.inputs {
             ControllerInputs::ZAndH => bundle.controller_params(),
             ControllerInputs::Z => bundle.z_only_controller_params(),
+        };
+        match self.evolution.controller.commands {
+            Commands::Ignored => head,
+            Commands::Branches => model::controller::BRANCHES * head,
         }
     }
 

@@ -43,7 +43,7 @@ pub use serve::serve_command;
 
 use crate::controller::{Ensemble, EnsembleMember};
 use crate::evaluate::{self, EvaluationOptions};
-use crate::experiment::{ControllerInputs, Experiment, Loaded};
+use crate::experiment::{Commands, ControllerInputs, Experiment, Loaded};
 use crate::subspace::ControllerSubspace;
 use crate::validation::{Validation, ValidationOptions};
 use anyhow::{Context, Result, ensure};
@@ -77,10 +77,18 @@ fn run_id(loaded: &Loaded, bundle: &Bundle, k: usize) -> String {
         ControllerInputs::ZAndH => "",
         ControllerInputs::Z => "-z",
     };
+    let commands = match controller.commands {
+        Commands::Ignored => "",
+        Commands::Branches => "-cmd",
+    };
     let subspace = controller
         .subspace
         .map_or(String::new(), |k| format!("-s{k}"));
-    let base = format!("{}-{}{inputs}{subspace}", loaded.name, &bundle.hash()[..12]);
+    let base = format!(
+        "{}-{}{inputs}{commands}{subspace}",
+        loaded.name,
+        &bundle.hash()[..12]
+    );
     match k {
         0 => base,
         _ => format!("{base}-m{}", k + 1),

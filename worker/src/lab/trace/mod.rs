@@ -47,7 +47,9 @@ pub struct TraceStep {
     pub heading_error_rad: f32,
     pub offroad: f32,
     pub otherlane: f32,
-    /// C's command on this frame.
+    /// The route planner's command on this frame ([`sim::Command`]).
+    pub command: sim::Command,
+    /// C's action on this frame.
     pub steer: f32,
     pub throttle_brake: f32,
     /// The expert's own steer in this state (no noise), for reference.
@@ -127,9 +129,9 @@ pub fn trace(
             "the encoder gave a non-finite latent at step {}",
             m.step
         );
-        let a = controller.act(&z[..l], &state.h)?;
+        let a = controller.act(&z[..l], &state.h, m.command)?;
         let twin_steer = match twin_view {
-            Some(_) => Some(controller.act(&z[l..2 * l], &state.h)?.steer),
+            Some(_) => Some(controller.act(&z[l..2 * l], &state.h, m.command)?.steer),
             None => None,
         };
         let twin_z_rms = twin_view.as_ref().map(|_| {
@@ -178,6 +180,7 @@ pub fn trace(
             heading_error_rad: m.heading_error_rad,
             offroad: m.offroad,
             otherlane: m.otherlane,
+            command: m.command,
             steer: a.steer,
             throttle_brake: a.throttle_brake,
             expert_steer,

@@ -104,13 +104,13 @@ impl Trace {
     /// Every step as CSV, one row per step.
     pub fn csv(&self) -> String {
         let mut t = String::from(
-            "step,x,y,speed_kmh,route_progress_m,lane_offset_m,heading_error_rad,offroad,otherlane,steer,throttle_brake,expert_steer,road_iou,marking_iou,pavement_as_road,twin_steer,twin_road_iou,twin_marking_iou,twin_pavement_as_road,twin_z_rms\n",
+            "step,x,y,speed_kmh,route_progress_m,lane_offset_m,heading_error_rad,offroad,otherlane,command,steer,throttle_brake,expert_steer,road_iou,marking_iou,pavement_as_road,twin_steer,twin_road_iou,twin_marking_iou,twin_pavement_as_road,twin_z_rms\n",
         );
         let o = |v: Option<f64>| v.map_or_else(String::new, |v| format!("{v:.4}"));
         for s in &self.steps {
             let _ = writeln!(
                 t,
-                "{},{:.3},{:.3},{:.2},{:.2},{:.3},{:.4},{:.3},{:.3},{:.4},{:.4},{:.4},{},{},{},{},{},{},{},{}",
+                "{},{:.3},{:.3},{:.2},{:.2},{:.3},{:.4},{:.3},{:.3},{},{:.4},{:.4},{:.4},{},{},{},{},{},{},{},{}",
                 s.step,
                 s.x,
                 s.y,
@@ -120,6 +120,7 @@ impl Trace {
                 s.heading_error_rad,
                 s.offroad,
                 s.otherlane,
+                s.command,
                 s.steer,
                 s.throttle_brake,
                 s.expert_steer,
@@ -347,6 +348,7 @@ mod tests {
             heading_error_rad: 0.0,
             offroad: 0.0,
             otherlane: 0.0,
+            command: sim::Command::LaneFollow,
             steer,
             throttle_brake: 0.5,
             expert_steer: 0.0,
