@@ -307,10 +307,26 @@ pub fn wilson_interval(successes: usize, trials: usize, z: f64) -> [f32; 2] {
 }
 
 /// Aggregates of a set of episodes, as CARLA's results printer shows them.
+///
+/// # Two rules for a collision
+///
+/// The paper ends an episode on its first collision; CoRL2017 counts the collision and drives
+/// on. The evaluation drives by CoRL2017's rule and scores both from the same episodes
+/// ([`EpisodeSummary::collision_free_success`]): `successes` and `success_rate` are the paper's
+/// rule, which the paper's Straight table and every Straight result here use; the
+/// `corl2017_*` fields are CoRL2017's, which CARLA's published tables of all four tasks use.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Aggregate {
     pub episodes: usize,
+    /// Goals reached with no collision on the way (the paper's rule).
     pub successes: usize,
+    /// Goals reached, collisions or not (CoRL2017's rule).
+    #[serde(default)]
+    pub corl2017_successes: usize,
+    #[serde(default)]
+    pub corl2017_success_rate: f32,
+    #[serde(default)]
+    pub corl2017_success_interval_95: [f32; 2],
     /// Failures that came within [`NEAR_MISS_M`] of the goal.
     #[serde(default)]
     pub near_misses: usize,
@@ -334,7 +350,8 @@ impl Aggregate {
         let mut a = Aggregate::default();
         for e in eps {
             a.episodes += 1;
-            a.successes += e.success as usize;
+            a.successes += e.collision_free_success() as usize;
+            a.corl2017_successes += e.success as usize;
             a.near_misses += (!e.success && e.closest_to_goal_m < NEAR_MISS_M) as usize;
             a.average_completion += e.completion();
             a.km_driven += e.km_driven;
@@ -347,6 +364,9 @@ impl Aggregate {
         if a.episodes > 0 {
             a.success_rate = a.successes as f32 / a.episodes as f32;
             a.success_interval_95 = wilson_interval(a.successes, a.episodes, Z_95);
+            a.corl2017_success_rate = a.corl2017_successes as f32 / a.episodes as f32;
+            a.corl2017_success_interval_95 =
+                wilson_interval(a.corl2017_successes, a.episodes, Z_95);
             a.average_completion /= a.episodes as f32;
         }
         a

@@ -156,6 +156,19 @@ pub struct EpisodeSummary {
 }
 
 impl EpisodeSummary {
+    /// Collisions of every kind.
+    pub fn collisions(&self) -> usize {
+        self.collisions_other + self.collisions_vehicles + self.collisions_pedestrians
+    }
+
+    /// Success under the paper's rule, where the first collision ends the episode: the goal
+    /// reached with no collision on the way. An episode driven with
+    /// [`EnvConfig::end_on_collision`] off (CoRL2017's rule) therefore tells both: the steps
+    /// before its first collision are those the paper's rule would have driven.
+    pub fn collision_free_success(&self) -> bool {
+        self.success && self.collisions() == 0
+    }
+
     /// Fraction of the route's distance covered (1 when the goal was reached), as CARLA's
     /// benchmark averages it.
     pub fn completion(&self) -> f32 {

@@ -152,6 +152,8 @@ pub fn validate(
         opts.threads,
         DriveOptions {
             governor_kmh: opts.governor_kmh,
+            // The paper's rule, which the members are chosen by.
+            end_on_collision: true,
             ..DriveOptions::benchmark()
         },
         |_, _| {},

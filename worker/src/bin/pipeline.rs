@@ -70,6 +70,10 @@ fn run(cli: Cli) -> Result<()> {
     let report = pipeline::run(&dir, &loaded, &options, |line| eprintln!("{line}"))?;
     println!("\nSuccess rate (%), CoRL2017 benchmark in the embedded simulator:\n");
     println!("{}", report.paper_table);
+    if let Some(table) = &report.tasks_table {
+        println!("Every task:\n");
+        println!("{table}");
+    }
     if let Some(table) = &report.members_table {
         println!("Each member alone, their mean and their average (%, Straight):\n");
         println!("{table}");

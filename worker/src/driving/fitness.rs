@@ -125,6 +125,8 @@ impl DrivingConfig {
             reward: self.reward,
             max_steps: self.max_steps,
             sample_z: self.sample_z,
+            // A collision ends a training episode, as in the paper: its return stops there.
+            end_on_collision: true,
             ..DriveOptions::benchmark()
         }
     }

@@ -63,12 +63,18 @@ pub struct DriveOptions {
     /// faster however C commands it. M is still fed what C commanded. None: off, as in the
     /// paper.
     pub governor_kmh: Option<f32>,
+    /// End an episode on its first collision, as the paper does ([`EnvConfig::end_on_collision`]);
+    /// off, the car drives on as CoRL2017 lets it, and the summary tells both rules
+    /// ([`sim::EpisodeSummary::collision_free_success`]).
+    pub end_on_collision: bool,
 }
 
 impl DriveOptions {
-    /// The benchmark as the paper runs it: eq. 1's reward, no cap but the time-out, z's mean.
+    /// The benchmark: eq. 1's reward, no cap but the time-out, z's mean, and CoRL2017's rule
+    /// for collisions, which scores the paper's rule too.
     pub fn benchmark() -> DriveOptions {
         DriveOptions {
+            end_on_collision: false,
             reward: RewardConfig::default(),
             max_steps: None,
             sample_z: false,
@@ -121,6 +127,7 @@ pub fn drive(
             camera_height_jitter: opts.camera_height_jitter,
             material_jitter: opts.material_jitter,
             town_variant: p.town_variant,
+            end_on_collision: opts.end_on_collision,
             ..EnvConfig::default()
         };
         let mut env = Env::new(cfg)?;

@@ -16,6 +16,19 @@ use std::fmt::Write as _;
 use std::path::Path;
 use std::sync::Arc;
 
+/// Success rates (%) on CARLA's CoRL2017 benchmark in the new town and new weathers, as
+/// published (CARLA's simulator and towns, not ours; CoRL2017's rule: a collision does not end
+/// an episode): Straight, One turn, Navigation, Navigation with dynamic obstacles.
+pub const CARLA_PUBLISHED: [(&str, [f32; 4]); 7] = [
+    ("MP (CARLA paper)", [50.0, 50.0, 47.0, 44.0]),
+    ("IL / CIL (CARLA paper)", [80.0, 48.0, 44.0, 42.0]),
+    ("RL / A3C (CARLA paper)", [68.0, 20.0, 6.0, 4.0]),
+    ("CIRL (2018)", [98.0, 80.0, 68.0, 62.0]),
+    ("CILRS (2019)", [96.0, 92.0, 92.0, 90.0]),
+    ("LSD+ (2020)", [100.0, 100.0, 100.0, 98.0]),
+    ("LBC (2019)", [100.0, 100.0, 100.0, 100.0]),
+];
+
 /// Success rates (%) on the Straight task from the paper's tables: modular pipeline (MP),
 /// imitation learning (IL), reinforcement learning (RL), and the paper's approach.
 pub const PAPER_STRAIGHT: [(Condition, [f32; 4]); 3] = [
@@ -255,7 +268,73 @@ impl Evaluation {
         s
     }
 
-    /// Markdown: the paper's table, then CARLA-style tables for every task and condition.
+    /// Whether tasks beyond Straight were driven (the all-tasks table then says more than the
+    /// paper's).
+    pub fn beyond_straight(&self) -> bool {
+        self.results.iter().any(|r| r.task != Task::Straight)
+    }
+
+    /// Every task evaluated in every condition, by CoRL2017's rule with the paper's in brackets
+    /// (see [`sim::benchmark::Aggregate`]), then CARLA's published numbers in the new town and
+    /// weathers: measured in CARLA, not here, so they stand beside ours, not against them.
+    pub fn tasks_table(&self) -> String {
+        let mut s = String::from(
+            "Ours, in our simulator: success % by CoRL2017's rule (a collision does not end the episode), in brackets by the paper's (it does), with the CoRL2017 rate's 95 % interval.\n\n| task | training | new weather | new town | new town & weather |\n|---|---|---|---|---|\n",
+        );
+        let tasks: Vec<Task> = Task::ALL
+            .into_iter()
+            .filter(|t| self.results.iter().any(|r| r.task == *t))
+            .collect();
+        for &t in &tasks {
+            let _ = write!(s, "| {} |", t.name());
+            for c in Condition::ALL {
+                match self.results.iter().find(|r| r.task == t && r.condition == c) {
+                    Some(r) => {
+                        let a = &r.all;
+                        let [lo, hi] = a.corl2017_success_interval_95;
+                        let _ = write!(
+                            s,
+                            " {:.0} ({:.0}), {:.0}-{:.0} |",
+                            100.0 * a.corl2017_success_rate,
+                            100.0 * a.success_rate,
+                            100.0 * lo,
+                            100.0 * hi
+                        );
+                    }
+                    None => s += " - |",
+                }
+            }
+            s += "\n";
+        }
+        s += "\nPublished, new town & weather, measured in CARLA (not our simulator), CoRL2017's rule:\n\n| method | straight | one turn | navigation | navigation dynamic |\n|---|---|---|---|---|\n";
+        for (name, rates) in CARLA_PUBLISHED {
+            let _ = writeln!(
+                s,
+                "| {name} | {:.0} | {:.0} | {:.0} | {:.0} |",
+                rates[0], rates[1], rates[2], rates[3]
+            );
+        }
+        let ours = |t: Task| {
+            self.results
+                .iter()
+                .find(|r| r.task == t && r.condition == Condition::NewTownWeather)
+                .map_or("-".to_string(), |r| {
+                    format!("{:.0}", 100.0 * r.all.corl2017_success_rate)
+                })
+        };
+        let _ = writeln!(
+            s,
+            "| ours (our simulator) | {} | {} | {} | {} |",
+            ours(Task::Straight),
+            ours(Task::OneTurn),
+            ours(Task::Navigation),
+            ours(Task::NavigationDynamic)
+        );
+        s
+    }
+
+    /// Markdown: the paper's table, the all-tasks table when more than Straight was driven,
+    /// then CARLA-style tables for every task and condition.
     pub fn markdown(&self) -> String {
         let mut s = String::from("## Success rate (%), Straight task\n\n");
         if let Some(g) = self.governor_kmh {
@@ -265,6 +344,10 @@ impl Evaluation {
             );
         }
         s += &self.paper_table();
+        if self.beyond_straight() {
+            s += "\n## Success rate (%), every task\n\n";
+            s += &self.tasks_table();
+        }
         s += "\n## Per task and condition\n\n";
         for r in &self.results {
             s += &r.table();
@@ -286,7 +369,7 @@ impl Evaluation {
                 .filter(|x| {
                     x.episode.task == r.task
                         && x.episode.condition == r.condition
-                        && !x.summary.success
+                        && !x.summary.collision_free_success()
                 })
                 .collect();
             if failed.is_empty() {
@@ -318,7 +401,11 @@ impl Evaluation {
             }
             s += "\n";
         }
-        if !self.episodes.iter().any(|x| !x.summary.success) {
+        if self
+            .episodes
+            .iter()
+            .all(|x| x.summary.collision_free_success())
+        {
             s += "None.\n";
         }
         s
@@ -334,6 +421,24 @@ impl Evaluation {
         )
         .context("writing results.json")?;
         std::fs::write(dir.join("results.md"), self.markdown()).context("writing results.md")?;
+        if self.beyond_straight() {
+            for t in Task::ALL {
+                let part = Evaluation {
+                    results: self.results.iter().filter(|r| r.task == t).cloned().collect(),
+                    episodes: self
+                        .episodes
+                        .iter()
+                        .filter(|x| x.episode.task == t)
+                        .cloned()
+                        .collect(),
+                    governor_kmh: self.governor_kmh,
+                };
+                if !part.results.is_empty() {
+                    let name = format!("results_{}.json", t.name());
+                    support::write_json(&dir.join(&name), &part)?;
+                }
+            }
+        }
         for r in &self.results {
             let town = sim::Town::get(r.condition.town());
             let mut map = picture::BirdsEye::new(&town, 0.6);
@@ -347,7 +452,7 @@ impl Evaluation {
                 }
                 map.polyline(
                     &x.trajectory,
-                    if x.summary.success {
+                    if x.summary.collision_free_success() {
                         [40, 220, 60]
                     } else {
                         [240, 50, 40]

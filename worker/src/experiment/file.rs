@@ -23,6 +23,11 @@ pub const EMBEDDED: &[(&str, &str)] = &[
         include_str!("../../experiments/paper-scaled.toml"),
     ),
     ("best", include_str!("../../experiments/best.toml")),
+    ("corl2017", include_str!("../../experiments/corl2017.toml")),
+    (
+        "corl2017-paper",
+        include_str!("../../experiments/corl2017-paper.toml"),
+    ),
 ];
 
 /// The key that names a file's base.

@@ -120,6 +120,10 @@ pub struct PipelineReport {
     /// The evolutions whose controller (or average of controllers) was evaluated.
     pub evolutions: Vec<EnsembleMember>,
     pub paper_table: String,
+    /// With tasks beyond Straight: every task in every condition, beside CARLA's published
+    /// numbers ([`evaluate::Evaluation::tasks_table`]).
+    #[serde(default)]
+    pub tasks_table: Option<String>,
     /// With an ensemble: Straight's success for each member alone, their mean and the average.
     #[serde(default)]
     pub members_table: Option<String>,
@@ -345,6 +349,7 @@ pub fn run(
         bundle_hash: bundle.hash().to_string(),
         evolutions: average.members,
         paper_table: eval.paper_table(),
+        tasks_table: eval.beyond_straight().then(|| eval.tasks_table()),
         members_table,
         weathers_table,
         timings: stages.timings(),
