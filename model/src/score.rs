@@ -36,6 +36,14 @@ pub struct SegScore {
     pub marking_iou: Option<f64>,
     /// Of the lane-marking pixels, those V drew as markings (`None` as for `marking_iou`).
     pub marking_recall: Option<f64>,
+    /// Intersection over union of the cars and of the pedestrians as V drew them and as they
+    /// are: whether z holds the traffic a controller must stop for. `None` where the frames
+    /// show none and V drew none.
+    pub vehicle_iou: Option<f64>,
+    pub pedestrian_iou: Option<f64>,
+    /// Of the car and the pedestrian pixels, those V drew as such (`None`: none in the frames).
+    pub vehicle_recall: Option<f64>,
+    pub pedestrian_recall: Option<f64>,
 }
 
 /// Pixel counts behind a [`SegScore`].
@@ -54,6 +62,10 @@ struct Counts {
     marking_either: u64,
     marking_true: u64,
     markings_drawn: bool,
+    /// Cars (0) and pedestrians (1) drawn as such and true, drawn or true, and true.
+    actor_both: [u64; 2],
+    actor_either: [u64; 2],
+    actor_true: [u64; 2],
 }
 
 impl Counts {
@@ -71,6 +83,11 @@ impl Counts {
         self.marking_either += o.marking_either;
         self.marking_true += o.marking_true;
         self.markings_drawn |= o.markings_drawn;
+        for k in 0..2 {
+            self.actor_both[k] += o.actor_both[k];
+            self.actor_either[k] += o.actor_either[k];
+            self.actor_true[k] += o.actor_true[k];
+        }
     }
     fn score(&self, weather: Option<u8>) -> SegScore {
         let ratio = |a: u64, b: u64| if b == 0 { 0.0 } else { a as f64 / b as f64 };
@@ -87,6 +104,14 @@ impl Counts {
             marking_recall: self
                 .markings_drawn
                 .then(|| ratio(self.marking_both, self.marking_true)),
+            vehicle_iou: (self.actor_either[0] > 0)
+                .then(|| ratio(self.actor_both[0], self.actor_either[0])),
+            pedestrian_iou: (self.actor_either[1] > 0)
+                .then(|| ratio(self.actor_both[1], self.actor_either[1])),
+            vehicle_recall: (self.actor_true[0] > 0)
+                .then(|| ratio(self.actor_both[0], self.actor_true[0])),
+            pedestrian_recall: (self.actor_true[1] > 0)
+                .then(|| ratio(self.actor_both[1], self.actor_true[1])),
         }
     }
 }
@@ -135,6 +160,16 @@ fn count_frame(drawn: &[f32], classes: &[u8], target: VaeTarget) -> Counts {
         n.road_either += (is || drawn_as) as u64;
         if drawn_as && !is {
             n.false_road[(class as usize).min(7)] += 1;
+        }
+        for (k, actor) in [SegClass::Vehicle, SegClass::Pedestrian]
+            .into_iter()
+            .enumerate()
+        {
+            let colour = target.class_colour(actor as u8);
+            let (is, drawn_as) = (truth == colour, nearest == colour);
+            n.actor_true[k] += is as u64;
+            n.actor_both[k] += (is && drawn_as) as u64;
+            n.actor_either[k] += (is || drawn_as) as u64;
         }
         if markings_drawn {
             let (is, drawn_as) = (truth == marking, nearest == marking);
@@ -219,7 +254,7 @@ pub fn score_segmentation(
 /// The scores as a Markdown table, one row per weather and one for all frames.
 pub fn score_table(scores: &[SegScore]) -> String {
     let mut t = String::from(
-        "| weather | frames | pixel accuracy | road IoU | road recall | marking IoU | marking recall | drawn as road, not road |\n|---|---|---|---|---|---|---|---|\n",
+        "| weather | frames | pixel accuracy | road IoU | road recall | marking IoU | marking recall | car IoU | car recall | pedestrian IoU | pedestrian recall | drawn as road, not road |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for s in scores {
         let name = s.weather.map_or_else(
@@ -237,13 +272,17 @@ pub fn score_table(scores: &[SegScore]) -> String {
             .collect();
         let or_dash = |v: Option<f64>| v.map_or_else(|| "-".to_string(), |v| format!("{v:.3}"));
         t += &format!(
-            "| {name} | {} | {:.3} | {:.3} | {:.3} | {} | {} | {} |\n",
+            "| {name} | {} | {:.3} | {:.3} | {:.3} | {} | {} | {} | {} | {} | {} | {} |\n",
             s.frames,
             s.pixel_accuracy,
             s.road_iou,
             s.road_recall,
             or_dash(s.marking_iou),
             or_dash(s.marking_recall),
+            or_dash(s.vehicle_iou),
+            or_dash(s.vehicle_recall),
+            or_dash(s.pedestrian_iou),
+            or_dash(s.pedestrian_recall),
             false_road.join(", ")
         );
     }
@@ -293,5 +332,12 @@ mod tests {
         let bg = drawn(&[SegClass::Other.palette()]);
         assert_eq!(count_frame(&bg, &[3], VaeTarget::Road).correct, 1);
         assert_eq!(count_frame(&bg, &[3], VaeTarget::Segmentation).correct, 0);
+        // Cars and pedestrians: two car pixels, one drawn as a car and one as road; a road
+        // pixel drawn as a car; no pedestrian anywhere.
+        let car = SegClass::Vehicle.palette();
+        let s = count_frame(&drawn(&[car, road, car]), &[4, 4, 0], VaeTarget::Road).score(None);
+        assert_eq!(s.vehicle_recall, Some(0.5));
+        assert!((s.vehicle_iou.unwrap() - 1.0 / 3.0).abs() < 1e-12);
+        assert_eq!((s.pedestrian_iou, s.pedestrian_recall), (None, None));
     }
 }

@@ -21,6 +21,10 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
+/// Contacts this many steps apart or fewer are one collision: a car held against a wall by
+/// its throttle bumps it again and again (1 s at 10 Hz).
+pub const COLLISION_MERGE_STEPS: u32 = 10;
+
 /// Success radius around the goal, metres.
 pub const SUCCESS_RADIUS_M: f32 = 2.0;
 
@@ -34,6 +38,8 @@ pub struct EnvConfig {
     pub segmentation: bool,
     pub reward: RewardConfig,
     /// End the episode on the first collision (the paper does; CARLA's benchmark does not).
+    /// Off, whatever the car hits stops it: it stays where it was before the step that hit,
+    /// at a standstill, as a car against a wall does.
     pub end_on_collision: bool,
     pub vehicle: VehicleParams,
     /// Steering disturbance: each episode the car pulls to one side by a constant drawn from its
@@ -234,6 +240,8 @@ struct Episode {
     otherlane: Vec<f32>,
     lane_offsets: Vec<f32>,
     collisions: [usize; 3],
+    /// The last step that touched something ([`COLLISION_MERGE_STEPS`]).
+    last_contact: Option<u32>,
     return_: f32,
     outcome: Option<Outcome>,
     trajectory: Vec<Vec2>,
@@ -336,6 +344,7 @@ impl Env {
             otherlane: Vec::new(),
             lane_offsets: Vec::new(),
             collisions: [0; 3],
+            last_contact: None,
             return_: 0.0,
             outcome: None,
             trajectory: vec![start.position],
@@ -514,21 +523,40 @@ impl Env {
             steer: (action.steer + ep.pull + ep.play).clamp(-1.0, 1.0),
             ..action
         };
+        let before = ep.vehicle.clone();
         ep.vehicle.step(applied, self.cfg.weather.grip());
         let fp = ep.vehicle.footprint();
         ep.traffic.step(&self.town, &fp, ep.vehicle.speed, DT);
         let prev = ep.m;
-        let m = self.measure(&mut ep, Some(&prev));
+        let mut m = self.measure(&mut ep, Some(&prev));
+        if m.collision.is_some() && !self.cfg.end_on_collision {
+            // What the car hit stops it where it was: it cannot drive through a house, a car
+            // or a person, and, with no reverse gear, a car against a wall stays there.
+            let hit = m;
+            ep.vehicle = Vehicle {
+                speed: 0.0,
+                ..before
+            };
+            m = self.measure(&mut ep, Some(&prev));
+            m.collision = hit.collision;
+            m.collision_vehicles = hit.collision_vehicles;
+            m.collision_pedestrians = hit.collision_pedestrians;
+            m.collision_other = hit.collision_other;
+        }
         let reward = self.cfg.reward.reward(&prev, &m);
         ep.return_ += reward;
         ep.offroad.push(m.offroad);
         ep.otherlane.push(m.otherlane);
         ep.lane_offsets.push(m.lane_offset_m.abs());
         ep.trajectory.push(m.pose.position);
-        if let Some(c) = m.collision
-            && prev.collision.is_none()
-        {
-            ep.collisions[c.kind as usize] += 1;
+        if let Some(c) = m.collision {
+            if ep
+                .last_contact
+                .is_none_or(|at| m.step > at + COLLISION_MERGE_STEPS)
+            {
+                ep.collisions[c.kind as usize] += 1;
+            }
+            ep.last_contact = Some(m.step);
         }
         let outcome = if m.goal_distance_m < SUCCESS_RADIUS_M {
             Some(Outcome::Success)

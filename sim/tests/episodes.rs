@@ -275,6 +275,21 @@ fn driving_into_a_building_is_a_collision_that_ends_the_episode_by_default() {
         assert!(c.intensity > 0.0);
         assert_eq!(outcome.is_some(), end_on_collision);
         assert_eq!(env.summary().unwrap().collisions_other, 1);
+        if !end_on_collision {
+            // The wall holds the car: full throttle for 10 s more moves it barely, and the
+            // car against it is one collision, not one a step.
+            let at = env.measurements().unwrap().pose.position;
+            assert_eq!(env.measurements().unwrap().speed_kmh, 0.0);
+            let mut far = 0.0f32;
+            for _ in 0..100 {
+                let m = env.step(Action::new(0.0, 1.0)).unwrap().measurements;
+                far = far.max(m.pose.position.distance(at));
+            }
+            assert!(far < 0.5, "the car got {far} m past the wall");
+            let s = env.summary().unwrap();
+            assert_eq!(s.collisions_other, 1);
+            assert!(!s.collision_free_success());
+        }
     }
 }
 

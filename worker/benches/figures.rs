@@ -3,15 +3,20 @@
 //! lockstep batch per core (no suffix: the worker's figure); the share of a step spent in
 //! rendering, physics, V alone and the whole policy (V + M + C); and the time of one generation
 //! with 1 and 2 local workers. The encoder spreads a batch over rayon's pool, so even `_b8` uses
-//! every core. Prints one `name value` line per figure.
+//! every core. `_navigation_quick` drives Navigation routes with CoRL2017's traffic and a
+//! conditional C that hears the planner's command, and `worker_generation_s_all_tasks_quick_w2`
+//! times a generation of the all-tasks evolution. Prints one `name value` line per figure.
 
 use coordinator::client::{ConnectOptions, WorkerOptions, run_worker};
 use coordinator::{Coordinator, Direction, Options, RunConfig, ServiceConfig, StopCriteria};
+use model::controller::BRANCHES;
 use model::{BatchedPolicy, Bundle, MemoryConfig, VaeConfig};
+use sim::Task;
 use sim::{CameraConfig, Env, EnvConfig, Frame};
 use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
+use worker::driving::fitness::Routes;
 use worker::{DrivingConfig, DrivingEvaluator};
 
 struct Sizes {
@@ -45,9 +50,21 @@ fn controllers(n: usize, k: usize) -> Vec<Vec<f32>> {
 /// spent in env.step (render + physics), V encoding, and the whole policy step. With `profile`,
 /// V is also run alone each step to time it (so the rate of that run is not reported).
 fn lockstep(b: &Arc<Bundle>, k: usize, steps: usize, profile: bool) -> (f64, f64, f64, f64) {
+    lockstep_on(b, &DrivingConfig::default(), 1, k, steps, profile)
+}
+
+/// [`lockstep`] on `cfg`'s training episodes, with controllers of `heads` heads that hear
+/// their episode's command each step.
+fn lockstep_on(
+    b: &Arc<Bundle>,
+    cfg: &DrivingConfig,
+    heads: usize,
+    k: usize,
+    steps: usize,
+    profile: bool,
+) -> (f64, f64, f64, f64) {
     let side = b.image_size();
-    let cfg = DrivingConfig::default();
-    let params = controllers(b.controller_params(), k);
+    let params = controllers(heads * b.controller_params(), k);
     let refs: Vec<&[f32]> = params.iter().map(|p| p.as_slice()).collect();
     let mut policy = BatchedPolicy::new(b.clone(), &refs).unwrap();
     let mut envs: Vec<Env> = (0..k)
@@ -66,6 +83,13 @@ fn lockstep(b: &Arc<Bundle>, k: usize, steps: usize, profile: bool) -> (f64, f64
     let (mut t_env, mut t_v, mut t_policy) = (0.0, 0.0, 0.0);
     let start = Instant::now();
     for step in 0..steps {
+        for (i, e) in envs.iter().enumerate() {
+            policy.set_command(
+                i,
+                e.measurements()
+                    .map_or_else(Default::default, |m| m.command),
+            );
+        }
         let frames: Vec<Option<&Frame>> = envs.iter().map(|e| Some(e.frame())).collect();
         if profile {
             let t = Instant::now();
@@ -127,25 +151,39 @@ fn physics_seconds(k: usize, steps: usize) -> f64 {
 
 /// Seconds per generation of an evolution with `workers` local driving workers.
 fn generation_seconds(b: Arc<Bundle>, dir: &Path, workers: usize) -> f64 {
+    let driving = DrivingConfig {
+        max_steps: Some(200),
+        ..DrivingConfig::default()
+    };
+    generation_seconds_of(b, dir, workers, &driving, 1, 16, 4)
+}
+
+/// [`generation_seconds`] of `driving`'s evolution of a C of `heads` heads, `population`
+/// candidates of `episodes` episodes each.
+fn generation_seconds_of(
+    b: Arc<Bundle>,
+    dir: &Path,
+    workers: usize,
+    driving: &DrivingConfig,
+    heads: usize,
+    population: usize,
+    episodes: u32,
+) -> f64 {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()
         .unwrap();
     rt.block_on(async {
-        let driving = DrivingConfig {
-            max_steps: Some(200),
-            ..DrivingConfig::default()
-        };
         let run = RunConfig {
             run_id: "bench".into(),
             objective: driving.objective(),
-            episodes_per_candidate: 4,
+            episodes_per_candidate: episodes,
             episode_seed: 1,
-            x0: vec![0.0; b.controller_params()],
+            x0: vec![0.0; heads * b.controller_params()],
             sigma0: 0.5,
             cma: Options {
-                population: Some(16),
+                population: Some(population),
                 direction: Direction::Maximize,
                 stop: StopCriteria {
                     max_generations: Some(3),
@@ -244,10 +282,35 @@ fn main() {
             100.0 * t_policy / total
         );
     }
+    // Navigation with CoRL2017's traffic (Town01's routes of every length), a conditional C.
+    let b = bundle(&root.join("navigation"), &sizes[0]);
+    let navigation = DrivingConfig {
+        tasks: vec![Task::NavigationDynamic],
+        routes: Routes::Pool,
+        ..DrivingConfig::default()
+    };
+    let t = Instant::now();
+    std::thread::scope(|sc| {
+        for _ in 0..cores {
+            sc.spawn(|| lockstep_on(&b, &navigation, BRANCHES, 8, steps, false));
+        }
+    });
+    let all = (cores * 8 * steps) as f64 / t.elapsed().as_secs_f64();
+    println!("worker_env_steps_per_s_navigation_quick {all:.0}");
     let b = bundle(&root.join("gen"), &sizes[0]);
     for w in [1, 2] {
         let secs = generation_seconds(b.clone(), &root.join("gen"), w);
         println!("worker_generation_s_quick_w{w} {secs:.2}");
     }
+    // The all-tasks evolution's own generation: experiments/corl2017.toml's population,
+    // episodes and cap.
+    let all_tasks = DrivingConfig {
+        tasks: Task::ALL.to_vec(),
+        routes: Routes::Pool,
+        max_steps: Some(300),
+        ..DrivingConfig::default()
+    };
+    let secs = generation_seconds_of(b.clone(), &root.join("gen"), 2, &all_tasks, BRANCHES, 32, 8);
+    println!("worker_generation_s_all_tasks_quick_w2 {secs:.2}");
     let _ = std::fs::remove_dir_all(&root);
 }

@@ -8,6 +8,8 @@ use sim::benchmark::{self, Condition, Task};
 use sim::{Action, Env, EnvConfig};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use worker::driving::fitness::Routes;
+use worker::driving::rollout::{self, DriveOptions, EpisodePlan};
 use worker::evaluate::{self, EvaluationOptions};
 use worker::{DrivingConfig, DrivingEvaluator};
 
@@ -40,6 +42,10 @@ fn run_config(dimension: usize, generations: u64) -> RunConfig {
         max_steps: Some(200),
         ..DrivingConfig::default()
     };
+    run_config_of(&driving, dimension, generations)
+}
+
+fn run_config_of(driving: &DrivingConfig, dimension: usize, generations: u64) -> RunConfig {
     RunConfig {
         run_id: "e2e-driving".into(),
         objective: driving.objective(),
@@ -78,14 +84,11 @@ async fn evolve(
     bundle: Arc<Bundle>,
     dir: &Path,
     workers: usize,
-    generations: u64,
+    config: RunConfig,
 ) -> (Vec<u8>, Vec<f64>) {
-    let coord = Coordinator::start(
-        run_config(bundle.controller_params(), generations),
-        service(bundle_dir, dir),
-    )
-    .await
-    .unwrap();
+    let coord = Coordinator::start(config, service(bundle_dir, dir))
+        .await
+        .unwrap();
     let sha = coordinator::service::bundle::hash_path(bundle_dir).unwrap();
     let handles: Vec<_> = (0..workers)
         .map(|i| {
@@ -117,16 +120,87 @@ async fn evolve(
 async fn evolution_over_grpc_improves_on_the_first_generation_and_ignores_the_worker_count() {
     let dir = temp("evolve");
     let bundle = tiny_bundle(&dir.join("bundle"), 1);
-    let (state_two, best) =
-        evolve(&dir.join("bundle"), bundle.clone(), &dir.join("two"), 2, 8).await;
+    let config = run_config(bundle.controller_params(), 8);
+    let (state_two, best) = evolve(
+        &dir.join("bundle"),
+        bundle.clone(),
+        &dir.join("two"),
+        2,
+        config.clone(),
+    )
+    .await;
     assert_eq!(best.len(), 8);
     let later = best[1..].iter().copied().fold(f64::MIN, f64::max);
     assert!(later > best[0], "best returns per generation: {best:?}");
-    let (state_one, _) = evolve(&dir.join("bundle"), bundle, &dir.join("one"), 1, 8).await;
+    let (state_one, _) = evolve(&dir.join("bundle"), bundle, &dir.join("one"), 1, config).await;
     assert!(
         state_one == state_two,
         "one worker and two workers must end in the same CMA-ES state"
     );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_all_tasks_evolution_of_a_conditional_c_over_grpc_improves_on_its_first_generation() {
+    let dir = temp("all-tasks");
+    let bundle = tiny_bundle(&dir.join("bundle"), 1);
+    let driving = DrivingConfig {
+        tasks: Task::ALL.to_vec(),
+        routes: Routes::Pool,
+        max_steps: Some(200),
+        ..DrivingConfig::default()
+    };
+    let dimension = model::controller::BRANCHES * bundle.controller_params();
+    let (_, best) = evolve(
+        &dir.join("bundle"),
+        bundle,
+        &dir.join("run"),
+        2,
+        run_config_of(&driving, dimension, 8),
+    )
+    .await;
+    assert_eq!(best.len(), 8);
+    let later = best[1..].iter().copied().fold(f64::MIN, f64::max);
+    assert!(later > best[0], "best returns per generation: {best:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_conditional_c_with_zero_branches_drives_as_the_papers_c_and_its_branches_reach_the_car() {
+    let dir = temp("branches");
+    let bundle = tiny_bundle(&dir.join("bundle"), 2);
+    let head = steering_controller(bundle.controller_params());
+    let mut branched = head.clone();
+    branched.resize(model::controller::BRANCHES * head.len(), 0.0);
+    // Straight's benchmark routes, which cross junctions going straight.
+    let plans: Vec<EpisodePlan> = benchmark::episodes(Task::Straight, Condition::Training)[..6]
+        .iter()
+        .map(EpisodePlan::benchmark)
+        .collect();
+    let opts = DriveOptions {
+        max_steps: Some(250),
+        ..DriveOptions::benchmark()
+    };
+    let drive = |params: &[f32]| {
+        let per = vec![params; plans.len()];
+        rollout::drive(&bundle, &per, &plans, opts, &[]).unwrap()
+    };
+    let (one, four) = (drive(&head), drive(&branched));
+    for (a, b) in one.iter().zip(&four) {
+        assert_eq!(a.summary, b.summary);
+        assert_eq!(a.trajectory, b.trajectory);
+    }
+    // A "go straight" branch that steers hard left changes the episodes that reach a junction.
+    let n = head.len();
+    let mut steering = branched.clone();
+    steering[3 * n + n - 3] = 4.0;
+    let swerved = drive(&steering);
+    let changed = one
+        .iter()
+        .zip(&swerved)
+        .filter(|(a, b)| a.trajectory != b.trajectory)
+        .count();
+    assert!(changed >= 1, "no episode heard 'go straight'");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -171,7 +245,7 @@ fn one_process_and_separate_worker_processes_end_in_the_same_state() {
         bundle.clone(),
         &dir.join("local"),
         2,
-        3,
+        run_config(bundle.controller_params(), 3),
     ));
     let across = rt.block_on(async {
         let coord = Coordinator::start(

@@ -236,8 +236,7 @@ mod tests {
             let task = Task::ALL
                 .iter()
                 .rposition(|t| {
-                    benchmark::route_pool(TownId::Town01, *t)
-                        .contains(&(p.spec.start, p.spec.goal))
+                    benchmark::route_pool(TownId::Town01, *t).contains(&(p.spec.start, p.spec.goal))
                         && t.traffic(TownId::Town01) == p.spec.traffic
                 })
                 .expect("a route of one of the tasks");

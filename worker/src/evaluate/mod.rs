@@ -288,7 +288,11 @@ impl Evaluation {
         for &t in &tasks {
             let _ = write!(s, "| {} |", t.name());
             for c in Condition::ALL {
-                match self.results.iter().find(|r| r.task == t && r.condition == c) {
+                match self
+                    .results
+                    .iter()
+                    .find(|r| r.task == t && r.condition == c)
+                {
                     Some(r) => {
                         let a = &r.all;
                         let [lo, hi] = a.corl2017_success_interval_95;
@@ -424,7 +428,12 @@ impl Evaluation {
         if self.beyond_straight() {
             for t in Task::ALL {
                 let part = Evaluation {
-                    results: self.results.iter().filter(|r| r.task == t).cloned().collect(),
+                    results: self
+                        .results
+                        .iter()
+                        .filter(|r| r.task == t)
+                        .cloned()
+                        .collect(),
                     episodes: self
                         .episodes
                         .iter()
