@@ -523,7 +523,7 @@ impl Env {
             steer: (action.steer + ep.pull + ep.play).clamp(-1.0, 1.0),
             ..action
         };
-        let before = ep.vehicle.clone();
+        let before = ep.vehicle;
         ep.vehicle.step(applied, self.cfg.weather.grip());
         let fp = ep.vehicle.footprint();
         ep.traffic.step(&self.town, &fp, ep.vehicle.speed, DT);

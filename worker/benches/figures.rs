@@ -167,7 +167,7 @@ fn generation_seconds_of(
     driving: &DrivingConfig,
     heads: usize,
     population: usize,
-    episodes: u32,
+    episodes: usize,
 ) -> f64 {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

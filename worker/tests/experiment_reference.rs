@@ -27,6 +27,7 @@ fn the_reference_names_every_key_and_only_those() {
     let sets: Vec<String> = [
         "evolution.controller.subspace=8",
         "evolution.fitness.max_steps=300",
+        "evolution.fitness.governor_kmh=30.0",
         "ensemble.select=1",
         "agent.governor_kmh=30.0",
     ]

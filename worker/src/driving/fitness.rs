@@ -37,6 +37,11 @@ pub struct DrivingConfig {
     pub sample_z: bool,
     /// Eq. 1's weights.
     pub reward: RewardConfig,
+    /// A speed governor between C and the car while it is scored ([`DriveOptions::governor_kmh`]):
+    /// C's throttle is cut at this speed (km/h) and above. Absent: C drives the car alone, as
+    /// in the paper.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub governor_kmh: Option<f32>,
     /// The fitness's weight decay K: each episode's return is lowered by `K |theta|^2`, so
     /// that of two controllers that drive Town01 alike the smaller one wins. Directions of the
     /// parameters that Town01 never tests otherwise drift freely over the evolution, and
@@ -63,6 +68,7 @@ impl Default for DrivingConfig {
             tasks: vec![Task::Straight],
             routes: Routes::Poses,
             max_steps: None,
+            governor_kmh: None,
             sample_z: false,
             reward: RewardConfig::default(),
             weight_decay: 0.0,
@@ -106,6 +112,12 @@ impl DrivingConfig {
             self.max_steps != Some(0),
             "max_steps is 0: an episode must drive at least one step"
         );
+        if let Some(g) = self.governor_kmh {
+            ensure!(
+                g.is_finite() && g > 0.0,
+                "governor_kmh {g} is not a positive number of km/h"
+            );
+        }
         ensure!(
             self.weight_decay.is_finite() && self.weight_decay >= 0.0,
             "weight_decay {} is not a non-negative number",
@@ -125,6 +137,7 @@ impl DrivingConfig {
             reward: self.reward,
             max_steps: self.max_steps,
             sample_z: self.sample_z,
+            governor_kmh: self.governor_kmh,
             // A collision ends a training episode, as in the paper: its return stops there.
             end_on_collision: true,
             ..DriveOptions::benchmark()
