@@ -74,11 +74,6 @@ pub struct VaeTrainOptions {
     pub colour_jitter: f32,
     /// What the decoder is scored against (the frame, or its segmentation).
     pub target: VaeTarget,
-    /// With a segmentation target, each car and pedestrian pixel's squared error counts this
-    /// many times in training (1: as any other pixel). They are a few pixels of a frame, and
-    /// a V scored on all pixels alike learns to leave them out: z then holds no traffic for C
-    /// to stop for. The held-out loss is always unweighted.
-    pub actor_weight: f32,
 }
 
 impl Default for VaeTrainOptions {
@@ -94,7 +89,6 @@ impl Default for VaeTrainOptions {
             shuffle_shards: 4,
             colour_jitter: 0.0,
             target: VaeTarget::Frame,
-            actor_weight: 1.0,
         }
     }
 }
@@ -104,8 +98,6 @@ pub struct VaeTrainer {
     pub vae: Vae,
     pub opt: AdamW,
     kl_tolerance: f32,
-    /// [`VaeTrainOptions::actor_weight`] and the colours it weighs (none: every pixel alike).
-    actors: Option<(f32, [[u8; 3]; 2])>,
 }
 
 impl VaeTrainer {
@@ -115,26 +107,7 @@ impl VaeTrainer {
             vae,
             opt,
             kl_tolerance,
-            actors: None,
         })
-    }
-
-    /// Weighs the squared error of the pixels `target` draws as cars and pedestrians by
-    /// `weight` ([`VaeTrainOptions::actor_weight`]).
-    pub fn weigh_actors(mut self, target: VaeTarget, weight: f32) -> Result<Self> {
-        ensure!(
-            weight.is_finite() && weight >= 1.0,
-            "the actor weight must be a number of 1 or more, got {weight}"
-        );
-        ensure!(
-            weight == 1.0 || target != VaeTarget::Frame,
-            "the actor weight needs a segmentation target: a V that draws the frame draws no classes"
-        );
-        use sim::SegClass;
-        let colours =
-            [SegClass::Vehicle, SegClass::Pedestrian].map(|c| target.class_colour(c as u8));
-        self.actors = (weight != 1.0).then_some((weight, colours));
-        Ok(self)
     }
 
     /// One AdamW step on a batch of frames; returns the loss before the step.
@@ -152,27 +125,7 @@ impl VaeTrainer {
         let size = self.vae.config.image_size;
         let x = inputs_to_tensor(frames, &self.vae.config)?;
         let y = frames_to_tensor(targets, size)?;
-        let weights = match self.actors {
-            None => None,
-            Some((weight, colours)) => {
-                let w: Vec<f32> = targets
-                    .iter()
-                    .flat_map(|t| t.chunks_exact(3))
-                    .flat_map(|px| {
-                        let w = if colours.iter().any(|c| c == px) {
-                            weight
-                        } else {
-                            1.0
-                        };
-                        [w; 3]
-                    })
-                    .collect();
-                Some(candle_core::Tensor::from_vec(w, y.dims(), y.device())?)
-            }
-        };
-        let (loss, report) =
-            self.vae
-                .loss_to(&x, &y, weights.as_ref(), self.kl_tolerance, Some(rng))?;
+        let (loss, report) = self.vae.loss_to(&x, &y, self.kl_tolerance, Some(rng))?;
         self.opt.backward_step(&loss)?;
         Ok(report)
     }
@@ -203,7 +156,7 @@ pub fn evaluate(
     {
         let x = inputs_to_tensor(chunk, &vae.config)?;
         let y = frames_to_tensor(target, size)?;
-        let (_, l) = vae.loss_to(&x, &y, None, kl_tolerance, None)?;
+        let (_, l) = vae.loss_to(&x, &y, kl_tolerance, None)?;
         let w = chunk.len() as f32 / frames.len() as f32;
         sum.reconstruction += l.reconstruction * w;
         sum.kl += l.kl * w;
@@ -385,8 +338,7 @@ pub fn train_vae(
             },
         )
     };
-    let mut trainer = VaeTrainer::new(vae, opts.lr, opts.weight_decay, opts.kl_tolerance)?
-        .weigh_actors(opts.target, opts.actor_weight)?;
+    let mut trainer = VaeTrainer::new(vae, opts.lr, opts.weight_decay, opts.kl_tolerance)?;
     if state.epochs_done > 0 {
         trainer.opt.load(&out.join(OPTIMIZER_STATE))?;
     }
@@ -482,41 +434,6 @@ pub fn train_vae(
 
 #[cfg(test)]
 mod tests {
-    #[test]
-    fn the_actor_weight_counts_car_pixels_more_and_needs_a_segmentation_target() {
-        use crate::config::VaeConfig;
-        let cfg = VaeConfig {
-            image_size: 64,
-            latent: 4,
-            channels: [2, 2, 2, 2],
-        };
-        let frame = vec![90u8; 64 * 64 * 3];
-        // A segmentation target with a car in its top rows.
-        let classes: Vec<u8> = (0..4096).map(|i| if i < 512 { 4 } else { 0 }).collect();
-        let target = segmentation_colours(&classes, VaeTarget::Road);
-        let loss = |weight| {
-            let mut t = VaeTrainer::new(Vae::new(&cfg, 3).unwrap(), 0.0, 0.0, 0.0)
-                .unwrap()
-                .weigh_actors(VaeTarget::Road, weight)
-                .unwrap();
-            let mut rng = ChaCha8Rng::seed_from_u64(1);
-            t.step_to(&[&frame], &[&target], &mut rng)
-                .unwrap()
-                .reconstruction
-        };
-        let (plain, weighted) = (loss(1.0), loss(10.0));
-        assert!(weighted > 2.0 * plain, "{plain} -> {weighted}");
-        let t = VaeTrainer::new(Vae::new(&cfg, 3).unwrap(), 0.0, 0.0, 0.0).unwrap();
-        let e = t
-            .weigh_actors(VaeTarget::Frame, 5.0)
-            .err()
-            .unwrap()
-            .to_string();
-        assert!(e.contains("segmentation target"), "{e}");
-    }
-
-    use super::*;
-
     #[test]
     fn the_road_target_draws_everything_off_the_street_as_one_background() {
         use sim::SegClass;

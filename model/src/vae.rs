@@ -205,17 +205,15 @@ impl Vae {
         kl_tolerance: f32,
         rng: Option<&mut ChaCha8Rng>,
     ) -> Result<(Tensor, VaeLoss)> {
-        self.loss_to(x, x, None, kl_tolerance, rng)
+        self.loss_to(x, x, kl_tolerance, rng)
     }
 
     /// [`Vae::loss`] with the decoder scored against `target` instead of the input itself
-    /// (same shape; e.g. the frame's segmentation in colours), each value's squared error
-    /// times its `weights` (same shape; none: all 1).
+    /// (same shape; e.g. the frame's segmentation in colours).
     pub fn loss_to(
         &self,
         x: &Tensor,
         target: &Tensor,
-        weights: Option<&Tensor>,
         kl_tolerance: f32,
         rng: Option<&mut ChaCha8Rng>,
     ) -> Result<(Tensor, VaeLoss)> {
@@ -232,12 +230,10 @@ impl Vae {
             None => mu.clone(),
         };
         let recon = self.decode(&z)?;
-        let sq = (recon - target)?.sqr()?;
-        let sq = match weights {
-            Some(w) => (sq * w)?,
-            None => sq,
-        };
-        let rec = sq.sum_all()?.affine(1.0 / batch as f64, 0.0)?;
+        let rec = (recon - target)?
+            .sqr()?
+            .sum_all()?
+            .affine(1.0 / batch as f64, 0.0)?;
         let kl = kl_to_standard_normal(&mu, &logvar)?.mean_all()?;
         let floor = (kl_tolerance * self.config.latent as f32) as f64;
         let kl_term = kl.maximum(floor)?;

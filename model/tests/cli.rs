@@ -67,6 +67,23 @@ fn collect_records_expert_driving() {
             .iter()
             .all(|a| a.is_finite() && (-1.0..=1.0).contains(a))
     );
+    // The planner's command and the expert's clean action, row by row: the clean action is
+    // what the expert steered before its noise, so the two differ only while noise is on.
+    let mut commands = Vec::new();
+    let mut clean = Vec::new();
+    for i in 0..data.shards() {
+        let s = data.read_shard(i).unwrap();
+        commands.extend(s.u8("command").unwrap().iter().copied());
+        clean.extend(s.f32("clean_actions").unwrap());
+    }
+    assert_eq!(commands.len(), 120);
+    assert!(commands.iter().all(|&c| c < 4), "{commands:?}");
+    assert_eq!(clean.len(), 240);
+    assert!(
+        clean
+            .iter()
+            .all(|a| a.is_finite() && (-1.0..=1.0).contains(a))
+    );
     let (ok, stdout, err) = model(&["check-data", &o]);
     assert!(
         ok && stdout.contains("120 rows in 3 shards, all checksums match"),

@@ -126,10 +126,6 @@ struct TrainVaeArgs {
     /// segmentation with buildings and sky drawn as background).
     #[arg(long, default_value = "frame")]
     target: model::train_vae::VaeTarget,
-    /// With a segmentation target, weigh each car and pedestrian pixel's squared error this
-    /// many times in training (1: as any other pixel).
-    #[arg(long, default_value_t = 1.0)]
-    actor_weight: f32,
     /// Continue from the checkpoint in --out.
     #[arg(long)]
     resume: bool,
@@ -327,7 +323,6 @@ fn train_vae(a: TrainVaeArgs) -> Result<()> {
         shuffle_shards: a.shuffle_shards,
         colour_jitter: a.colour_jitter,
         target: a.target,
-        actor_weight: a.actor_weight,
     };
     let h = model::train_vae::train_vae(&data, &a.out, &config, &opts, a.resume)?;
     if let Some(last) = h.last() {

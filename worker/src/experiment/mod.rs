@@ -90,10 +90,6 @@ pub struct VaeTraining {
     pub colour_jitter: f32,
     /// What the decoder draws: `frame` (the paper's VAE), `segmentation` or `road`.
     pub target: VaeTarget,
-    /// With a segmentation target, each car and pedestrian pixel's squared error counts this
-    /// many times in training ([`model::train_vae::VaeTrainOptions::actor_weight`]; 1: as any
-    /// other pixel).
-    pub actor_weight: f32,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -248,16 +244,6 @@ impl Experiment {
                 "{key} {v} is not a number in [0, 1)"
             );
         }
-        ensure!(
-            m.vae.actor_weight.is_finite() && m.vae.actor_weight >= 1.0,
-            "models.vae.actor_weight {} is not a number of 1 or more",
-            m.vae.actor_weight
-        );
-        ensure!(
-            m.vae.actor_weight == 1.0 || m.vae.target != VaeTarget::Frame,
-            "models.vae.actor_weight {} weighs the cars and pedestrians V draws, and a V whose target is \"frame\" draws no classes",
-            m.vae.actor_weight
-        );
         ensure!(
             (0.0..=1.0).contains(&m.data.pavement_blend),
             "models.data.pavement_blend {} is not a number in [0, 1]",

@@ -68,7 +68,6 @@ pub(super) fn train_models(
             seed,
             colour_jitter: vae.colour_jitter,
             target: vae.target,
-            actor_weight: vae.actor_weight,
             ..VaeTrainOptions::default()
         };
         let resume = run.path("vae").exists();
