@@ -434,6 +434,8 @@ pub fn train_vae(
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
     #[test]
     fn the_road_target_draws_everything_off_the_street_as_one_background() {
         use sim::SegClass;
