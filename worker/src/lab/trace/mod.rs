@@ -106,6 +106,8 @@ pub fn trace(
         weather: episode.weather,
         camera: Some(CameraConfig::sized(side, side)),
         segmentation: opts.drawing.is_some(),
+        // The benchmark's rule for collisions, so that the trace is the episode evaluated.
+        end_on_collision: crate::driving::rollout::DriveOptions::benchmark().end_on_collision,
         ..EnvConfig::default()
     })?;
     env.reset(episode.spec, episode.seed)
