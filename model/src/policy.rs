@@ -46,9 +46,10 @@ impl Policy {
         self.command = command;
     }
 
-    /// Starts a new episode (zero LSTM state).
+    /// Starts a new episode (zero LSTM state, "follow the lane").
     pub fn reset(&mut self) {
         self.state = LstmState::zeros(self.bundle.manifest.memory.hidden);
+        self.command = Command::LaneFollow;
     }
 
     /// The action for one frame (`side x side x 3` bytes, row-major, side = the bundle's size).

@@ -49,11 +49,6 @@ impl Command {
         self as usize
     }
 
-    /// The command of index `i` ([`Command::index`]), if there is one.
-    pub fn from_index(i: usize) -> Option<Command> {
-        Command::ALL.get(i).copied()
-    }
-
     /// CARLA 0.8's number for it (2 lane follow, 3 left, 4 right, 5 straight), as CIL's data
     /// sets record it.
     pub fn carla_code(self) -> u8 {
@@ -185,9 +180,8 @@ mod tests {
     fn codes_and_indices_are_carlas_and_the_branches() {
         let codes: Vec<u8> = Command::ALL.iter().map(|c| c.carla_code()).collect();
         assert_eq!(codes, [2, 3, 4, 5]);
-        for c in Command::ALL {
-            assert_eq!(Command::from_index(c.index()), Some(c));
+        for (i, c) in Command::ALL.into_iter().enumerate() {
+            assert_eq!(c.index(), i);
         }
-        assert_eq!(Command::from_index(4), None);
     }
 }

@@ -217,10 +217,14 @@ impl Evaluation {
 
     /// `task`'s success rate (0 to 1) in `condition`, if that pair was evaluated.
     pub fn success_rate(&self, task: Task, condition: Condition) -> Option<f32> {
+        self.result(task, condition).map(|r| r.all.success_rate)
+    }
+
+    /// `task`'s results in `condition`, if that pair was evaluated.
+    pub fn result(&self, task: Task, condition: Condition) -> Option<&ConditionResult> {
         self.results
             .iter()
             .find(|r| r.task == task && r.condition == condition)
-            .map(|r| r.all.success_rate)
     }
 
     /// The paper's table for the Straight task: its baselines and its result beside ours, with
@@ -231,9 +235,7 @@ impl Evaluation {
             "| condition | MP | IL | RL | paper | ours | ours, 95 % interval |\n|---|---|---|---|---|---|---|\n",
         );
         let ours = |c: Condition| {
-            self.results
-                .iter()
-                .find(|r| r.task == Task::Straight && r.condition == c)
+            self.result(Task::Straight, c)
                 .map_or("- | -".to_string(), |r| {
                     let [lo, hi] = r.all.success_interval_95;
                     format!(
@@ -281,18 +283,13 @@ impl Evaluation {
         let mut s = String::from(
             "Ours, in our simulator: success % by CoRL2017's rule (a collision does not end the episode), in brackets by the paper's (it does), with the CoRL2017 rate's 95 % interval.\n\n| task | training | new weather | new town | new town & weather |\n|---|---|---|---|---|\n",
         );
-        let tasks: Vec<Task> = Task::ALL
-            .into_iter()
-            .filter(|t| self.results.iter().any(|r| r.task == *t))
-            .collect();
-        for &t in &tasks {
+        for t in Task::ALL {
+            if !self.results.iter().any(|r| r.task == t) {
+                continue;
+            }
             let _ = write!(s, "| {} |", t.name());
             for c in Condition::ALL {
-                match self
-                    .results
-                    .iter()
-                    .find(|r| r.task == t && r.condition == c)
-                {
+                match self.result(t, c) {
                     Some(r) => {
                         let a = &r.all;
                         let [lo, hi] = a.corl2017_success_interval_95;
@@ -319,9 +316,7 @@ impl Evaluation {
             );
         }
         let ours = |t: Task| {
-            self.results
-                .iter()
-                .find(|r| r.task == t && r.condition == Condition::NewTownWeather)
+            self.result(t, Condition::NewTownWeather)
                 .map_or("-".to_string(), |r| {
                     format!("{:.0}", 100.0 * r.all.corl2017_success_rate)
                 })
