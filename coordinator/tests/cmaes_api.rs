@@ -203,3 +203,61 @@ fn background_eigendecomposition_is_deterministic_and_checkpointable() {
         "the pending snapshot is part of the state"
     );
 }
+
+#[test]
+fn flat_fitness_stagnation_and_runaway_steps_are_named() {
+    // A plateau: every candidate scores the same. pycma's tolflatfitness of 1 tolerates one
+    // flat generation and stops at the second.
+    let mut es = CmaEs::new(vec![0.0; 4], 1.0, options(1)).unwrap();
+    assert_eq!(es.optimize(|_| 3.0).unwrap(), Termination::TolFlatFitness);
+    assert_eq!(es.generation(), 2);
+
+    // Pure noise: nothing improves, the spread never falls below tol_fun, so only the
+    // stagnation test can end it (after its warm-up of 100 recorded generations, 505 here).
+    let mut opt = options(2);
+    opt.stop.max_generations = Some(5_000);
+    let mut es = CmaEs::new(vec![0.0; 2], 1.0, opt).unwrap();
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let end = es
+        .optimize(|_| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        })
+        .unwrap();
+    assert_eq!(end, Termination::TolStagnation);
+    assert!(
+        (505..5_000).contains(&es.generation()),
+        "{}",
+        es.generation()
+    );
+
+    // A step size that overflows the candidates is an error that says so, not a candidate.
+    let mut es = CmaEs::new(vec![0.0; 10], 1e308, options(3)).unwrap();
+    let e = es.ask().unwrap_err().to_string();
+    assert!(e.contains("is not finite") || e.contains("inf"), "{e}");
+    assert!(e.contains("sigma0"), "{e}");
+}
+
+#[test]
+fn sizes_that_cannot_be_allocated_are_refused_before_allocating() {
+    for (n, separable, population) in [
+        (usize::MAX, true, None),
+        (1_000_000_000_000, true, None),
+        (30_000, false, None),
+        (10, false, Some(usize::MAX)),
+        (1_000_000, true, Some(10_000)),
+    ] {
+        // The check comes before x0's length matters, so a one-element x0 stands in.
+        let o = Options {
+            separable,
+            population,
+            ..options(1)
+        };
+        let e = coordinator::cmaes::check_size(n, &o)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("too large"), "n {n}: {e}");
+    }
+}

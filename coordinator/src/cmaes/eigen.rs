@@ -16,6 +16,10 @@ pub const BACKGROUND_MIN_N: usize = 256;
 /// B (eigenvectors as columns) and D (square roots of the eigenvalues).
 pub type Factors = (DMatrix<f64>, DVector<f64>);
 
+/// A decomposition and the diagonal of the C it decomposed, C's own numbers (the run's kept
+/// copy of the diagonal is reset to them when the decomposition is swapped in).
+pub type Decomposed = (Factors, DVector<f64>);
+
 /// Generations between starting a background decomposition and using it: a quarter of the gap
 /// between decompositions (at n = 1155, lambda = 64: 54 of 219), so that even 10 ms
 /// generations leave the thread time to finish.

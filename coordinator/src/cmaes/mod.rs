@@ -20,6 +20,8 @@ mod deferred;
 mod drift;
 mod eigen;
 pub(crate) mod linalg;
+#[cfg(test)]
+mod long_search;
 pub mod options;
 mod params;
 mod sampling;
@@ -31,13 +33,44 @@ pub use params::{Params, default_lambda};
 pub use termination::Termination;
 
 use deferred::Deferred;
-use eigen::Factors;
+use eigen::{Decomposed, Factors};
 use nalgebra::{DMatrix, DVector};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use sampling::{Ahead, Pending, Shape, draw};
 use serde::{Deserialize, Serialize};
-use termination::Recent;
+use termination::{Progress, Recent};
+
+/// The largest dimension with a full covariance matrix (C and B then take 6.4 GB).
+pub const MAX_FULL_DIMENSION: usize = 20_000;
+/// The largest dimension of a separable run.
+pub const MAX_DIMENSION: usize = 100_000_000;
+/// The largest population.
+pub const MAX_POPULATION: usize = 1_000_000;
+/// The most numbers in one generation's samples (lambda times n; 8 GB for each of z and y).
+pub const MAX_SAMPLES: usize = 1 << 30;
+
+/// Checks that a run of dimension `n` with these options fits in memory before anything is
+/// allocated; returns its population. (x0 of a wrong length would be allocated first, so
+/// callers that build x0 from a dimension call this before.)
+pub fn check_size(n: usize, options: &Options) -> Result<usize, CmaError> {
+    if n > MAX_DIMENSION || (!options.separable && n > MAX_FULL_DIMENSION) {
+        return Err(CmaError::InvalidOption(format!(
+            "dimension {n} is too large: at most {MAX_FULL_DIMENSION} with a full covariance \
+             matrix (it holds n^2 numbers), {MAX_DIMENSION} with a separable one"
+        )));
+    }
+    let lambda = options
+        .population
+        .unwrap_or_else(|| default_lambda(n.max(1)));
+    if lambda > MAX_POPULATION || lambda.saturating_mul(n) > MAX_SAMPLES {
+        return Err(CmaError::InvalidOption(format!(
+            "population {lambda} is too large for dimension {n}: at most {MAX_POPULATION} \
+             candidates and {MAX_SAMPLES} numbers in a generation"
+        )));
+    }
+    Ok(lambda)
+}
 
 /// What can go wrong when using the optimiser; the message says what and where.
 #[derive(Clone, Debug, thiserror::Error, PartialEq, Serialize, Deserialize)]
@@ -56,20 +89,28 @@ pub enum CmaError {
     Numerical(String),
 }
 
-/// B and D of C, or why C could not be decomposed.
-type Decomposition = Deferred<Result<Factors, CmaError>>;
+/// B and D of C with C's own diagonal, or why C could not be decomposed.
+type Decomposition = Deferred<Result<Decomposed, CmaError>>;
 
 /// The covariance matrix C, full or diagonal.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 enum Covariance {
     /// C = B diag(D^2) B^T; B and D are refreshed lazily, every `eigen_gap` generations.
-    /// Only C's lower triangle is kept up to date (the rank-mu update computes just that half,
-    /// and the eigensolver reads just that half). For large n, C's update runs in the
-    /// background while the next generation is evaluated; its diagonal, which the termination
-    /// criteria and the standard deviations read, is kept here at once.
+    /// The rank-mu update computes C's lower triangle, which is then mirrored, so C stays
+    /// symmetric. For large n, C's update runs in the background while the next generation is
+    /// evaluated; its diagonal, which the termination criteria and the standard deviations
+    /// read, is kept here at once.
     Full {
         c: Deferred<DMatrix<f64>>,
+        /// C's diagonal. Below [`eigen::BACKGROUND_MIN_N`] it is read from C after each update.
+        /// Above, it is updated here by the same formula, and reset to C's own diagonal each
+        /// time a decomposition is swapped in, with the generations since replayed from
+        /// `diag_log`: kept apart for long, the two roundings drift apart, and on a long search
+        /// the copy went negative while C's diagonal was 1e-45.
         diag: DVector<f64>,
+        /// Large n: each generation's diagonal update (generation told, decay, addition) since
+        /// the C of the last swapped-in decomposition.
+        diag_log: Vec<(u64, f64, DVector<f64>)>,
         factors: Deferred<Factors>,
         /// The generation whose decomposition gave `factors` (0: the identity of a (re)start).
         factors_from: u64,
@@ -105,6 +146,7 @@ pub struct CmaEs {
     restarts: u32,
     best: Option<(Vec<f64>, f64)>,
     recent: Recent,
+    progress: Progress,
     stopped: Option<Termination>,
     /// Every criterion that fired and led to an IPOP restart, in order.
     restart_reasons: Vec<Termination>,
@@ -128,7 +170,7 @@ impl CmaEs {
                 "sigma0 must be positive and finite, got {sigma0}"
             )));
         }
-        let lambda = options.population.unwrap_or_else(|| default_lambda(n));
+        let lambda = check_size(n, &options)?;
         if lambda < 2 {
             return Err(CmaError::InvalidOption(format!(
                 "population must be at least 2, got {lambda}"
@@ -158,6 +200,7 @@ impl CmaEs {
             pc: DVector::zeros(n),
             ps: DVector::zeros(n),
             recent: Recent::new(n, lambda),
+            progress: Progress::default(),
             x0,
             sigma0,
             params,
@@ -188,6 +231,7 @@ impl CmaEs {
         self.local_generation = 0;
         self.blind_walk_sq = 0.0;
         self.recent = Recent::new(n, self.params.lambda);
+        self.progress = Progress::default();
         self.ahead = None;
         self.cov = if self.options.separable {
             Covariance::Diagonal {
@@ -197,6 +241,7 @@ impl CmaEs {
             Covariance::Full {
                 c: Deferred::ready(DMatrix::identity(n, n)),
                 diag: DVector::from_element(n, 1.0),
+                diag_log: Vec::new(),
                 factors: Deferred::ready((DMatrix::identity(n, n), DVector::from_element(n, 1.0))),
                 factors_from: 0,
                 eigen_generation: 0,
@@ -333,11 +378,25 @@ impl CmaEs {
             }
         }
         let pending = self.pending.as_ref().expect("set above");
-        Ok(pending
+        let candidates: Vec<Vec<f64>> = pending
             .y
             .column_iter()
             .map(|y| (&self.mean + self.sigma * y).as_slice().to_vec())
-            .collect())
+            .collect();
+        // A candidate with an infinite coordinate can only come back as an error from every
+        // worker; better to say where it came from.
+        if let Some((k, i)) = candidates
+            .iter()
+            .enumerate()
+            .find_map(|(k, x)| x.iter().position(|v| !v.is_finite()).map(|i| (k, i)))
+        {
+            return Err(CmaError::Numerical(format!(
+                "candidate {k} of generation {} has coordinate {i} = {} (step size {:e}); \
+                 a smaller sigma0 or a bounded search would keep it finite",
+                self.generation, candidates[k][i], self.sigma
+            )));
+        }
+        Ok(candidates)
     }
 
     fn factors_from(&self) -> Option<u64> {
@@ -436,9 +495,14 @@ impl CmaEs {
         self.evaluations += lambda as u64;
         let sorted_cost: Vec<f64> = order.iter().map(|&i| cost[i]).collect();
         self.recent.push(sorted_cost[0]);
+        self.progress.push(self.local_generation, &sorted_cost);
 
         if let Some(reason) = self.check_termination(&sorted_cost) {
-            if reason.is_local() && self.restarts < self.options.restarts {
+            let grown = (self.params.lambda as f64 * self.options.restart_population_factor).round()
+                as usize;
+            let room =
+                grown <= MAX_POPULATION && grown.saturating_mul(self.dimension()) <= MAX_SAMPLES;
+            if reason.is_local() && self.restarts < self.options.restarts && room {
                 self.restart(reason);
             } else {
                 self.stopped = Some(reason);
@@ -506,20 +570,24 @@ impl CmaEs {
             Covariance::Full {
                 c,
                 diag,
+                diag_log,
                 factors,
                 factors_from,
                 eigen_generation,
                 eigen_pending,
             } => {
-                // The diagonal now (termination reads it), the whole lower triangle maybe later.
-                let mut rank_mu = DVector::<f64>::zeros(n);
+                // The diagonal now (termination reads it), the whole of C maybe later.
+                let mut added = DVector::<f64>::zeros(n);
                 for &(k, w) in &used {
-                    for (r, y) in rank_mu.iter_mut().zip(pending.y.column(k).iter()) {
+                    for (r, y) in added.iter_mut().zip(pending.y.column(k).iter()) {
                         *r += w * y * y;
                     }
                 }
-                for ((v, r), pc) in diag.iter_mut().zip(rank_mu.iter()).zip(self.pc.iter()) {
-                    *v = *v * decay + p.c1 * pc * pc + p.cmu * r;
+                for (a, pc) in added.iter_mut().zip(self.pc.iter()) {
+                    *a = p.c1 * pc * pc + p.cmu * *a;
+                }
+                for (v, a) in diag.iter_mut().zip(added.iter()) {
+                    *v = *v * decay + a;
                 }
                 let (previous, pc, c1, cmu) = (c.clone(), self.pc.clone(), p.c1, p.cmu);
                 let y = pending.y.clone();
@@ -534,25 +602,42 @@ impl CmaEs {
                     c *= decay;
                     c.ger(c1, &pc, &pc, 1.0);
                     linalg::add_mul_transposed_lower(&mut c, cmu, &yw, &ys);
+                    c.fill_upper_triangle_with_lower_triangle();
                     c
                 });
+                if large {
+                    diag_log.push((told, decay, added));
+                } else {
+                    // Computed inline just now: the exact diagonal costs nothing.
+                    diag.copy_from(&c.get().diagonal());
+                }
                 if let Some((_, _, swap_at)) = eigen_pending
                     && *swap_at <= told
                 {
                     let (job, from, _) = eigen_pending.take().expect("matched above");
-                    *factors = Deferred::ready(job.into_value()?);
+                    let (decomposed, exact) = job.into_value()?;
+                    *factors = Deferred::ready(decomposed);
                     *factors_from = from;
+                    // C's own diagonal at `from`, brought up to now.
+                    diag_log.retain(|(g, ..)| *g > from);
+                    diag.copy_from(&exact);
+                    for (_, decay, added) in diag_log.iter() {
+                        for (v, a) in diag.iter_mut().zip(added.iter()) {
+                            *v = *v * decay + a;
+                        }
+                    }
                 }
                 if told - *eigen_generation >= p.eigen_gap {
                     *eigen_generation = told;
                     let (source, max_condition) = (c.clone(), self.options.stop.max_condition);
                     let job = Deferred::spawn(background, move || {
-                        eigen::decompose(source.get(), max_condition)
+                        let c = source.get();
+                        Ok((eigen::decompose(c, max_condition)?, c.diagonal()))
                     });
                     if large {
                         *eigen_pending = Some((job, told, told + eigen::swap_delay(p.eigen_gap)));
                     } else {
-                        *factors = Deferred::ready(job.into_value()?);
+                        *factors = Deferred::ready(job.into_value()?.0);
                         *factors_from = told;
                     }
                 }
@@ -612,7 +697,32 @@ impl CmaEs {
         {
             return Some(Termination::TolX);
         }
+        if self.sigma / self.max_d() > self.sigma0 * stop.tol_up_sigma {
+            return Some(Termination::TolUpSigma);
+        }
+        let (n, lambda) = (self.dimension(), self.params.lambda);
+        let stagnation = stop
+            .tol_stagnation
+            .unwrap_or_else(|| (100.0 + 100.0 * (n as f64).powf(1.5) / lambda as f64) as u64);
+        if self
+            .progress
+            .stagnant(stagnation, n, lambda, self.local_generation)
+        {
+            return Some(Termination::TolStagnation);
+        }
+        if stop.tol_flat_fitness > 0 && self.progress.flat_in_a_row() > stop.tol_flat_fitness {
+            return Some(Termination::TolFlatFitness);
+        }
         None
+    }
+
+    /// The largest axis of C's ellipsoid, sqrt of its largest eigenvalue (from the last
+    /// decomposition when full).
+    fn max_d(&self) -> f64 {
+        match &self.cov {
+            Covariance::Full { factors, .. } => factors.get().1.max(),
+            Covariance::Diagonal { c } => c.max().sqrt(),
+        }
     }
 
     /// IPOP: a fresh start from x0 with a larger population; counters and RNG carry on.

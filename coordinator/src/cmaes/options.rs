@@ -61,6 +61,43 @@ pub struct StopCriteria {
     pub tol_x: f64,
     /// Stop when the covariance matrix's condition number exceeds this.
     pub max_condition: f64,
+    /// Stop when sigma / max(D) exceeds sigma0 times this: the step size grows while C shrinks
+    /// to match, a "creeping" search that only looks alive (pycma's `tolupsigma`).
+    #[serde(default = "tol_up_sigma")]
+    pub tol_up_sigma: f64,
+    /// Stop when the medians of the recent best and median fitness are no better than those
+    /// of the stretch before (pycma's `tolstagnation`, in generations). None: pycma's default,
+    /// 100 + 100 n^1.5 / lambda; Some(0): off.
+    #[serde(default)]
+    pub tol_stagnation: Option<u64>,
+    /// Stop after more than this many generations in a row whose best fitness equals the one a
+    /// quarter down the ranking (pycma's `tolflatfitness`); 0: off.
+    #[serde(default = "tol_flat_fitness")]
+    pub tol_flat_fitness: u64,
+}
+
+fn tol_up_sigma() -> f64 {
+    1e20
+}
+
+fn tol_flat_fitness() -> u64 {
+    1
+}
+
+impl StopCriteria {
+    /// Only the budget: target, evaluations, generations. The optimiser's own criteria (tol_fun,
+    /// tol_x, condition, creeping, stagnation, flat fitness) are off.
+    pub fn budget_only() -> StopCriteria {
+        StopCriteria {
+            tol_fun: 0.0,
+            tol_x: 0.0,
+            max_condition: f64::INFINITY,
+            tol_up_sigma: f64::INFINITY,
+            tol_stagnation: Some(0),
+            tol_flat_fitness: 0,
+            ..StopCriteria::default()
+        }
+    }
 }
 
 impl Default for StopCriteria {
@@ -73,6 +110,9 @@ impl Default for StopCriteria {
             tol_fun: 1e-11,
             tol_x: 1e-11,
             max_condition: 1e14,
+            tol_up_sigma: tol_up_sigma(),
+            tol_stagnation: None,
+            tol_flat_fitness: tol_flat_fitness(),
         }
     }
 }

@@ -73,7 +73,7 @@ pub(super) fn draw(
     let ((y, bz), factors_from) = match shape {
         Shape::Current(f, from) => (full(f.get()), from),
         Shape::Coming(job, from) => match job.get() {
-            Ok(f) => (full(f), from),
+            Ok((f, _)) => (full(f), from),
             Err(e) => return Err(e.clone()),
         },
         Shape::Diagonal(d) => {

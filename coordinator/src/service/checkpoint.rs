@@ -12,8 +12,9 @@ use std::path::Path;
 
 const MAGIC: &str = "cma-coordinator-checkpoint";
 /// 3: the optimiser keeps its blind-walk length (`CmaEs::drift`). 4: the run may search a
-/// subspace (`RunConfig::subspace`).
-const FORMAT_VERSION: u32 = 4;
+/// subspace (`RunConfig::subspace`). 5: the optimiser keeps its long fitness history and C's
+/// diagonal updates (`tol_stagnation`, `tol_flat_fitness`, `tol_up_sigma`).
+const FORMAT_VERSION: u32 = 5;
 
 /// The first two fields of every format, read alone so that a checkpoint of another format is
 /// named as such rather than failing to parse.
@@ -223,7 +224,9 @@ mod tests {
         let err = Checkpoint::from_bytes(&old, Path::new("old.ckpt")).unwrap_err();
         let msg = format!("{err:#}");
         assert!(
-            msg.contains("old.ckpt: not a coordinator checkpoint of format 4"),
+            msg.contains(&format!(
+                "old.ckpt: not a coordinator checkpoint of format {FORMAT_VERSION}"
+            )),
             "{msg}"
         );
         assert!(msg.contains("v2"), "{msg}");

@@ -77,8 +77,13 @@ pub(super) fn run_config(
             direction: Direction::Maximize,
             separable: e.cma.separable,
             seed,
+            // The experiment's budget is its generations: a flat or stagnant stretch (all
+            // candidates crash alike early on) must not end it.
             stop: StopCriteria {
                 max_generations: Some(e.generations),
+                tol_up_sigma: f64::INFINITY,
+                tol_stagnation: Some(0),
+                tol_flat_fitness: 0,
                 ..StopCriteria::default()
             },
             ..Options::default()
