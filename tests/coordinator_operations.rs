@@ -83,6 +83,17 @@ async fn metrics_history_plot_and_status_report_the_run() {
 
     let text = http_get(metrics, "/metrics").await;
     assert!(text.starts_with("HTTP/1.1 200"), "{text}");
+    assert!(
+        text.to_ascii_lowercase().contains(&format!(
+            "content-type: {}",
+            coordinator::service::metrics::OPENMETRICS
+        )),
+        "{text}"
+    );
+    assert!(
+        text.contains("# TYPE coordinator_generation gauge"),
+        "{text}"
+    );
     assert!(text.contains("coordinator_generation 12"), "{text}");
     assert!(text.contains("coordinator_evaluations_total"), "{text}");
     assert!(text.contains("coordinator_finished 1"), "{text}");

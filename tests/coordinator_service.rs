@@ -279,7 +279,13 @@ async fn malformed_results_are_rejected_and_the_run_completes() {
         (wrong_candidate, "result says"),
         (bad_seed, "has seed"),
     ];
-    for (result, why) in cases {
+    // Five rejections in a row drop a worker: after the fourth, a good result (the first
+    // task's, sent again whole) starts the count again.
+    let good = sphere_result(&tasks[0]);
+    for (i, (result, why)) in cases.into_iter().enumerate() {
+        if i == 4 {
+            bad.send(good.clone()).await;
+        }
         bad.send(result).await;
         // A rejection frees the worker's slot, so a new task may come first.
         loop {

@@ -215,6 +215,7 @@ struct RunSpec {
     lease_seconds: f64,
     delay_seconds: f64,
     bundle: bool,
+    episodes: usize,
 }
 
 impl RunSpec {
@@ -225,6 +226,7 @@ impl RunSpec {
         lease_seconds: 3.0,
         delay_seconds: 0.05,
         bundle: false,
+        episodes: 1,
     };
 }
 
@@ -262,9 +264,33 @@ impl Cluster {
     }
 
     fn spawn(&mut self, name: &str, args: &[String], token: Option<&str>) -> usize {
+        self.spawn_program(&bins().coordinator, name, args, token)
+    }
+
+    /// Starts `hostile-worker --mode MODE` (see tests/hostile_worker.rs) with the run's token.
+    fn start_hostile(&mut self, mode: &str, streams: usize) -> usize {
+        let args = [
+            "--connect".to_string(),
+            self.url(),
+            "--mode".into(),
+            mode.into(),
+            "--streams".into(),
+            streams.to_string(),
+        ];
+        let program = PathBuf::from(env!("CARGO_BIN_EXE_hostile-worker"));
+        self.spawn_program(&program, &format!("hostile-{mode}"), &args, Some(TOKEN))
+    }
+
+    fn spawn_program(
+        &mut self,
+        program: &Path,
+        name: &str,
+        args: &[String],
+        token: Option<&str>,
+    ) -> usize {
         let log = self.dir.join(format!("{name}.log"));
         let file = std::fs::File::create(&log).expect("creating a log file");
-        let mut cmd = Command::new(&bins().coordinator);
+        let mut cmd = Command::new(program);
         cmd.args(args)
             .env("RUST_LOG", "info")
             .env_remove("COORDINATOR_TOKEN")
@@ -274,7 +300,9 @@ impl Cluster {
         if let Some(t) = token {
             cmd.env("COORDINATOR_TOKEN", t);
         }
-        let child = cmd.spawn().expect("starting the coordinator binary");
+        let child = cmd
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {}: {e}", program.display()));
         self.procs.push(Proc {
             name: name.to_string(),
             child,
@@ -308,6 +336,8 @@ impl Cluster {
                 spec.population.to_string(),
                 "--max-generations".into(),
                 spec.generations.to_string(),
+                "--episodes".into(),
+                spec.episodes.to_string(),
             ]);
         }
         args.extend([
@@ -530,6 +560,7 @@ fn reference(of: RunSpec) -> Vec<u8> {
         lease_seconds: 10.0,
         delay_seconds: 0.0,
         bundle: false,
+        episodes: 1,
     };
     let (mut c, coord) =
         Cluster::with_coordinator(&format!("reference-{generations}-{}", of.population), spec);
@@ -650,6 +681,7 @@ fn sigstop_worker_past_its_lease() {
         lease_seconds: 2.0,
         delay_seconds: 0.25,
         bundle: false,
+        episodes: 1,
     };
     reference(spec);
     let (mut c, coord) = Cluster::with_coordinator("sigstop", spec);
@@ -748,6 +780,7 @@ fn chaos_kill_and_replace_workers() {
         lease_seconds: 2.0,
         delay_seconds: 0.1,
         bundle: false,
+        episodes: 1,
     };
     reference(spec);
     let (mut c, coord) = Cluster::with_coordinator("chaos", spec);
@@ -779,4 +812,74 @@ fn chaos_kill_and_replace_workers() {
     println!("final_state_identical {identical}");
     assert!(faults >= 3, "only {faults} faults were injected");
     assert!(identical);
+}
+
+#[test]
+fn hostile_workers_are_dropped_and_the_run_ends_identical() {
+    let _serial = serial();
+    let spec = RunSpec::STANDARD;
+    reference(spec);
+    let (mut c, coord) = Cluster::with_coordinator("hostile", spec);
+    // The hostile ones come first, so that they hold the first generation's tasks: 20 streams
+    // that take tasks and never answer, a worker that answers NaN at once (and comes back
+    // under the same id once dropped), and a Hello with a 15 MB worker id.
+    let silent = c.start_hostile("silent", 20);
+    let nan = c.start_hostile("nan", 1);
+    let long_id = c.start_hostile("long-id", 1);
+    c.wait_status(Duration::from_secs(20), "the hostile streams", |s| {
+        s.workers_connected >= 20
+    });
+    let honest = [c.start_worker(spec), c.start_worker(spec)];
+    c.finish_run(coord, Duration::from_secs(90), honest);
+    for (i, says) in [
+        (nan, "dropped from run"),
+        (nan, "again: refused: PermissionDenied"),
+        (long_id, "worker_id must be 1 to 128 bytes"),
+    ] {
+        let exit = c.procs[i].wait_for(Duration::from_secs(10));
+        let log = c.procs[i].log_text();
+        assert!(exit.is_some(), "{} still running", c.procs[i].name);
+        assert!(log.contains(says), "{}: {log}", c.procs[i].name);
+    }
+    c.procs[silent].kill9();
+    let log = c.procs[coord].log_text();
+    let rejected = log.matches("result rejected").count();
+    println!(
+        "hostile: {rejected} rejections logged, dropped logged {}, overdue logged {}",
+        log.contains("worker dropped"),
+        log.matches("no new work until it answers").count()
+    );
+    // Five rejections, then the worker is out: not 80,000 lines.
+    assert_eq!(rejected, 5, "{}", tail(&log));
+    assert!(
+        log.len() < 1 << 20,
+        "the coordinator logged {} bytes",
+        log.len()
+    );
+    let identical = assert_identical(&c, spec, "hostile");
+    println!("hostile_faults_survived 3");
+    println!("hostile_final_state_identical {identical}");
+    assert!(identical);
+}
+
+#[test]
+fn returns_whose_sum_overflows_do_not_end_the_run() {
+    let _serial = serial();
+    let spec = RunSpec {
+        generations: 10,
+        episodes: 2,
+        ..RunSpec::STANDARD
+    };
+    let (mut c, coord) = Cluster::with_coordinator("huge-returns", spec);
+    // Its first task comes back as two returns of 1e308, the others as the sphere's value:
+    // the first used to end the run with "fitness is not finite (inf)", exit 0.
+    let huge = c.start_hostile("huge", 1);
+    let honest = c.start_worker(spec);
+    c.finish_run(coord, Duration::from_secs(60), [honest]);
+    let (_, generation) = c.final_state();
+    assert_eq!(generation, spec.generations);
+    let log = c.procs[huge].log_text();
+    assert!(c.procs[huge].wait_for(Duration::from_secs(10)).is_some());
+    assert!(log.contains("finished: max_generations"), "{log}");
+    println!("huge_returns: {}", log.lines().next().unwrap_or(""));
 }

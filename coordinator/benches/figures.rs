@@ -89,7 +89,7 @@ fn cmaes_generation() {
     let reps = 5;
     let mut bytes = 0;
     for _ in 0..reps {
-        let data = Checkpoint::new(run.clone(), es.clone(), Vec::new())
+        let data = Checkpoint::new(run.clone(), es.clone(), Vec::new(), "")
             .to_bytes()
             .unwrap();
         bytes = data.len();

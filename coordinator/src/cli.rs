@@ -1,12 +1,14 @@
 //! Command-line interface of the `coordinator` binary (clap). Secrets never come from flags:
 //! the token is read from an environment variable or a file.
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result, anyhow, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use coordinator::client::{
     self, BuiltinEvaluator, ClientTls, ConnectOptions, WorkerOptions, run_worker,
 };
+use coordinator::cmaes::check_size;
 use coordinator::service::auth::load_token;
+use coordinator::service::checkpoint::Checkpoint;
 use coordinator::service::{ServerTls, ServiceConfig};
 use coordinator::subspace::Subspace;
 use coordinator::{Coordinator, Direction, Options, RunConfig, Selection};
@@ -286,18 +288,20 @@ fn run_config(a: &ServeArgs) -> Result<RunConfig> {
         }
         None => None,
     };
-    let x0 = match &a.x0_file {
-        Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("reading --x0-file {}", path.display()))?;
-            serde_json::from_str::<Vec<f64>>(&text)
-                .with_context(|| format!("{}: expected a JSON array of numbers", path.display()))?
+    for (flag, value) in [
+        ("--max-generations", a.max_generations),
+        ("--max-evaluations", a.max_evaluations),
+    ] {
+        if value == Some(0) {
+            bail!("{flag} must be at least 1 (without it the run has no such limit)");
         }
-        None => match &subspace {
-            Some(s) => vec![a.x0; s.search_dimension()],
-            None => vec![a.x0; a.dimension.context("--dimension is required")?],
-        },
-    };
+    }
+    if let Some(t) = a.target.filter(|t| !t.is_finite()) {
+        bail!("--target must be a finite number, got {t}");
+    }
+    if !a.x0.is_finite() {
+        bail!("--x0 must be a finite number, got {}", a.x0);
+    }
     let mut cma = Options {
         population: a.population,
         selection: match a.selection {
@@ -324,6 +328,31 @@ fn run_config(a: &ServeArgs) -> Result<RunConfig> {
     cma.stop.max_evaluations = a.max_evaluations;
     cma.stop.tol_fun = a.tol_fun;
     cma.stop.tol_x = a.tol_x;
+    let x0 = match &a.x0_file {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading --x0-file {}", path.display()))?;
+            let x0 = serde_json::from_str::<Vec<f64>>(&text)
+                .with_context(|| format!("{}: expected a JSON array of numbers", path.display()))?;
+            if let Some(n) = a.dimension.filter(|&n| n != x0.len() && subspace.is_none()) {
+                bail!(
+                    "--x0-file {} has {} numbers but --dimension is {n}",
+                    path.display(),
+                    x0.len()
+                );
+            }
+            x0
+        }
+        None => match &subspace {
+            Some(s) => vec![a.x0; s.search_dimension()],
+            None => {
+                let n = a.dimension.context("--dimension is required")?;
+                // Before the allocation: a dimension of 2^64 - 1 must be an error, not an abort.
+                check_size(n, &cma).map_err(|e| anyhow!("--dimension {n}: {e}"))?;
+                vec![a.x0; n]
+            }
+        },
+    };
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
@@ -337,6 +366,61 @@ fn run_config(a: &ServeArgs) -> Result<RunConfig> {
         cma,
         subspace,
     })
+}
+
+/// `--resume` continues the checkpoint's run: run flags given beside it must describe that run,
+/// or the resume is refused naming the first setting that differs (ignored, they once silently
+/// ran the other run).
+fn check_resume(a: &ServeArgs, checkpoint: &std::path::Path) -> Result<()> {
+    let saved = Checkpoint::load(checkpoint)?.run;
+    let refuse = |what: String| {
+        anyhow!(
+            "--resume: {} holds run {:?}, which differs from the flags in {what}; drop the run \
+             flags to continue it, or start a new run with another --checkpoint",
+            checkpoint.display(),
+            saved.run_id
+        )
+    };
+    if a.objective.is_some() || a.run_config.is_some() {
+        let given = run_config(a)?;
+        return match saved.first_difference(&given) {
+            Some(d) => Err(refuse(format!("{d} (checkpoint vs flags)"))),
+            None => Ok(()),
+        };
+    }
+    let stop = &saved.cma.stop;
+    let checks = [
+        (
+            "--dimension",
+            a.dimension.map(|v| v as f64),
+            Some(saved.dimension() as f64),
+        ),
+        (
+            "--population",
+            a.population.map(|v| v as f64),
+            saved.cma.population.map(|v| v as f64),
+        ),
+        (
+            "--max-generations",
+            a.max_generations.map(|v| v as f64),
+            stop.max_generations.map(|v| v as f64),
+        ),
+        (
+            "--max-evaluations",
+            a.max_evaluations.map(|v| v as f64),
+            stop.max_evaluations.map(|v| v as f64),
+        ),
+        ("--target", a.target, stop.target_fitness),
+    ];
+    for (flag, given, saved_value) in checks {
+        if let Some(g) = given
+            && Some(g) != saved_value
+        {
+            let shown = saved_value.map_or("none".to_string(), |v| v.to_string());
+            return Err(refuse(format!("{flag}: checkpoint {shown}, flag {g}")));
+        }
+    }
+    Ok(())
 }
 
 fn service_config(a: &ServeArgs) -> Result<ServiceConfig> {
@@ -386,6 +470,7 @@ async fn serve(a: ServeArgs) -> Result<()> {
             .checkpoint
             .as_ref()
             .context("--resume needs --checkpoint")?;
+        check_resume(&a, path)?;
         Coordinator::resume(path, service.clone()).await?
     } else {
         Coordinator::start(run_config(&a)?, service.clone()).await?
@@ -400,7 +485,7 @@ async fn serve(a: ServeArgs) -> Result<()> {
             bail!("--local-workers: {e}");
         }
     }
-    let mut locals = Vec::new();
+    let mut locals = tokio::task::JoinSet::new();
     for i in 0..a.local_workers {
         let mut connect = ConnectOptions::new(coordinator.url());
         connect.token = service.token.clone();
@@ -415,18 +500,21 @@ async fn serve(a: ServeArgs) -> Result<()> {
         if let Some(b) = &service.bundle {
             w.bundle_sha256 = coordinator::service::bundle::hash_path(b)?;
         }
-        locals.push(tokio::spawn(run_worker(
-            w,
-            Arc::new(BuiltinEvaluator::default()),
-        )));
+        let id = format!("local-{i}");
+        let worker = run_worker(w, Arc::new(BuiltinEvaluator::default()));
+        locals.spawn(async move { (id, worker.await) });
     }
+    // A local worker that ends well (the run finished) leaves the select to the others.
     let (summary, finished) = tokio::select! {
         _ = coordinator.finished() => (coordinator.wait().await?, true),
         reason = coordinator::signal::shutdown() => (coordinator.shutdown(reason).await?, false),
+        // A local worker that fails would fail again: the run has no one else to wait for.
+        Some(Ok((id, Err(e)))) = locals.join_next(), if !locals.is_empty() => {
+            coordinator.shutdown("a local worker failed").await?;
+            return Err(e.context(format!("local worker {id} failed")));
+        }
     };
-    for l in locals {
-        l.abort();
-    }
+    locals.abort_all();
     if let (Some(path), true) = (&a.best, finished) {
         let bundle_sha256 = match &a.bundle {
             Some(b) => coordinator::service::bundle::hash_path(b)?,

@@ -118,7 +118,53 @@ fn sigterm_checkpoints_and_resume_finishes_the_run() {
     let _ = worker.kill();
     let _ = worker.wait();
 
-    // The run's settings come from the checkpoint.
+    // Run flags beside --resume must describe the checkpoint's run: another objective, or
+    // another budget alone, is refused by name (they used to be ignored, and the other run
+    // ran), and the checkpoint is left as it was.
+    let before = std::fs::read(&ckpt).unwrap();
+    for (flags, field) in [
+        (
+            vec![
+                "--objective",
+                "rastrigin",
+                "--dimension",
+                "20",
+                "--x0",
+                "1",
+                "--max-generations",
+                "60",
+            ],
+            "objective: \"sphere\" vs \"rastrigin\"",
+        ),
+        (
+            vec!["--max-generations", "150"],
+            "--max-generations: checkpoint 60, flag 150",
+        ),
+        (
+            vec!["--dimension", "8"],
+            "--dimension: checkpoint 20, flag 8",
+        ),
+    ] {
+        let mut args = vec![
+            "serve",
+            "--checkpoint",
+            ckpt_s,
+            "--resume",
+            "--local-workers",
+            "1",
+        ];
+        args.extend_from_slice(&flags);
+        let out = coordinator(&args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{flags:?} resumed");
+        assert!(
+            err.contains(field) && err.contains("differs from the flags"),
+            "{err}"
+        );
+    }
+    assert_eq!(std::fs::read(&ckpt).unwrap(), before);
+
+    // The run's settings come from the checkpoint (the same flags again are accepted).
     let args = [
         "--checkpoint",
         ckpt_s,
@@ -181,4 +227,53 @@ fn bad_input_gives_a_clear_error() {
     .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("reading checkpoint /nonexistent/x"));
+
+    // Numbers that used to panic, abort or run something else than asked: each is an error
+    // that names the flag, before anything is allocated or served.
+    let max = u64::MAX.to_string();
+    for (flags, says) in [
+        (vec!["--dimension", max.as_str()], "too large"),
+        (vec!["--dimension", "1000000000000"], "too large"),
+        (
+            vec!["--dimension", "10", "--population", max.as_str()],
+            "too large",
+        ),
+        (
+            vec!["--dimension", "10", "--max-generations", "0"],
+            "--max-generations must be at least 1",
+        ),
+        (
+            vec!["--dimension", "10", "--target", "NaN"],
+            "--target must be a finite number",
+        ),
+        (
+            vec!["--dimension", "10", "--sigma0", "1e308"],
+            "drawing generation 0",
+        ),
+    ] {
+        let mut args = vec![
+            "serve",
+            "--objective",
+            "sphere",
+            "--listen",
+            "127.0.0.1:0",
+            "--local-workers",
+            "1",
+        ];
+        args.extend_from_slice(&flags);
+        let out = coordinator(&args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{flags:?} ran");
+        assert!(
+            err.contains(says) && !err.contains("panicked"),
+            "{flags:?}: {err}"
+        );
+    }
+    // A token variable that is set but empty is a mistake, not a wish to run open.
+    let out = coordinator(&["serve", "--objective", "sphere", "--dimension", "3"])
+        .env("COORDINATOR_TOKEN", "")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("COORDINATOR_TOKEN is set but empty"));
 }

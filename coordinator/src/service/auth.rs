@@ -48,8 +48,15 @@ pub fn load_token(env_var: &str, file: Option<&std::path::Path>) -> anyhow::Resu
         anyhow::ensure!(!token.is_empty(), "token file {} is empty", path.display());
         return Ok(Some(token));
     }
+    // Set but empty is a mistake (a secret that failed to load), not a wish to run open.
     match std::env::var(env_var) {
         Ok(v) if !v.trim().is_empty() => Ok(Some(v.trim().to_string())),
-        _ => Ok(None),
+        Ok(_) => anyhow::bail!(
+            "{env_var} is set but empty: set the token, or unset {env_var} to run without one"
+        ),
+        Err(std::env::VarError::NotUnicode(_)) => {
+            anyhow::bail!("{env_var} is not valid UTF-8")
+        }
+        Err(std::env::VarError::NotPresent) => Ok(None),
     }
 }

@@ -13,7 +13,8 @@ use std::path::Path;
 const MAGIC: &str = "cma-coordinator-checkpoint";
 /// 3: the optimiser keeps its blind-walk length (`CmaEs::drift`). 4: the run may search a
 /// subspace (`RunConfig::subspace`). 5: the optimiser keeps its long fitness history and C's
-/// diagonal updates (`tol_stagnation`, `tol_flat_fitness`, `tol_up_sigma`).
+/// diagonal updates (`tol_stagnation`, `tol_flat_fitness`, `tol_up_sigma`), and the checkpoint
+/// names the run's bundle.
 const FORMAT_VERSION: u32 = 5;
 
 /// The first two fields of every format, read alone so that a checkpoint of another format is
@@ -34,16 +35,24 @@ pub struct Checkpoint {
     pub es: CmaEs,
     /// Best fitness of each completed generation, for status and plots after a resume.
     pub best_per_generation: Vec<f64>,
+    /// The model bundle the run's workers evaluate with (empty: none); a resume must serve it.
+    pub bundle_sha256: String,
 }
 
 impl Checkpoint {
-    pub fn new(run: RunConfig, es: CmaEs, best_per_generation: Vec<f64>) -> Checkpoint {
+    pub fn new(
+        run: RunConfig,
+        es: CmaEs,
+        best_per_generation: Vec<f64>,
+        bundle_sha256: &str,
+    ) -> Checkpoint {
         Checkpoint {
             magic: MAGIC.into(),
             format_version: FORMAT_VERSION,
             run,
             es,
             best_per_generation,
+            bundle_sha256: bundle_sha256.to_string(),
         }
     }
 
@@ -247,7 +256,7 @@ mod tests {
         };
         for run in [run, within] {
             let es = CmaEs::new(run.x0.clone(), run.sigma0, run.cma.clone()).unwrap();
-            let c = Checkpoint::new(run, es, vec![1.0]);
+            let c = Checkpoint::new(run, es, vec![1.0], "");
             let back = Checkpoint::from_bytes(&c.to_bytes().unwrap(), Path::new("c")).unwrap();
             assert_eq!(back, c);
         }
@@ -272,7 +281,7 @@ mod tests {
             "a resumed file holds its own generation"
         );
         writer
-            .submit(&path, Checkpoint::new(run, es, vec![2.0, 1.0]))
+            .submit(&path, Checkpoint::new(run, es, vec![2.0, 1.0], ""))
             .unwrap();
         writer.flush().unwrap();
         assert_eq!(writer.written(), 2);

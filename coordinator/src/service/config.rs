@@ -62,6 +62,49 @@ impl RunConfig {
     }
 }
 
+impl RunConfig {
+    /// The first setting in which `other` differs from this run, as "field: ours vs theirs"
+    /// (fields named as in a run-config file, e.g. `cma.stop.max_generations`).
+    pub fn first_difference(&self, other: &RunConfig) -> Option<String> {
+        let (a, b) = (
+            serde_json::to_value(self).ok()?,
+            serde_json::to_value(other).ok()?,
+        );
+        difference(&a, &b, "")
+    }
+}
+
+fn difference(a: &serde_json::Value, b: &serde_json::Value, at: &str) -> Option<String> {
+    use serde_json::Value;
+    let name = |key: &str| {
+        if at.is_empty() {
+            key.to_string()
+        } else {
+            format!("{at}.{key}")
+        }
+    };
+    match (a, b) {
+        (Value::Object(x), Value::Object(y)) => x
+            .iter()
+            .find_map(|(k, v)| difference(v, y.get(k).unwrap_or(&Value::Null), &name(k))),
+        (Value::Array(x), Value::Array(y)) if x.len() != y.len() => {
+            Some(format!("{at}: {} numbers vs {}", x.len(), y.len()))
+        }
+        _ if a != b => {
+            let short = |v: &Value| {
+                let t = v.to_string();
+                if t.chars().count() > 60 {
+                    format!("{}...", t.chars().take(57).collect::<String>())
+                } else {
+                    t
+                }
+            };
+            Some(format!("{at}: {} vs {}", short(a), short(b)))
+        }
+        _ => None,
+    }
+}
+
 #[cfg(test)]
 impl RunConfig {
     /// A sphere run of one episode per candidate from the origin of `n` dimensions, for unit

@@ -14,6 +14,19 @@ pub const STRAGGLER_FACTOR: u32 = 2;
 /// Identifies one connected worker stream (a reconnecting worker gets a new key).
 pub type WorkerKey = u64;
 
+/// A candidate whose results this many different workers had rejected cannot be evaluated:
+/// the run ends with an error that names it and their reasons. (One hostile worker cannot
+/// end a run so, and an honest cluster does not retry a broken candidate forever.)
+pub const UNEVALUABLE_AFTER: usize = 3;
+
+/// A result of candidate `candidate` from `worker_id` that was rejected, and why.
+#[derive(Clone, Debug)]
+pub struct Refusal {
+    pub worker: WorkerKey,
+    pub worker_id: String,
+    pub reason: String,
+}
+
 /// A task handed to a worker, valid until `deadline`.
 #[derive(Clone, Debug)]
 pub struct Lease {
@@ -47,6 +60,10 @@ pub struct Generation {
     pub durations: Vec<Duration>,
     /// Candidates the lease timer already woke idle workers for (once each).
     pub nudged: Vec<bool>,
+    /// Rejected results per candidate: a candidate never goes back to a worker that failed it.
+    pub refused: Vec<Vec<Refusal>>,
+    /// Candidates already logged as refused by every connected worker (once each).
+    pub stranded: Vec<bool>,
 }
 
 /// The k episode seeds every candidate of generation `generation` shares (common random
@@ -76,6 +93,8 @@ impl Generation {
             started: Instant::now(),
             durations: Vec::new(),
             nudged: vec![false; lambda],
+            refused: vec![Vec::new(); lambda],
+            stranded: vec![false; lambda],
         }
     }
 
@@ -85,7 +104,9 @@ impl Generation {
     /// that are merely still running are not copied: a copy would keep its worker busy into
     /// the next generation for nothing.
     pub fn pick(&self, worker: WorkerKey, max_copies: usize, now: Instant) -> Option<usize> {
-        let open = |i: &usize| self.results[*i].is_none();
+        let open = |i: &usize| {
+            self.results[*i].is_none() && self.refused[*i].iter().all(|r| r.worker != worker)
+        };
         if let Some(i) = (0..self.candidates.len()).find(|i| open(i) && self.leases[*i].is_empty())
         {
             return Some(i);
@@ -124,15 +145,30 @@ impl Generation {
             .min_by_key(|&(_, t)| t)
     }
 
-    /// Drops leases past their deadline; returns how many.
-    pub fn expire(&mut self, now: Instant) -> usize {
-        let mut expired = 0;
+    /// Drops leases past their deadline; returns the worker of each.
+    pub fn expire(&mut self, now: Instant) -> Vec<WorkerKey> {
+        let mut expired = Vec::new();
         for leases in &mut self.leases {
-            let before = leases.len();
+            expired.extend(
+                leases
+                    .iter()
+                    .filter(|l| l.deadline <= now)
+                    .map(|l| l.worker),
+            );
             leases.retain(|l| l.deadline > now);
-            expired += before - leases.len();
         }
         expired
+    }
+
+    /// The different workers (by id) that failed candidate `i`.
+    pub fn refusers(&self, i: usize) -> usize {
+        let mut ids: Vec<&str> = self.refused[i]
+            .iter()
+            .map(|r| r.worker_id.as_str())
+            .collect();
+        ids.sort_unstable();
+        ids.dedup();
+        ids.len()
     }
 
     /// Drops every lease of a worker that left; returns how many.
@@ -212,7 +248,7 @@ mod tests {
         let mut g = Generation::new(0, vec![vec![0.0]; 2], vec![vec![1]; 2]);
         g.leases[0].push(lease(1, 1, 0));
         g.leases[1].push(lease(2, 2, 60));
-        assert_eq!(g.expire(Instant::now() + Duration::from_millis(1)), 1);
+        assert_eq!(g.expire(Instant::now() + Duration::from_millis(1)), vec![1]);
         assert_eq!(g.pick(2, 2, Instant::now()), Some(0));
         assert_eq!(g.release_worker(2), 1);
         assert_eq!(g.in_flight(), 0);

@@ -27,16 +27,34 @@ pub struct GenerationRecord {
 }
 
 /// Summary statistics of a generation's fitness values (best first in the run's sense).
+/// The mean of finite numbers, in their order; None when it does not exist. Summed first, as
+/// always (so every result stays bit for bit what it was); when the sum overflows (returns near
+/// f64::MAX), each is divided first.
+pub fn mean(values: impl Iterator<Item = f64> + Clone) -> Option<f64> {
+    let n = values.clone().count() as f64;
+    let plain = values.clone().sum::<f64>() / n;
+    let mean = if plain.is_finite() {
+        plain
+    } else {
+        values.map(|v| v / n).sum::<f64>()
+    };
+    mean.is_finite().then_some(mean)
+}
+
 pub fn summarise(fitness: &[f64], maximize: bool) -> (f64, f64, f64, f64) {
     let mut sorted = fitness.to_vec();
     sorted.sort_by(f64::total_cmp);
     if maximize {
         sorted.reverse();
     }
-    let mean = sorted.iter().sum::<f64>() / sorted.len() as f64;
+    let mean = mean(sorted.iter().copied()).unwrap_or(f64::NAN);
     let mid = sorted.len() / 2;
     let median = if sorted.len().is_multiple_of(2) {
-        (sorted[mid - 1] + sorted[mid]) / 2.0
+        let (a, b) = (sorted[mid - 1], sorted[mid]);
+        // Halved first only where the sum would overflow, so every other median is as before.
+        Some((a + b) / 2.0)
+            .filter(|m| m.is_finite())
+            .unwrap_or(a / 2.0 + b / 2.0)
     } else {
         sorted[mid]
     };

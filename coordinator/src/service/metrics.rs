@@ -160,6 +160,9 @@ impl Metrics {
     }
 }
 
+/// The content type of prometheus_client's text encoding.
+pub const OPENMETRICS: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
+
 /// Serves `/metrics` on `at` until the task is aborted.
 pub(crate) async fn serve(
     shared: Arc<Shared>,
@@ -174,7 +177,16 @@ pub(crate) async fn serve(
     let app = Router::new()
         .route(
             "/metrics",
-            get(|State((m, s)): State<(Arc<Metrics>, Arc<Shared>)>| async move { m.render(&s) }),
+            get(
+                |State((m, s)): State<(Arc<Metrics>, Arc<Shared>)>| async move {
+                    // OpenMetrics text, and said so: served as text/plain, the classic parser reads
+                    // the counters as untyped.
+                    (
+                        [(axum::http::header::CONTENT_TYPE, OPENMETRICS)],
+                        m.render(&s),
+                    )
+                },
+            ),
         )
         .with_state((metrics, shared));
     let task = tokio::spawn(async move {

@@ -7,7 +7,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod generation;
 pub mod history;
-mod metrics;
+pub mod metrics;
 mod plot;
 pub mod run;
 pub mod search;

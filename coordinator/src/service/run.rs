@@ -5,15 +5,21 @@
 
 use super::checkpoint::{Checkpoint, CheckpointWriter};
 use super::config::{RunConfig, ServiceConfig};
-use super::generation::{CandidateResult, Generation, Lease, WorkerKey};
-use super::history::{self, GenerationRecord};
+use super::generation::{
+    CandidateResult, Generation, Lease, Refusal, UNEVALUABLE_AFTER, WorkerKey,
+};
+use super::history::{self, GenerationRecord, mean};
 use super::plot;
 use super::search::{BatchConfig, Search};
 use crate::cmaes::{CmaEs, Termination};
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use proto::{EpisodeStats, StatusReply, Task, TaskResult, Welcome};
 use std::collections::{HashMap, HashSet};
 use std::time::Instant;
+
+/// A worker whose results were rejected this many times in a row is dropped for the run: its
+/// stream is closed and its id refused from then on.
+pub const REJECTIONS_TO_DROP: u32 = 5;
 
 /// A connected worker and the task ids it holds.
 struct WorkerSlot {
@@ -23,11 +29,15 @@ struct WorkerSlot {
     /// Tasks it may hold queued beyond those.
     prefetch: usize,
     outstanding: HashSet<u64>,
+    /// One of its leases expired and it has not answered since: it gets no new work, so a
+    /// stream that takes tasks and never answers holds them for one lease at most.
+    overdue: bool,
+    rejected_in_a_row: u32,
 }
 
 impl WorkerSlot {
     fn idle_slots(&self) -> bool {
-        self.outstanding.len() < self.concurrency
+        !self.overdue && self.outstanding.len() < self.concurrency
     }
 }
 
@@ -38,6 +48,8 @@ pub enum Outcome {
     /// Its candidate already had a result (a duplicate of the tail, or a late one): dropped.
     Duplicate,
     Rejected(String),
+    /// Rejected, and the worker's last chance: it is dropped for the run (the reason says why).
+    Dropped(String),
 }
 
 /// Counters for status and metrics.
@@ -60,6 +72,10 @@ pub struct Run {
     next_task_id: u64,
     workers: HashMap<WorkerKey, WorkerSlot>,
     next_worker: WorkerKey,
+    /// Ids of workers dropped for the run, and why.
+    dropped: HashMap<String, String>,
+    /// The bundle workers must hold ("" for none); checkpoints name it.
+    bundle_sha256: String,
     pub counters: Counters,
     finished: Option<Termination>,
     best_per_generation: Vec<f64>,
@@ -72,8 +88,8 @@ pub struct Run {
 }
 
 impl Run {
-    /// A fresh run, or one resumed from `checkpoint` (the RunConfig then comes from it).
-    pub fn new(config: RunConfig, service: ServiceConfig) -> Result<Run> {
+    /// A fresh run whose workers evaluate with the bundle of hash `bundle_sha256` ("" for none).
+    pub fn new(config: RunConfig, service: ServiceConfig, bundle_sha256: &str) -> Result<Run> {
         anyhow::ensure!(
             config.episodes_per_candidate >= 1,
             "a run needs at least one episode per candidate"
@@ -86,11 +102,8 @@ impl Run {
             history::remove(path)?;
         }
         let es = Box::new(es);
-        Ok(Run::from_parts(
-            Search::Evolve { config, es },
-            service,
-            Vec::new(),
-        ))
+        let search = Search::Evolve { config, es };
+        Run::from_parts(search, service, Vec::new(), bundle_sha256)
     }
 
     /// A batch: its tasks are evaluated once, then the run is finished (nothing is checkpointed).
@@ -100,11 +113,33 @@ impl Run {
             config,
             results: None,
         };
-        Ok(Run::from_parts(search, service, Vec::new()))
+        Run::from_parts(search, service, Vec::new(), "")
     }
 
-    pub fn resume(checkpoint: Checkpoint, service: ServiceConfig) -> Result<Run> {
+    /// The run saved in `checkpoint`, which must be served with the same bundle: checked before
+    /// anything (the history) is touched.
+    pub fn resume(
+        checkpoint: Checkpoint,
+        service: ServiceConfig,
+        bundle_sha256: &str,
+    ) -> Result<Run> {
         checkpoint.run.validate().context("the checkpoint's run")?;
+        if checkpoint.bundle_sha256 != bundle_sha256 {
+            let name = |s: &str| {
+                if s.is_empty() {
+                    "no bundle".to_string()
+                } else {
+                    format!("bundle {s}")
+                }
+            };
+            bail!(
+                "the checkpoint's run {:?} was served with {}, this coordinator serves {}: \
+                 pass --bundle with the run's own bundle",
+                checkpoint.run.run_id,
+                name(&checkpoint.bundle_sha256),
+                name(bundle_sha256)
+            );
+        }
         // The history's records give the plot the mean and median of the generations before
         // the resume (the checkpoint keeps only the best).
         let mut records = Vec::new();
@@ -118,7 +153,8 @@ impl Run {
             config: checkpoint.run,
             es: Box::new(checkpoint.es),
         };
-        let mut run = Run::from_parts(search, service, checkpoint.best_per_generation);
+        let best = checkpoint.best_per_generation;
+        let mut run = Run::from_parts(search, service, best, bundle_sha256)?;
         for record in records {
             if let Some(p) = run
                 .curve
@@ -132,7 +168,12 @@ impl Run {
         Ok(run)
     }
 
-    fn from_parts(search: Search, service: ServiceConfig, best: Vec<f64>) -> Run {
+    fn from_parts(
+        search: Search,
+        service: ServiceConfig,
+        best: Vec<f64>,
+        bundle_sha256: &str,
+    ) -> Result<Run> {
         // Generation g's best is best[g - 1]; mean and median come from the history, if any.
         let curve = best
             .iter()
@@ -159,6 +200,8 @@ impl Run {
             next_task_id: 1,
             workers: HashMap::new(),
             next_worker: 1,
+            dropped: HashMap::new(),
+            bundle_sha256: bundle_sha256.to_string(),
             counters: Counters::default(),
             best_per_generation: best,
             curve,
@@ -166,23 +209,21 @@ impl Run {
             started: Instant::now(),
             evaluations_at_start,
         };
-        run.start_generation();
-        run
+        run.start_generation()?;
+        Ok(run)
     }
 
-    fn start_generation(&mut self) {
+    fn start_generation(&mut self) -> Result<()> {
         self.tasks.clear();
+        self.generation = None;
         if self.finished.is_some() {
-            self.generation = None;
-            return;
+            return Ok(());
         }
-        match self.search.next_generation() {
-            Ok(g) => self.generation = Some(g),
-            Err(t) => {
-                self.finished = Some(t);
-                self.generation = None;
-            }
+        self.generation = self.search.next_generation()?;
+        if self.generation.is_none() {
+            self.finished = Some(Termination::External(super::search::BATCH_COMPLETE.into()));
         }
+        Ok(())
     }
 
     /// An evolution's configuration (None for a batch).
@@ -209,14 +250,14 @@ impl Run {
     }
 
     /// What a joining worker is told about the run.
-    pub fn welcome(&self, bundle_sha256: &str) -> Welcome {
+    pub fn welcome(&self) -> Welcome {
         Welcome {
             protocol_version: proto::PROTOCOL_VERSION,
             run_id: self.search.run_id().to_string(),
             objective: self.search.objective().to_string(),
             dimension: self.search.dimension() as u32,
             episodes_per_candidate: self.search.episodes_per_candidate() as u32,
-            bundle_sha256: bundle_sha256.to_string(),
+            bundle_sha256: self.bundle_sha256.clone(),
             lease_seconds: self.service.lease.as_secs_f64(),
         }
     }
@@ -252,9 +293,22 @@ impl Run {
                 concurrency,
                 prefetch,
                 outstanding: HashSet::new(),
+                overdue: false,
+                rejected_in_a_row: 0,
             },
         );
         Ok(key)
+    }
+
+    /// A batch whose workers evaluate with the bundle of hash `bundle_sha256`.
+    pub fn with_bundle(mut self, bundle_sha256: &str) -> Run {
+        self.bundle_sha256 = bundle_sha256.to_string();
+        self
+    }
+
+    /// Why the worker `id` was dropped for this run, if it was.
+    pub fn dropped(&self, id: &str) -> Option<&str> {
+        self.dropped.get(id).map(String::as_str)
     }
 
     /// A worker stream ended: its leases go back to the pool.
@@ -281,7 +335,7 @@ impl Run {
         let shallowest_queue = others()
             .map(|(_, s)| s.outstanding.len().saturating_sub(s.concurrency))
             .min();
-        let Some(slot) = self.workers.get_mut(&worker) else {
+        let Some(slot) = self.workers.get_mut(&worker).filter(|s| !s.overdue) else {
             return (out, false);
         };
         let Some(generation) = self.generation.as_mut() else {
@@ -339,10 +393,19 @@ impl Run {
         let Some(g) = self.generation.as_mut() else {
             return false;
         };
-        let expired = g.expire(now);
+        let late = g.expire(now);
+        let expired = late.len();
         self.counters.leases_expired += expired as u64;
         if expired > 0 {
             tracing::warn!(expired, "leases missed their deadline; re-issuing");
+        }
+        for key in late {
+            if let Some(slot) = self.workers.get_mut(&key)
+                && !slot.overdue
+            {
+                slot.overdue = true;
+                tracing::warn!(worker = %slot.id, "worker missed a lease; no new work until it answers");
+            }
         }
         let mut nudged = false;
         while let Some((i, at)) = g.next_straggler(self.service.max_copies)
@@ -370,33 +433,94 @@ impl Run {
     /// Validates and records a result. Completing the generation triggers tell(), the history
     /// record and the checkpoint; an error there is returned (the run cannot continue safely).
     pub fn submit(&mut self, worker: WorkerKey, result: &TaskResult) -> Result<Outcome> {
-        let was_outstanding = self
-            .workers
-            .get_mut(&worker)
-            .is_some_and(|slot| slot.outstanding.remove(&result.task_id));
+        let was_outstanding = self.workers.get_mut(&worker).is_some_and(|slot| {
+            // Any answer shows the worker is alive again.
+            slot.overdue = false;
+            slot.outstanding.remove(&result.task_id)
+        });
         let outcome = self.check(worker, result, was_outstanding);
-        match &outcome {
-            Outcome::Accepted => self.counters.results_accepted += 1,
-            Outcome::Duplicate => self.counters.results_duplicate += 1,
-            Outcome::Rejected(reason) => {
-                self.counters.results_rejected += 1;
-                // Its candidate goes back to the pool now rather than at the lease's deadline.
-                if let (Some(&(_, candidate, owner)), Some(g)) =
-                    (self.tasks.get(&result.task_id), self.generation.as_mut())
-                    && owner == worker
-                {
-                    g.leases[candidate].retain(|l| l.task_id != result.task_id);
-                }
-                let worker_id = self.workers.get(&worker).map_or("?", |s| s.id.as_str());
-                tracing::warn!(worker = %worker_id, task = result.task_id, %reason, "result rejected");
+        let Outcome::Rejected(reason) = outcome else {
+            if let Some(slot) = self.workers.get_mut(&worker) {
+                slot.rejected_in_a_row = 0;
             }
-        }
-        if outcome == Outcome::Accepted
-            && self.generation.as_ref().is_some_and(|g| g.remaining == 0)
+            match outcome {
+                Outcome::Accepted => self.counters.results_accepted += 1,
+                _ => self.counters.results_duplicate += 1,
+            }
+            if outcome == Outcome::Accepted
+                && self.generation.as_ref().is_some_and(|g| g.remaining == 0)
+            {
+                self.complete_generation()?;
+            }
+            return Ok(outcome);
+        };
+        self.counters.results_rejected += 1;
+        let Some(slot) = self.workers.get_mut(&worker) else {
+            return Ok(Outcome::Rejected(reason));
+        };
+        slot.rejected_in_a_row += 1;
+        let (worker_id, in_a_row) = (slot.id.clone(), slot.rejected_in_a_row);
+        tracing::warn!(worker = %worker_id, task = result.task_id, %reason, in_a_row, "result rejected");
+        // Its candidate goes back to the pool now rather than at the lease's deadline, for
+        // another worker: never straight back to this one.
+        if let (Some(&(_, candidate, owner)), Some(g)) =
+            (self.tasks.get(&result.task_id), self.generation.as_mut())
+            && owner == worker
         {
-            self.complete_generation()?;
+            g.leases[candidate].retain(|l| l.task_id != result.task_id);
+            g.refused[candidate].push(Refusal {
+                worker,
+                worker_id: worker_id.clone(),
+                reason: reason.clone(),
+            });
+            self.settle(candidate)?;
         }
-        Ok(outcome)
+        if in_a_row < REJECTIONS_TO_DROP {
+            return Ok(Outcome::Rejected(reason));
+        }
+        let why = format!(
+            "dropped from run {}: its last {in_a_row} results were rejected (the last: {reason})",
+            self.search.run_id()
+        );
+        tracing::warn!(worker = %worker_id, reason = %why, "worker dropped");
+        self.dropped.insert(worker_id, why.clone());
+        self.leave(worker);
+        Ok(Outcome::Dropped(why))
+    }
+
+    /// A candidate that UNEVALUABLE_AFTER workers failed ends the run; one that every connected
+    /// worker failed waits for another, and the log says so once.
+    fn settle(&mut self, candidate: usize) -> Result<()> {
+        let Some(g) = self.generation.as_mut() else {
+            return Ok(());
+        };
+        if g.refusers(candidate) >= UNEVALUABLE_AFTER {
+            let reasons: Vec<String> = g.refused[candidate]
+                .iter()
+                .map(|r| format!("{}: {}", r.worker_id, r.reason))
+                .collect();
+            bail!(
+                "candidate {candidate} of generation {} could not be evaluated: {} different \
+                 workers' results were rejected ({})",
+                g.index,
+                g.refusers(candidate),
+                reasons.join("; ")
+            );
+        }
+        let everyone = self
+            .workers
+            .keys()
+            .all(|k| g.refused[candidate].iter().any(|r| r.worker == *k));
+        if everyone && !g.stranded[candidate] {
+            g.stranded[candidate] = true;
+            tracing::warn!(
+                candidate,
+                generation = g.index,
+                workers = self.workers.len(),
+                "every connected worker failed this candidate; it waits for another worker"
+            );
+        }
+        Ok(())
     }
 
     fn check(&mut self, worker: WorkerKey, result: &TaskResult, was_outstanding: bool) -> Outcome {
@@ -441,12 +565,12 @@ impl Run {
             return Outcome::Duplicate;
         }
         // The fitness is recomputed here rather than trusted, in one fixed order.
-        let fitness = result
-            .episodes
-            .iter()
-            .map(|e| e.episode_return)
-            .sum::<f64>()
-            / result.episodes.len() as f64;
+        let Some(fitness) = mean(result.episodes.iter().map(|e| e.episode_return)) else {
+            return Outcome::Rejected(format!(
+                "the mean of the {} episode returns is not a finite number",
+                result.episodes.len()
+            ));
+        };
         generation.results[candidate] = Some(CandidateResult {
             fitness,
             episodes: result.episodes.clone(),
@@ -468,7 +592,7 @@ impl Run {
         let maximize = self.search.maximize();
         let (best, mean, median, worst) = history::summarise(&fitness, maximize);
         let seconds = generation.started.elapsed().as_secs_f64();
-        self.finished = self.search.tell(generation, &fitness);
+        self.finished = self.search.tell(generation, &fitness)?;
         self.best_per_generation.push(best);
         self.curve.push(plot::Point {
             generation: self.search.generation(),
@@ -505,8 +629,7 @@ impl Run {
             self.record(&record, maximize)?;
         }
         self.last = Some(record);
-        self.start_generation();
-        Ok(())
+        self.start_generation()
     }
 
     /// An evolution's generation goes to the checkpoint, the history and the plot.
@@ -551,6 +674,7 @@ impl Run {
             config.clone(),
             (**es).clone(),
             self.best_per_generation.clone(),
+            &self.bundle_sha256,
         );
         writer.submit(path, cp)
     }
@@ -659,7 +783,153 @@ mod tests {
             },
             ..RunConfig::sphere(3)
         };
-        Run::new(config, ServiceConfig::default()).unwrap()
+        Run::new(config, ServiceConfig::default(), "").unwrap()
+    }
+
+    fn nan_result(t: &Task) -> TaskResult {
+        crate::client::constant_result(t, f64::NAN)
+    }
+
+    #[test]
+    fn returns_near_the_largest_number_are_a_fitness_not_the_end_of_the_run() {
+        // Two episodes returning 1e308 each: their sum overflows, their mean does not.
+        let config = RunConfig {
+            episodes_per_candidate: 2,
+            cma: Options {
+                population: Some(2),
+                ..Options::default()
+            },
+            ..RunConfig::sphere(3)
+        };
+        let mut r = Run::new(config, ServiceConfig::default(), "").unwrap();
+        let w = r.join("w", 2, 0).unwrap();
+        let (tasks, _) = r.next_tasks(w);
+        assert_eq!(mean([1e308, 1e308].into_iter()), Some(1e308));
+        assert_eq!(mean([1.0, 2.0].into_iter()), Some(1.5));
+        assert_eq!(
+            mean([f64::MAX, f64::MAX, -1.0].into_iter()).map(f64::is_finite),
+            Some(true)
+        );
+        let one = r.submit(w, &crate::client::constant_result(&tasks[0], 1e308));
+        assert_eq!(one.unwrap(), Outcome::Accepted);
+        let two = r.submit(w, &crate::client::constant_result(&tasks[1], -1e308));
+        assert_eq!(two.unwrap(), Outcome::Accepted);
+        assert_eq!(r.generations(), 1);
+        assert!(r.finished().is_none());
+    }
+
+    #[test]
+    fn a_rejected_candidate_goes_to_another_worker_and_a_worker_rejected_five_times_is_dropped() {
+        let mut r = run(8);
+        let bad = r.join("bad", 1, 0).unwrap();
+        let good = r.join("good", 1, 0).unwrap();
+        let (first, _) = r.next_tasks(bad);
+        assert!(matches!(
+            r.submit(bad, &nan_result(&first[0])).unwrap(),
+            Outcome::Rejected(_)
+        ));
+        // The candidate it failed goes to the other worker, not back to it.
+        let (to_bad, _) = r.next_tasks(bad);
+        assert_ne!(to_bad[0].candidate, first[0].candidate);
+        let (to_good, _) = r.next_tasks(good);
+        assert_eq!(to_good[0].candidate, first[0].candidate);
+        let mut last = to_bad;
+        for i in 2..=REJECTIONS_TO_DROP {
+            let outcome = r.submit(bad, &nan_result(&last[0])).unwrap();
+            if i < REJECTIONS_TO_DROP {
+                assert!(matches!(outcome, Outcome::Rejected(_)), "{outcome:?}");
+                last = r.next_tasks(bad).0;
+            } else {
+                let Outcome::Dropped(why) = outcome else {
+                    panic!("{outcome:?}")
+                };
+                assert!(why.contains("last 5 results were rejected"), "{why}");
+            }
+        }
+        assert_eq!(r.worker_count(), 1);
+        assert!(r.dropped("bad").is_some_and(|w| w.contains("not finite")));
+        assert!(r.dropped("good").is_none());
+    }
+
+    #[test]
+    fn a_candidate_three_workers_fail_ends_the_run_naming_it() {
+        // Candidate 0 goes to each worker in turn (the others are held elsewhere).
+        let mut r = run(4);
+        let keys: Vec<_> = ["a", "b", "c"]
+            .iter()
+            .map(|id| r.join(id, 1, 0).unwrap())
+            .collect();
+        let mut outcome = Ok(Outcome::Accepted);
+        for &w in &keys {
+            let g = r.generation.as_mut().unwrap();
+            // Everything but candidate 0 is done already, so candidate 0 is what is open.
+            for c in 1..4 {
+                g.leases[c].push(Lease {
+                    task_id: 0,
+                    worker: 0,
+                    issued: Instant::now(),
+                    deadline: Instant::now() + std::time::Duration::from_secs(60),
+                });
+            }
+            let (tasks, _) = r.next_tasks(w);
+            assert_eq!(tasks[0].candidate, 0);
+            outcome = r.submit(w, &nan_result(&tasks[0]));
+        }
+        let e = format!("{:#}", outcome.unwrap_err());
+        assert!(
+            e.contains("candidate 0 of generation 0 could not be evaluated"),
+            "{e}"
+        );
+        assert!(e.contains("a: episode 0 return is not finite"), "{e}");
+        assert!(e.contains("c: "), "{e}");
+    }
+
+    #[test]
+    fn a_worker_past_its_lease_gets_no_new_work_until_it_answers() {
+        let service = ServiceConfig {
+            lease: std::time::Duration::from_millis(1),
+            ..ServiceConfig::default()
+        };
+        let config = RunConfig {
+            cma: Options {
+                population: Some(6),
+                ..Options::default()
+            },
+            ..RunConfig::sphere(3)
+        };
+        let mut r = Run::new(config, service, "").unwrap();
+        let silent = r.join("silent", 2, 0).unwrap();
+        let (held, _) = r.next_tasks(silent);
+        assert_eq!(held.len(), 2);
+        std::thread::sleep(std::time::Duration::from_millis(5));
+        assert!(r.expire_leases(Instant::now()));
+        // Its two tasks are free again; it gets none of them, or anything else.
+        let honest = r.join("honest", 6, 0).unwrap();
+        assert_eq!(r.next_tasks(silent).0.len(), 0);
+        let (tasks, _) = r.next_tasks(honest);
+        assert_eq!(tasks.len(), 6);
+        // A late answer (a duplicate now) lets it back in.
+        let late = crate::client::constant_result(&held[0], 1.0);
+        let on_time = crate::client::constant_result(&tasks[0], 1.0);
+        assert_eq!(r.submit(honest, &on_time).unwrap(), Outcome::Accepted);
+        let _ = r.submit(silent, &late).unwrap();
+        assert!(!r.workers[&silent].overdue);
+    }
+
+    #[test]
+    fn a_start_that_overflows_the_candidates_is_refused_at_once() {
+        let config = RunConfig {
+            sigma0: 1e308,
+            ..RunConfig::sphere(10)
+        };
+        let e = Run::new(config, ServiceConfig::default(), "")
+            .err()
+            .unwrap();
+        let e = format!("{e:#}");
+        assert!(
+            e.contains("drawing generation 0") && e.contains("sigma0"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -694,7 +964,7 @@ mod tests {
             tasks,
         };
         let mut r = Run::batch(batch, ServiceConfig::default()).unwrap();
-        assert_eq!(r.welcome("").episodes_per_candidate, 3);
+        assert_eq!(r.welcome().episodes_per_candidate, 3);
         let w = r.join("w", 3, 0).unwrap();
         let (issued, _) = r.next_tasks(w);
         assert_eq!(issued.len(), 3);

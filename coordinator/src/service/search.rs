@@ -6,7 +6,7 @@
 use super::config::RunConfig;
 use super::generation::{CandidateResult, Generation, episode_seeds};
 use crate::cmaes::{CmaEs, Direction, Termination};
-use anyhow::{Result, ensure};
+use anyhow::{Context, Result, ensure};
 use proto::EpisodeStats;
 
 /// Fixed work for the workers: each task is one parameter vector and the episodes to drive it on.
@@ -151,44 +151,45 @@ impl Search {
         }
     }
 
-    /// The next generation to hand out, or why there is none.
-    pub fn next_generation(&mut self) -> Result<Generation, Termination> {
+    /// The next generation to hand out; None once a batch is done. An error (CMA-ES could not
+    /// draw a generation) ends the run.
+    pub fn next_generation(&mut self) -> Result<Option<Generation>> {
         match self {
             Search::Evolve { config, es } => {
+                let index = es.generation();
                 let candidates: Vec<Vec<f64>> = es
                     .ask()
-                    .map_err(|e| Termination::External(format!("ask failed: {e}")))?
+                    .with_context(|| format!("drawing generation {index}"))?
                     .iter()
                     .map(|theta| config.candidate(theta))
                     .collect();
-                let index = es.generation();
                 let seeds =
                     episode_seeds(config.episode_seed, index, config.episodes_per_candidate);
                 let seeds = vec![seeds; candidates.len()];
-                Ok(Generation::new(index, candidates, seeds))
+                Ok(Some(Generation::new(index, candidates, seeds)))
             }
             Search::Batch { config, results } => {
                 if results.is_some() {
-                    return Err(Termination::External(BATCH_COMPLETE.into()));
+                    return Ok(None);
                 }
                 let (candidates, seeds) = config
                     .tasks
                     .iter()
                     .map(|t| (t.parameters.clone(), t.episode_seeds.clone()))
                     .unzip();
-                Ok(Generation::new(0, candidates, seeds))
+                Ok(Some(Generation::new(0, candidates, seeds)))
             }
         }
     }
 
     /// Takes a complete generation's results: CMA-ES is told their fitness in candidate order;
-    /// a batch keeps them and is done. Returns the termination that fired, if any.
-    pub fn tell(&mut self, generation: Generation, fitness: &[f64]) -> Option<Termination> {
+    /// a batch keeps them and is done. Returns the termination that fired, if any; an error
+    /// (CMA-ES could not update) ends the run.
+    pub fn tell(&mut self, generation: Generation, fitness: &[f64]) -> Result<Option<Termination>> {
         match self {
-            Search::Evolve { es, .. } => match es.tell(fitness) {
-                Ok(t) => t,
-                Err(e) => Some(Termination::External(format!("tell failed: {e}"))),
-            },
+            Search::Evolve { es, .. } => es
+                .tell(fitness)
+                .with_context(|| format!("updating CMA-ES from generation {}", generation.index)),
             Search::Batch { results, .. } => {
                 *results = Some(
                     generation
@@ -197,7 +198,7 @@ impl Search {
                         .map(|r: Option<CandidateResult>| r.expect("all results are in").episodes)
                         .collect(),
                 );
-                Some(Termination::External(BATCH_COMPLETE.into()))
+                Ok(Some(Termination::External(BATCH_COMPLETE.into())))
             }
         }
     }

@@ -30,6 +30,8 @@ use tonic::{Request, Response, Status, Streaming};
 
 /// Bundle chunk size: well below any message limit.
 const CHUNK_BYTES: usize = 1 << 20;
+/// The longest worker_id (and worker_version) a Hello may carry.
+const MAX_ID_BYTES: usize = 128;
 /// How long a new stream may take to say Hello.
 const HELLO_TIMEOUT: Duration = Duration::from_secs(30);
 
@@ -76,6 +78,27 @@ impl EvolutionService {
     /// Checks a Hello; returns how many tasks the worker evaluates at once, and how many more
     /// it may hold queued.
     fn check_hello(&self, hello: &Hello) -> Result<(usize, usize), Status> {
+        // The id goes into every log line about the worker: short and printable.
+        let id = &hello.worker_id;
+        if id.is_empty() || id.len() > MAX_ID_BYTES || id.chars().any(char::is_control) {
+            let shown: String = id.chars().take(40).collect();
+            return Err(Status::invalid_argument(format!(
+                "worker_id must be 1 to {MAX_ID_BYTES} bytes without control characters; got \
+                 {} bytes starting {shown:?}",
+                id.len()
+            )));
+        }
+        if hello.worker_version.len() > MAX_ID_BYTES {
+            return Err(Status::invalid_argument(format!(
+                "worker_version must be at most {MAX_ID_BYTES} bytes, got {}",
+                hello.worker_version.len()
+            )));
+        }
+        if let Some(why) = self.shared.lock().dropped(id) {
+            return Err(Status::permission_denied(format!(
+                "worker {id:?} was {why}"
+            )));
+        }
         if hello.protocol_version != proto::PROTOCOL_VERSION {
             return Err(Status::failed_precondition(format!(
                 "worker {:?} speaks protocol {}, this coordinator speaks {}",
@@ -133,7 +156,7 @@ impl Evolution for EvolutionService {
             let key = run
                 .join(&hello.worker_id, concurrency, prefetch)
                 .map_err(Status::resource_exhausted)?;
-            (key, run.welcome(&hello.bundle_sha256))
+            (key, run.welcome())
         };
         tracing::info!(worker = %hello.worker_id, version = %hello.worker_version, concurrency, "worker joined");
         let (tx, rx) = mpsc::channel(concurrency + 8);
@@ -256,10 +279,17 @@ async fn serve_worker(
                     };
                     match outcome {
                         Ok(Outcome::Rejected(reason)) => {
+                            // Its candidate is free again, for the other workers.
+                            shared.bump();
                             let rejection = Rejection { task_id: result.task_id, reason };
                             if tx.send(message(Out::Rejection(rejection))).await.is_err() {
                                 return;
                             }
+                        }
+                        Ok(Outcome::Dropped(why)) => {
+                            let _ = tx.send(Err(Status::permission_denied(why))).await;
+                            shared.bump();
+                            return;
                         }
                         Ok(_) => {}
                         Err(e) => shared.fail(e),
@@ -336,14 +366,16 @@ pub struct Coordinator {
 impl Coordinator {
     /// Starts a fresh run and serves it.
     pub async fn start(run: RunConfig, config: ServiceConfig) -> Result<Coordinator> {
-        let run = Run::new(run, config.clone())?;
-        Coordinator::serve(run, config).await
+        let bundle = open_bundle(&config)?;
+        let run = Run::new(run, config.clone(), bundle_sha256(&bundle))?;
+        Coordinator::serve(run, config, bundle).await
     }
 
     /// Serves a batch: its tasks are evaluated once; [`Coordinator::wait_batch`] returns them.
     pub async fn start_batch(batch: BatchConfig, config: ServiceConfig) -> Result<Coordinator> {
-        let run = Run::batch(batch, config.clone())?;
-        Coordinator::serve(run, config).await
+        let bundle = open_bundle(&config)?;
+        let run = Run::batch(batch, config.clone())?.with_bundle(bundle_sha256(&bundle));
+        Coordinator::serve(run, config, bundle).await
     }
 
     /// Continues the run saved in `checkpoint`.
@@ -354,16 +386,14 @@ impl Coordinator {
             generation = cp.es.generation(),
             "resuming from checkpoint"
         );
-        let run = Run::resume(cp, config.clone())?;
-        Coordinator::serve(run, config).await
+        let bundle = open_bundle(&config)?;
+        let run = Run::resume(cp, config.clone(), bundle_sha256(&bundle))
+            .with_context(|| format!("resuming from {}", checkpoint.display()))?;
+        Coordinator::serve(run, config, bundle).await
     }
 
-    async fn serve(run: Run, config: ServiceConfig) -> Result<Coordinator> {
+    async fn serve(run: Run, config: ServiceConfig, bundle: Option<Bundle>) -> Result<Coordinator> {
         config.create_output_folders()?;
-        let bundle = match &config.bundle {
-            Some(path) => Some(Bundle::open(path)?),
-            None => None,
-        };
         if let Some(b) = &bundle {
             tracing::info!(sha256 = %b.sha256, bytes = b.total_bytes, files = b.files.len(), "serving model bundle");
         }
@@ -535,6 +565,14 @@ impl Coordinator {
         served.context("server task")?.context("serving gRPC")?;
         Ok(self.shared)
     }
+}
+
+fn open_bundle(config: &ServiceConfig) -> Result<Option<Bundle>> {
+    config.bundle.as_deref().map(Bundle::open).transpose()
+}
+
+fn bundle_sha256(bundle: &Option<Bundle>) -> &str {
+    bundle.as_ref().map_or("", |b| b.sha256.as_str())
 }
 
 /// How an evolution ended.
