@@ -218,12 +218,42 @@ async fn wrong_token_or_bundle_is_refused_and_the_bundle_can_be_fetched() {
     let fetched = client::fetch_bundle(&w.connect, &dir.join("fetched"))
         .await
         .unwrap();
-    assert_eq!(fetched, bundle::hash_path(&dir.join("bundle")).unwrap());
     assert_eq!(
-        std::fs::read(dir.join("fetched/vae.bin")).unwrap().len(),
+        fetched.sha256,
+        bundle::hash_path(&dir.join("bundle")).unwrap()
+    );
+    assert_eq!(fetched.dir, dir.join("fetched").join(&fetched.sha256));
+    assert_eq!(
+        std::fs::read(fetched.dir.join("vae.bin")).unwrap().len(),
         3 << 20
     );
-    w.bundle_sha256 = fetched;
+    assert_eq!(bundle::hash_path(&fetched.dir).unwrap(), fetched.sha256);
+    // Workers that share a cache, all at once (the README's recipe raced: one died with "No
+    // such file or directory", or left a part file that changed the bundle's hash): each gets
+    // the bundle, and the cache holds it once, with nothing else beside it.
+    let cache = dir.join("shared-cache");
+    let together: Vec<_> = (0..4)
+        .map(|_| {
+            let (connect, cache) = (w.connect.clone(), cache.clone());
+            tokio::spawn(async move { client::fetch_bundle(&connect, &cache).await })
+        })
+        .collect();
+    for f in together {
+        assert_eq!(
+            f.await.unwrap().unwrap(),
+            fetched_in(&cache, &fetched.sha256)
+        );
+    }
+    let names: Vec<_> = std::fs::read_dir(&cache)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert_eq!(names, vec![fetched.sha256.clone()]);
+    assert_eq!(
+        bundle::hash_path(&cache.join(&fetched.sha256)).unwrap(),
+        fetched.sha256
+    );
+    w.bundle_sha256 = fetched.sha256;
     let report = run_worker(w.clone(), evaluator).await.unwrap();
     assert_eq!(report.finish_reason, "max_generations");
     assert!(client::status(&w.connect).await.unwrap().finished);
@@ -305,6 +335,13 @@ async fn malformed_results_are_rejected_and_the_run_completes() {
     let summary = c.wait().await.unwrap();
     join_all(workers).await;
     assert!(state_bytes(&summary.state) == expected);
+}
+
+fn fetched_in(cache: &std::path::Path, sha256: &str) -> client::FetchedBundle {
+    client::FetchedBundle {
+        sha256: sha256.to_string(),
+        dir: cache.join(sha256),
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

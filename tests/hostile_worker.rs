@@ -6,7 +6,10 @@
 //! - `huge`: answers its first task with finite returns of 1e308 (their sum overflows), and
 //!   the others with the sphere's value, as an honest worker would;
 //! - `silent`: opens `--streams` streams that say Hello, take tasks and never read or answer;
-//! - `long-id`: says Hello with a 15 MB worker id.
+//! - `long-id`: says Hello with a 15 MB worker id;
+//! - `away`: answers honestly (the sphere) until it gets a task of generation `--leave-at`,
+//!   then drops its connection, stays away `--away-seconds` and comes back under the same id,
+//!   expecting to hear that the run finished meanwhile.
 //!
 //! Usage: `hostile-worker --connect URL --mode MODE [--streams N]`, the token in
 //! COORDINATOR_TOKEN. It prints what the coordinator answered, one line per event.
@@ -57,17 +60,23 @@ async fn open(
     Ok((tx, inbound))
 }
 
-/// Answers each task at once, every episode returning `value(task number, parameters)`.
+/// Answers each task at once, every episode returning `value(task number, parameters)`, until
+/// the run finishes or (Ok(false)) a task of generation `leave_at` arrives.
 async fn answer(
     options: &ConnectOptions,
     id: &str,
     value: impl Fn(usize, &[f64]) -> f64,
-) -> Result<()> {
+    leave_at: Option<u64>,
+) -> Result<bool> {
     let (tx, mut inbound) = open(options, hello(id.into(), 1, 0)).await?;
     let mut answered = 0;
     loop {
         match inbound.message().await {
             Ok(Some(m)) => match m.kind {
+                Some(In::Task(task)) if leave_at.is_some_and(|g| task.generation >= g) => {
+                    println!("leaving at generation {}", task.generation);
+                    return Ok(false);
+                }
                 Some(In::Task(task)) => {
                     let result = constant_result(&task, value(answered, &task.parameters));
                     answered += 1;
@@ -79,7 +88,7 @@ async fn answer(
                 Some(In::Rejection(r)) => println!("rejected: {}", r.reason),
                 Some(In::Finished(f)) => {
                     println!("finished: {}", f.reason);
-                    return Ok(());
+                    return Ok(true);
                 }
                 _ => {}
             },
@@ -99,10 +108,10 @@ async fn main() -> Result<()> {
     match mode.as_str() {
         "nan" => {
             let nan = |_: usize, _: &[f64]| f64::NAN;
-            if let Err(e) = answer(&options, "hostile-nan", nan).await {
+            if let Err(e) = answer(&options, "hostile-nan", nan, None).await {
                 println!("{e:#}");
                 // Back under the same id: a dropped worker must stay out.
-                if let Err(e) = answer(&options, "hostile-nan", nan).await {
+                if let Err(e) = answer(&options, "hostile-nan", nan, None).await {
                     println!("again: {e:#}");
                 }
             }
@@ -112,7 +121,19 @@ async fn main() -> Result<()> {
                 0 => 1e308,
                 _ => coordinator::Objective::Sphere.evaluate(x),
             };
-            answer(&options, "hostile-huge", huge).await?;
+            answer(&options, "hostile-huge", huge, None).await?;
+        }
+        "away" => {
+            let sphere = |_: usize, x: &[f64]| coordinator::Objective::Sphere.evaluate(x);
+            let leave_at = flag(&args, "--leave-at").context("--leave-at")?.parse()?;
+            let away: f64 = flag(&args, "--away-seconds").map_or(Ok(3.0), |s| s.parse())?;
+            if !answer(&options, "away", sphere, Some(leave_at)).await? {
+                tokio::time::sleep(std::time::Duration::from_secs_f64(away)).await;
+                // Back: the run is over by now, and the coordinator must still say so.
+                if !answer(&options, "away", sphere, None).await? {
+                    bail!("came back to a run that is still going");
+                }
+            }
         }
         "silent" => {
             let n: usize = flag(&args, "--streams").map_or(Ok(1), |s| s.parse())?;

@@ -36,6 +36,8 @@ pub fn service_config() -> ServiceConfig {
     ServiceConfig {
         listen: "127.0.0.1:0".parse().unwrap(),
         lease: Duration::from_secs(5),
+        // The tests' workers that leave early do not come back.
+        return_linger: Duration::from_secs(1),
         ..ServiceConfig::default()
     }
 }

@@ -269,14 +269,17 @@ impl Cluster {
 
     /// Starts `hostile-worker --mode MODE` (see tests/hostile_worker.rs) with the run's token.
     fn start_hostile(&mut self, mode: &str, streams: usize) -> usize {
-        let args = [
+        self.start_hostile_with(mode, &["--streams", &streams.to_string()])
+    }
+
+    fn start_hostile_with(&mut self, mode: &str, extra: &[&str]) -> usize {
+        let mut args = vec![
             "--connect".to_string(),
             self.url(),
             "--mode".into(),
             mode.into(),
-            "--streams".into(),
-            streams.to_string(),
         ];
+        args.extend(extra.iter().map(|s| s.to_string()));
         let program = PathBuf::from(env!("CARGO_BIN_EXE_hostile-worker"));
         self.spawn_program(&program, &format!("hostile-{mode}"), &args, Some(TOKEN))
     }
@@ -882,4 +885,77 @@ fn returns_whose_sum_overflows_do_not_end_the_run() {
     assert!(c.procs[huge].wait_for(Duration::from_secs(10)).is_some());
     assert!(log.contains("finished: max_generations"), "{log}");
     println!("huge_returns: {}", log.lines().next().unwrap_or(""));
+}
+
+#[test]
+fn a_worker_away_when_the_run_finishes_still_hears_it() {
+    let _serial = serial();
+    let spec = RunSpec::STANDARD;
+    reference(spec);
+    let (mut c, coord) = Cluster::with_coordinator("away", spec);
+    // It drops its connection two generations before the end and comes back 4 s later, after
+    // the others have finished the run: the coordinator waits for it (it took part) rather
+    // than leave it retrying a coordinator that is gone (worker_missed_run_finished).
+    let leave_at = (spec.generations - 2).to_string();
+    let away = c.start_hostile_with("away", &["--leave-at", &leave_at, "--away-seconds", "4"]);
+    let honest = c.start_worker(spec);
+    c.finish_run(coord, Duration::from_secs(90), [honest]);
+    let exit = c.procs[away].wait_for(Duration::from_secs(10));
+    let log = c.procs[away].log_text();
+    assert!(exit.is_some_and(|s| s.success()), "{log}");
+    assert!(
+        log.contains("leaving at generation") && log.contains("finished: max_generations"),
+        "{log}"
+    );
+    assert!(assert_identical(&c, spec, "away"));
+}
+
+#[test]
+fn a_worker_that_cannot_serve_the_run_says_why_to_the_coordinator() {
+    let _serial = serial();
+    let mut c = Cluster::new("cannot-serve");
+    let args: Vec<String> = [
+        "serve",
+        "--objective",
+        "spheer",
+        "--dimension",
+        "4",
+        "--max-generations",
+        "3",
+        "--listen",
+        &format!("127.0.0.1:{}", c.port),
+    ]
+    .map(String::from)
+    .to_vec();
+    let coord = c.spawn("coordinator", &args, Some(TOKEN));
+    c.wait_status(Duration::from_secs(20), "the coordinator", |_| true);
+    let spec = RunSpec::STANDARD;
+    let worker = c.start_worker(spec);
+    let exit = c.procs[worker].wait_for(Duration::from_secs(20));
+    assert!(exit.is_some_and(|s| !s.success()));
+    // The coordinator's own log says which worker stopped and why, and that nobody is left.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let log = loop {
+        let log = c.procs[coord].log_text();
+        if log.contains("no connected worker can serve this run") || Instant::now() > deadline {
+            break log;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(
+        log.contains("worker stopped: it cannot serve this run"),
+        "{log}"
+    );
+    assert!(log.contains("unknown objective"), "{log}");
+    assert!(
+        log.contains("no connected worker can serve this run"),
+        "{log}"
+    );
+    println!(
+        "cannot_serve: {}",
+        log.lines()
+            .rev()
+            .find(|l| l.contains("no connected"))
+            .unwrap_or("")
+    );
 }

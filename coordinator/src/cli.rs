@@ -223,7 +223,8 @@ pub struct WorkerArgs {
     /// Defaults to host name and process id.
     #[arg(long)]
     pub worker_id: Option<String>,
-    /// Fetch the run's model bundle into this folder first and announce its hash.
+    /// Fetch the run's model bundle into this cache folder first (as DIR/<sha256>) and announce
+    /// its hash.
     #[arg(long)]
     pub fetch_bundle: Option<PathBuf>,
     /// Extra seconds per evaluation, to simulate a costlier objective.
@@ -548,8 +549,9 @@ async fn worker(a: WorkerArgs) -> Result<()> {
     // An operator's worker waits out coordinator restarts.
     options.max_attempts = None;
     if let Some(dir) = &a.fetch_bundle {
-        options.bundle_sha256 = client::fetch_bundle(&connect, dir).await?;
-        tracing::info!(sha256 = %options.bundle_sha256, dir = %dir.display(), "bundle fetched");
+        let fetched = client::fetch_bundle(&connect, dir).await?;
+        tracing::info!(sha256 = %fetched.sha256, dir = %fetched.dir.display(), "bundle fetched");
+        options.bundle_sha256 = fetched.sha256;
     }
     if !(a.delay_seconds >= 0.0 && a.delay_seconds <= 3600.0) {
         bail!(

@@ -24,7 +24,7 @@
 //! let connect = ConnectOptions::new("http://127.0.0.1:50051");
 //! let mut options = WorkerOptions::new(connect.clone(), "worker-1");
 //! options.concurrency = 2;
-//! options.bundle_sha256 = fetch_bundle(&connect, std::path::Path::new("bundle")).await?;
+//! options.bundle_sha256 = fetch_bundle(&connect, std::path::Path::new("bundle")).await?.sha256;
 //! let report = run_worker(options, Arc::new(Constant)).await?;
 //! println!("{} tasks, run ended by {}", report.tasks_done, report.finish_reason);
 //! # Ok(()) }
@@ -115,13 +115,22 @@ impl Interceptor for TokenInterceptor {
 /// A connected gRPC client of the evolution service.
 pub type Client = EvolutionClient<InterceptedService<Channel, TokenInterceptor>>;
 
-/// Opens a connection.
-pub async fn connect(options: &ConnectOptions) -> Result<Client> {
+/// Where and how to connect, checked without connecting: the URL, the TLS files and the token.
+/// Its errors never heal, so a worker reports them at once instead of retrying.
+fn endpoint(options: &ConnectOptions) -> Result<(Endpoint, TokenInterceptor)> {
     let mut endpoint = Endpoint::from_shared(options.url.clone())
         .with_context(|| format!("invalid coordinator URL {:?}", options.url))?
         .connect_timeout(Duration::from_secs(10))
         .tcp_nodelay(true)
         .http2_keep_alive_interval(Duration::from_secs(20));
+    let uri = endpoint.uri();
+    if uri.host().is_none() || !matches!(uri.scheme_str(), Some("http" | "https")) {
+        bail!(
+            "invalid coordinator URL {:?}: it needs http:// or https:// and a host, as in \
+             http://HOST:PORT",
+            options.url
+        );
+    }
     if let Some(tls) = &options.tls {
         let ca = std::fs::read(&tls.ca_pem)
             .with_context(|| format!("reading CA certificate {}", tls.ca_pem.display()))?;
@@ -131,10 +140,6 @@ pub async fn connect(options: &ConnectOptions) -> Result<Client> {
         }
         endpoint = endpoint.tls_config(config).context("configuring TLS")?;
     }
-    let channel = endpoint
-        .connect()
-        .await
-        .with_context(|| format!("connecting to coordinator at {}", options.url))?;
     let token = match &options.token {
         Some(t) => Some(
             format!("Bearer {t}")
@@ -143,11 +148,19 @@ pub async fn connect(options: &ConnectOptions) -> Result<Client> {
         ),
         None => None,
     };
-    Ok(
-        EvolutionClient::with_interceptor(channel, TokenInterceptor(token))
-            .max_decoding_message_size(options.max_message_bytes)
-            .max_encoding_message_size(options.max_message_bytes),
-    )
+    Ok((endpoint, TokenInterceptor(token)))
+}
+
+/// Opens a connection.
+pub async fn connect(options: &ConnectOptions) -> Result<Client> {
+    let (endpoint, token) = endpoint(options)?;
+    let channel = endpoint
+        .connect()
+        .await
+        .with_context(|| format!("connecting to coordinator at {}", options.url))?;
+    Ok(EvolutionClient::with_interceptor(channel, token)
+        .max_decoding_message_size(options.max_message_bytes)
+        .max_encoding_message_size(options.max_message_bytes))
 }
 
 /// The coordinator's Status RPC.
@@ -160,34 +173,91 @@ pub async fn status(options: &ConnectOptions) -> Result<StatusReply> {
     Ok(reply.into_inner())
 }
 
-/// Downloads the run's model bundle into folder `dest` (created if needed) and checks its
-/// SHA-256 against the coordinator's; returns that hash, which is what the worker then
-/// announces in Hello. Files are written under a temporary name and renamed once all check out.
-pub async fn fetch_bundle(options: &ConnectOptions, dest: &Path) -> Result<String> {
+/// A bundle in a worker's cache: its hash and the folder that holds its files.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FetchedBundle {
+    pub sha256: String,
+    /// `cache/<sha256>`.
+    pub dir: PathBuf,
+}
+
+/// Downloads the run's model bundle into `cache/<its SHA-256>` (the cache folder is created if
+/// needed), checks the hash against the coordinator's, and returns it with the folder; the hash
+/// is what the worker then announces in Hello. A bundle already in the cache is not fetched
+/// again. Safe for workers that share a cache: each writes into a folder of its own, which is
+/// renamed into place only once every file checks out, so a bundle's folder is complete or
+/// absent, never half written, and holds no temporary files.
+pub async fn fetch_bundle(options: &ConnectOptions, cache: &Path) -> Result<FetchedBundle> {
     let mut client = connect(options).await?;
     let mut stream = client
         .fetch_bundle(BundleRequest {})
         .await
         .map_err(|s| anyhow!("fetching the bundle from {}: {}", options.url, s.message()))?
         .into_inner();
-    tokio::fs::create_dir_all(dest)
-        .await
-        .with_context(|| format!("creating {}", dest.display()))?;
-    // (name, expected size, hasher, file, written)
-    let mut files: Vec<(String, u64, Sha256, tokio::fs::File, u64)> = Vec::new();
-    let mut announced = None;
-    while let Some(chunk) = stream
+    let broke = |s: Status| anyhow!("bundle stream broke: {}", s.message());
+    let first = stream
         .message()
         .await
-        .map_err(|s| anyhow!("bundle stream broke: {}", s.message()))?
-    {
-        announced.get_or_insert_with(|| chunk.sha256.clone());
+        .map_err(broke)?
+        .context("the coordinator sent an empty bundle")?;
+    let announced = first.sha256.clone();
+    if announced.len() != 64 || !announced.bytes().all(|b| b.is_ascii_hexdigit()) {
+        bail!("the coordinator announced bundle hash {announced:?}, not a SHA-256");
+    }
+    let dir = cache.join(&announced);
+    if dir.is_dir() {
+        return Ok(FetchedBundle {
+            sha256: announced,
+            dir,
+        });
+    }
+    tokio::fs::create_dir_all(cache)
+        .await
+        .with_context(|| format!("creating {}", cache.display()))?;
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.subsec_nanos());
+    let part = cache.join(format!(".fetch-{}-{nanos}", std::process::id()));
+    let fetched = receive_bundle(first, &mut stream, &part).await;
+    let outcome = match fetched {
+        Ok(sha) if sha != announced => Err(anyhow!(
+            "bundle hash mismatch: received data hashes to {sha}, coordinator announced {announced}"
+        )),
+        Ok(_) => match tokio::fs::rename(&part, &dir).await {
+            Ok(()) => Ok(()),
+            // Another worker put the same bundle in place first.
+            Err(_) if dir.is_dir() => Ok(()),
+            Err(e) => Err(anyhow!(e).context(format!("moving the bundle into {}", dir.display()))),
+        },
+        Err(e) => Err(e),
+    };
+    let _ = tokio::fs::remove_dir_all(&part).await;
+    outcome.map(|()| FetchedBundle {
+        sha256: announced,
+        dir,
+    })
+}
+
+/// Writes the bundle's chunks, `first` and the rest of `stream`, into folder `into`; returns
+/// the hash of what was received.
+async fn receive_bundle(
+    first: proto::BundleChunk,
+    stream: &mut tonic::Streaming<proto::BundleChunk>,
+    into: &Path,
+) -> Result<String> {
+    tokio::fs::create_dir_all(into)
+        .await
+        .with_context(|| format!("creating {}", into.display()))?;
+    // (name, expected size, hasher, file, written)
+    let mut files: Vec<(String, u64, Sha256, tokio::fs::File, u64)> = Vec::new();
+    let mut next = Some(first);
+    while let Some(chunk) = next {
         let name = safe_name(&chunk.file_name)?.to_string();
         if files.last().is_none_or(|f| f.0 != name) {
-            let tmp = dest.join(format!(".{name}.part"));
-            let file = tokio::fs::File::create(&tmp)
+            let path = into.join(&name);
+            let file = tokio::fs::File::create(&path)
                 .await
-                .with_context(|| format!("creating {}", tmp.display()))?;
+                .with_context(|| format!("creating {}", path.display()))?;
             files.push((name.clone(), chunk.file_bytes, Sha256::new(), file, 0));
         }
         let entry = files.last_mut().expect("pushed above");
@@ -200,8 +270,11 @@ pub async fn fetch_bundle(options: &ConnectOptions, dest: &Path) -> Result<Strin
         entry.2.update(&chunk.data);
         entry.3.write_all(&chunk.data).await?;
         entry.4 += chunk.data.len() as u64;
+        next = stream
+            .message()
+            .await
+            .map_err(|s| anyhow!("bundle stream broke: {}", s.message()))?;
     }
-    let announced = announced.context("the coordinator sent an empty bundle")?;
     let mut manifest = Vec::new();
     for (name, expected, hasher, file, written) in files {
         file.sync_all().await?;
@@ -210,16 +283,7 @@ pub async fn fetch_bundle(options: &ConnectOptions, dest: &Path) -> Result<Strin
         }
         manifest.push((name, written, hex::encode(hasher.finalize())));
     }
-    let sha = manifest_sha256(&manifest);
-    if sha != announced {
-        bail!(
-            "bundle hash mismatch: received data hashes to {sha}, coordinator announced {announced}"
-        );
-    }
-    for (name, ..) in &manifest {
-        tokio::fs::rename(dest.join(format!(".{name}.part")), dest.join(name)).await?;
-    }
-    Ok(sha)
+    Ok(manifest_sha256(&manifest))
 }
 
 /// How a worker connects and behaves.
@@ -273,6 +337,10 @@ enum SessionEnd {
     Transient(anyhow::Error),
 }
 
+/// Tries before a worker gives up on a host name that does not resolve (about a minute with
+/// the default backoff).
+pub const UNRESOLVED_ATTEMPTS: u32 = 8;
+
 /// Codes that mean "you will never be let in" rather than "try again".
 fn is_permanent(code: Code) -> bool {
     matches!(
@@ -292,8 +360,10 @@ pub async fn run_worker(
     options: WorkerOptions,
     evaluator: Arc<dyn Evaluator>,
 ) -> Result<WorkerReport> {
+    endpoint(&options.connect).with_context(|| format!("worker {}", options.worker_id))?;
     let mut report = WorkerReport::default();
     let mut failures = 0u32;
+    let mut unresolved = 0u32;
     let mut backoff = options.backoff_initial;
     loop {
         let mut welcomed = false;
@@ -305,9 +375,23 @@ pub async fn run_worker(
             SessionEnd::Transient(e) => {
                 if welcomed {
                     failures = 0;
+                    unresolved = 0;
                     backoff = options.backoff_initial;
                 }
                 failures += 1;
+                // A host name that does not resolve is a typo far more often than a coordinator
+                // still being created: a few tries, not forever.
+                let dns = format!("{e:#}");
+                if dns.contains("dns error") || dns.contains("failed to lookup address") {
+                    unresolved += 1;
+                }
+                if unresolved >= UNRESOLVED_ATTEMPTS {
+                    return Err(e.context(format!(
+                        "worker {}: the coordinator's host in {} does not resolve ({unresolved} \
+                         tries)",
+                        options.worker_id, options.connect.url
+                    )));
+                }
                 if options.max_attempts.is_some_and(|m| failures >= m) {
                     return Err(e.context(format!(
                         "worker {} gave up after {failures} failed attempts",
@@ -379,12 +463,13 @@ async fn session(
         }
     };
     *welcomed = true;
-    evaluator.prepare(&welcome).with_context(|| {
-        format!(
+    if let Err(e) = evaluator.prepare(&welcome) {
+        let e = e.context(format!(
             "worker {} cannot serve run {:?}",
             options.worker_id, welcome.run_id
-        )
-    })?;
+        ));
+        return Err(report_failure(out_tx, inbound, e).await);
+    }
     let welcome = Arc::new(welcome);
     // `concurrency` evaluation threads share one task queue. A thread that finishes a task
     // takes the next queued (prefetched) one at once, without a round trip through this async
@@ -445,7 +530,10 @@ async fn session(
                 Err(s) => return Ok(SessionEnd::Transient(anyhow!("work stream: {}", s.message()))),
             },
             Some(done) = result_rx.recv() => {
-                let result = done?;
+                let result = match done {
+                    Ok(r) => r,
+                    Err(e) => return Err(report_failure(out_tx, inbound, e).await),
+                };
                 report.tasks_done += 1;
                 if out_tx.send(WorkerMessage { kind: Some(Out::Result(result)) }).await.is_err() {
                     return Ok(SessionEnd::Transient(anyhow!("outbound stream closed")));
@@ -453,6 +541,31 @@ async fn session(
             }
         }
     }
+}
+
+/// Tells the coordinator why this worker stops (so that its log says it, not only the
+/// worker's), waits briefly for it to close the stream, and hands the error back.
+async fn report_failure(
+    out: mpsc::Sender<WorkerMessage>,
+    mut inbound: tonic::Streaming<proto::CoordinatorMessage>,
+    error: anyhow::Error,
+) -> anyhow::Error {
+    let failure = proto::WorkerFailure {
+        reason: format!("{error:#}"),
+    };
+    let sent = out
+        .send(WorkerMessage {
+            kind: Some(Out::Failure(failure)),
+        })
+        .await;
+    drop(out);
+    if sent.is_ok() {
+        let _ = tokio::time::timeout(Duration::from_secs(2), async {
+            while let Ok(Some(_)) = inbound.message().await {}
+        })
+        .await;
+    }
+    error
 }
 
 fn evaluate(evaluator: &dyn Evaluator, run: &Welcome, task: Task) -> Result<TaskResult> {

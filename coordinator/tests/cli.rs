@@ -269,6 +269,34 @@ fn bad_input_gives_a_clear_error() {
             "{flags:?}: {err}"
         );
     }
+    // A worker whose settings cannot work exits at once with the reason (it used to retry
+    // every 10 s forever); an unknown host gets a few tries, not endless ones.
+    for (flags, says) in [
+        (vec!["--connect", "not-a-url"], "invalid coordinator URL"),
+        (
+            vec![
+                "--connect",
+                "https://127.0.0.1:1",
+                "--tls-ca",
+                "/nope/ca.pem",
+            ],
+            "reading CA certificate /nope/ca.pem",
+        ),
+        (
+            vec!["--connect", "http://no-such-host.invalid:50051"],
+            "does not resolve",
+        ),
+    ] {
+        let mut args = vec!["worker"];
+        args.extend_from_slice(&flags);
+        let start = Instant::now();
+        let out = coordinator(&args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{flags:?}");
+        assert!(err.contains(says), "{flags:?}: {err}");
+        assert!(start.elapsed() < Duration::from_secs(90), "{flags:?}");
+    }
+
     // A token variable that is set but empty is a mistake, not a wish to run open.
     let out = coordinator(&["serve", "--objective", "sphere", "--dimension", "3"])
         .env("COORDINATOR_TOKEN", "")

@@ -157,6 +157,9 @@ pub struct ServiceConfig {
     pub max_copies: usize,
     pub max_workers: usize,
     pub max_message_bytes: usize,
+    /// How long a finished run waits for a worker that left without hearing that it finished
+    /// (it is reconnecting): the longest reconnect backoff (10 s) plus a connect timeout (10 s).
+    pub return_linger: Duration,
 }
 
 impl ServiceConfig {
@@ -195,6 +198,7 @@ impl Default for ServiceConfig {
             max_copies: 2,
             max_workers: 1024,
             max_message_bytes: 16 * 1024 * 1024,
+            return_linger: Duration::from_secs(21),
         }
     }
 }

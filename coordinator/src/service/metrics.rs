@@ -27,6 +27,7 @@ struct Metrics {
     results_rejected: Counter,
     results_duplicate: Counter,
     leases_expired: Counter,
+    workers_failed: Counter,
     workers: Gauge,
     in_flight: Gauge,
     best: FGauge,
@@ -49,6 +50,7 @@ impl Metrics {
             results_rejected: Counter::default(),
             results_duplicate: Counter::default(),
             leases_expired: Counter::default(),
+            workers_failed: Counter::default(),
             workers: Gauge::default(),
             in_flight: Gauge::default(),
             best: FGauge::default(),
@@ -90,6 +92,11 @@ impl Metrics {
             "leases_expired",
             "Leases that missed their deadline",
             m.leases_expired.clone(),
+        );
+        registry.register(
+            "workers_failed",
+            "Workers that stopped on an error of their own (WorkerFailure)",
+            m.workers_failed.clone(),
         );
         registry.register("workers", "Worker streams connected", m.workers.clone());
         registry.register(
@@ -143,6 +150,7 @@ impl Metrics {
         set_counter(&self.results_rejected, counters.results_rejected);
         set_counter(&self.results_duplicate, counters.results_duplicate);
         set_counter(&self.leases_expired, counters.leases_expired);
+        set_counter(&self.workers_failed, counters.workers_failed);
         self.workers.set(status.workers_connected as i64);
         self.in_flight.set(status.tasks_in_flight as i64);
         self.best.set(status.best_fitness);

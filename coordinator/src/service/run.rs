@@ -61,6 +61,8 @@ pub struct Counters {
     pub results_duplicate: u64,
     pub results_rejected: u64,
     pub leases_expired: u64,
+    /// Workers that stopped with a WorkerFailure.
+    pub workers_failed: u64,
 }
 
 pub struct Run {
@@ -74,6 +76,12 @@ pub struct Run {
     next_worker: WorkerKey,
     /// Ids of workers dropped for the run, and why.
     dropped: HashMap<String, String>,
+    /// Every worker id that joined, and whether it was told that the run finished.
+    told: HashMap<String, bool>,
+    /// When each worker id that left without being told left (until it comes back).
+    left_at: HashMap<String, Instant>,
+    /// Workers that stopped on an error of their own, and why (the last few).
+    failures: Vec<(String, String)>,
     /// The bundle workers must hold ("" for none); checkpoints name it.
     bundle_sha256: String,
     pub counters: Counters,
@@ -201,6 +209,9 @@ impl Run {
             workers: HashMap::new(),
             next_worker: 1,
             dropped: HashMap::new(),
+            told: HashMap::new(),
+            left_at: HashMap::new(),
+            failures: Vec::new(),
             bundle_sha256: bundle_sha256.to_string(),
             counters: Counters::default(),
             best_per_generation: best,
@@ -286,6 +297,8 @@ impl Run {
         }
         let key = self.next_worker;
         self.next_worker += 1;
+        self.told.insert(id.to_string(), false);
+        self.left_at.remove(id);
         self.workers.insert(
             key,
             WorkerSlot {
@@ -306,6 +319,53 @@ impl Run {
         self
     }
 
+    /// The stream `worker` was sent RunFinished.
+    pub fn told_finished(&mut self, worker: WorkerKey) {
+        if let Some(slot) = self.workers.get(&worker) {
+            self.told.insert(slot.id.clone(), true);
+        }
+    }
+
+    /// Workers that took part, left less than `within` ago without being told that the run
+    /// finished, and have not come back (not those dropped, or stopped by an error of their
+    /// own): a live one is reconnecting. One that left longer ago is gone.
+    pub fn workers_away(&self, within: std::time::Duration) -> usize {
+        let connected: HashSet<&str> = self.workers.values().map(|s| s.id.as_str()).collect();
+        self.left_at
+            .iter()
+            .filter(|(id, at)| {
+                at.elapsed() < within
+                    && self.told.get(*id) == Some(&false)
+                    && !connected.contains(id.as_str())
+                    && !self.dropped.contains_key(*id)
+                    && !self.failures.iter().any(|(f, _)| f == *id)
+            })
+            .count()
+    }
+
+    /// A worker stopped on an error that would recur (its WorkerFailure): logged, and, when no
+    /// worker is left connected, said so.
+    pub fn worker_failed(&mut self, worker: WorkerKey, reason: &str) {
+        let id = self
+            .workers
+            .get(&worker)
+            .map_or("?".to_string(), |s| s.id.clone());
+        let reason: String = reason.chars().take(2000).collect();
+        tracing::error!(worker = %id, %reason, "worker stopped: it cannot serve this run");
+        self.counters.workers_failed += 1;
+        self.failures.push((id.clone(), reason.clone()));
+        if self.failures.len() > 16 {
+            self.failures.remove(0);
+        }
+        self.leave(worker);
+        if self.workers.is_empty() && self.finished.is_none() {
+            tracing::error!(
+                last_failure = %format!("{id}: {reason}"),
+                "no connected worker can serve this run; it waits for one that can"
+            );
+        }
+    }
+
     /// Why the worker `id` was dropped for this run, if it was.
     pub fn dropped(&self, id: &str) -> Option<&str> {
         self.dropped.get(id).map(String::as_str)
@@ -314,6 +374,9 @@ impl Run {
     /// A worker stream ended: its leases go back to the pool.
     pub fn leave(&mut self, worker: WorkerKey) {
         if let Some(slot) = self.workers.remove(&worker) {
+            if self.told.get(&slot.id) == Some(&false) {
+                self.left_at.insert(slot.id.clone(), Instant::now());
+            }
             let released = self
                 .generation
                 .as_mut()

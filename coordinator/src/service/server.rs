@@ -45,6 +45,7 @@ pub(crate) struct Shared {
     bundle: Option<Bundle>,
     /// A failure that stopped the run (e.g. a checkpoint that could not be written).
     fatal: Mutex<Option<String>>,
+    return_linger: Duration,
 }
 
 impl Shared {
@@ -259,12 +260,15 @@ async fn serve_worker(
         }
         if let Some(t) = finished {
             let generations = shared.lock().generations();
-            let _ = tx
+            let sent = tx
                 .send(message(Out::Finished(RunFinished {
                     generations,
                     reason: t.name().to_string(),
                 })))
                 .await;
+            if sent.is_ok() {
+                shared.lock().told_finished(key);
+            }
             return;
         }
         tokio::select! {
@@ -297,6 +301,10 @@ async fn serve_worker(
                     if advanced {
                         shared.bump();
                     }
+                }
+                Ok(Some(WorkerMessage { kind: Some(In::Failure(f)) })) => {
+                    shared.lock().worker_failed(key, &f.reason);
+                    return;
                 }
                 Ok(Some(_)) => {
                     let _ = tx.send(Err(Status::invalid_argument("only results may follow Hello"))).await;
@@ -407,6 +415,7 @@ impl Coordinator {
             stopping: watch::channel(false).0,
             bundle,
             fatal: Mutex::new(None),
+            return_linger: config.return_linger,
         });
 
         let (health, health_service) = tonic_health::server::health_reporter();
@@ -497,13 +506,13 @@ impl Coordinator {
     /// Waits for the run to finish, then stops serving.
     pub async fn wait(self) -> Result<RunSummary> {
         self.finished().await;
-        summary(&*self.close().await?)
+        summary(&*self.close(true).await?)
     }
 
     /// Waits for a batch to finish, then stops serving; every task's episodes, in task order.
     pub async fn wait_batch(self) -> Result<Vec<Vec<EpisodeStats>>> {
         self.finished().await;
-        let shared = self.close().await?;
+        let shared = self.close(true).await?;
         let run = shared.lock();
         match run.batch_results() {
             Some(r) => Ok(r.to_vec()),
@@ -527,26 +536,36 @@ impl Coordinator {
             }
         }
         self.shared.bump();
-        summary(&*self.close().await?)
+        summary(&*self.close(false).await?)
     }
 
     /// Stops serving once every stream has been told the run is over; the run's final state.
-    async fn close(self) -> Result<Arc<Shared>> {
+    /// A finished run (`told`) also waits, up to `ServiceConfig::return_linger` after they left,
+    /// for the workers that took part and are away (reconnecting) to come back and hear it:
+    /// gone, they would retry a coordinator that no longer exists.
+    async fn close(self, told: bool) -> Result<Arc<Shared>> {
         self.health
             .set_not_serving::<EvolutionServer<EvolutionService>>()
             .await;
         // Let every stream deliver RunFinished (its worker then leaves) before the server goes
-        // away, so no worker is left retrying a coordinator that is gone; one that does not read
-        // its stream is not waited for long.
-        let deadline = tokio::time::Instant::now() + STREAMS_DRAIN;
+        // away; one that does not read its stream is not waited for long.
+        let start = tokio::time::Instant::now();
         let mut changed = self.shared.changed.subscribe();
-        while self.shared.lock().worker_count() > 0 {
-            if tokio::time::timeout_at(deadline, changed.changed())
-                .await
-                .is_err()
-            {
+        loop {
+            let (connected, away) = {
+                let run = self.shared.lock();
+                let linger = self.shared.return_linger;
+                let away = if told { run.workers_away(linger) } else { 0 };
+                (run.worker_count(), away)
+            };
+            if connected == 0 && away == 0 {
                 break;
             }
+            if away == 0 && start.elapsed() >= STREAMS_DRAIN {
+                break;
+            }
+            // Woken by a stream that ends or a worker that comes back, or to look again.
+            let _ = tokio::time::timeout(Duration::from_millis(250), changed.changed()).await;
         }
         self.shared.stopping.send_replace(true);
         let served = self.server.await;

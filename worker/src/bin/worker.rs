@@ -58,10 +58,14 @@ struct RunArgs {
     /// CA certificate (PEM) that signed the coordinator's TLS certificate.
     #[arg(long)]
     tls_ca: Option<PathBuf>,
+    /// Name to verify the coordinator's certificate against (default: the URL's host).
+    #[arg(long, requires = "tls_ca")]
+    tls_domain: Option<String>,
     /// The frozen bundle on local disk; without it the worker fetches the coordinator's.
     #[arg(long)]
     bundle: Option<PathBuf>,
-    /// Where a fetched bundle is kept.
+    /// Where fetched bundles are kept, each in a folder named by its SHA-256 (workers may share
+    /// one: a bundle is fetched once and put in place whole).
     #[arg(long, default_value = "worker-bundle")]
     bundle_cache: PathBuf,
     /// Tasks evaluated at once (each drives its episodes in lockstep on one thread).
@@ -240,6 +244,7 @@ fn run_tasks(a: RunArgs) -> Result<()> {
         token_env,
         token_file,
         tls_ca,
+        tls_domain,
         bundle,
         bundle_cache,
         concurrency,
@@ -253,7 +258,7 @@ fn run_tasks(a: RunArgs) -> Result<()> {
     options.token = coordinator::service::auth::load_token(&token_env, token_file.as_deref())?;
     options.tls = tls_ca.map(|ca_pem| ClientTls {
         ca_pem,
-        domain: None,
+        domain: tls_domain,
     });
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -262,11 +267,11 @@ fn run_tasks(a: RunArgs) -> Result<()> {
         let dir = match bundle {
             Some(dir) => dir,
             None => {
-                let sha = fetch_bundle(&options, &bundle_cache)
+                let fetched = fetch_bundle(&options, &bundle_cache)
                     .await
                     .context("fetching the coordinator's bundle")?;
-                tracing::info!(%sha, dir = %bundle_cache.display(), "fetched bundle");
-                bundle_cache
+                tracing::info!(sha = %fetched.sha256, dir = %fetched.dir.display(), "fetched bundle");
+                fetched.dir
             }
         };
         let loaded = Arc::new(Bundle::load(&dir)?);
