@@ -11,7 +11,7 @@ use coordinator::service::auth::load_token;
 use coordinator::service::checkpoint::Checkpoint;
 use coordinator::service::{ServerTls, ServiceConfig};
 use coordinator::subspace::Subspace;
-use coordinator::{Coordinator, Direction, Options, RunConfig, Selection};
+use coordinator::{Coordinator, Direction, Options, RestartStrategy, RunConfig, Selection};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -65,7 +65,8 @@ pub struct ServeArgs {
     /// the run flags below.
     #[arg(long, conflicts_with_all = [
         "objective", "dimension", "x0_file", "subspace", "population", "separable", "maximize",
-        "target", "max_generations", "max_evaluations", "restarts", "no_active",
+        "target", "max_generations", "max_evaluations", "restarts", "no_active", "bipop",
+        "restart_box",
     ])]
     pub run_config: Option<PathBuf>,
     /// What workers compute; built-in workers know sphere, ellipsoid, rosenbrock, rastrigin.
@@ -124,6 +125,13 @@ pub struct ServeArgs {
     /// IPOP restarts (population doubled each time).
     #[arg(long, default_value_t = 0)]
     pub restarts: u32,
+    /// BIPOP instead of IPOP: small runs with random populations and step sizes between the
+    /// large ones (for functions with weak global structure); give it more --restarts.
+    #[arg(long, requires = "restarts")]
+    pub bipop: bool,
+    /// Restart from a point drawn uniformly in [LOW, HIGH]^n instead of from x0.
+    #[arg(long, num_args = 2, value_names = ["LOW", "HIGH"], allow_negative_numbers = true, requires = "restarts")]
+    pub restart_box: Option<Vec<f64>>,
     #[arg(long, default_value = "run")]
     pub run_id: String,
 
@@ -322,6 +330,18 @@ fn run_config(a: &ServeArgs) -> Result<RunConfig> {
         },
         seed: a.seed,
         restarts: a.restarts,
+        restart_strategy: if a.bipop {
+            RestartStrategy::Bipop
+        } else {
+            RestartStrategy::Ipop
+        },
+        restart_box: match a.restart_box.as_deref() {
+            Some(&[low, high]) if low.is_finite() && high.is_finite() && low < high => {
+                Some([low, high])
+            }
+            Some(b) => bail!("--restart-box needs LOW < HIGH, both finite; got {b:?}"),
+            None => None,
+        },
         ..Options::default()
     };
     cma.stop.target_fitness = a.target;

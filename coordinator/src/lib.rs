@@ -7,7 +7,9 @@ pub mod client;
 pub mod cmaes;
 pub mod objectives;
 
-pub use cmaes::{CmaError, CmaEs, Direction, Options, Selection, StopCriteria, Termination};
+pub use cmaes::{
+    CmaError, CmaEs, Direction, Options, RestartStrategy, Selection, StopCriteria, Termination,
+};
 pub use objectives::Objective;
 pub mod service;
 pub mod signal;

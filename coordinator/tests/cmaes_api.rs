@@ -261,3 +261,67 @@ fn sizes_that_cannot_be_allocated_are_refused_before_allocating() {
         assert!(e.contains("too large"), "n {n}: {e}");
     }
 }
+
+#[test]
+fn restarts_from_the_box_and_bipop_solve_rastrigin_from_a_poor_start() {
+    use coordinator::RestartStrategy;
+    // Rastrigin in 10 dimensions from x0 = (3, ..., 3), a poor basin, 200,000 evaluations.
+    let run = |seed: u64, strategy, restart_box, restarts| {
+        let mut o = options(seed);
+        o.restarts = restarts;
+        o.restart_strategy = strategy;
+        o.restart_box = restart_box;
+        o.stop.target_fitness = Some(1e-8);
+        o.stop.max_evaluations = Some(200_000);
+        let mut es = CmaEs::new(vec![3.0; 10], 2.0, o).unwrap();
+        let mut populations = vec![es.population_size()];
+        while es.stopped().is_none() {
+            let fit: Vec<f64> = es
+                .ask()
+                .unwrap()
+                .iter()
+                .map(|x| Objective::Rastrigin.evaluate(x))
+                .collect();
+            es.tell(&fit).unwrap();
+            if es.population_size() != *populations.last().unwrap() {
+                populations.push(es.population_size());
+            }
+        }
+        (
+            es.stopped() == Some(&Termination::TargetFitness),
+            populations,
+        )
+    };
+    let solved = |strategy, restart_box, restarts| {
+        (1..=6)
+            .filter(|&seed| run(seed, strategy, restart_box, restarts).0)
+            .count()
+    };
+    // Measured: 5 of 6 from x0 every time, 6 of 6 from points drawn in [-5, 5]^10.
+    let from_x0 = solved(RestartStrategy::Ipop, None, 9);
+    let from_box = solved(RestartStrategy::Ipop, Some([-5.0, 5.0]), 9);
+    assert!(
+        from_box == 6 && from_x0 <= from_box,
+        "x0 {from_x0}, box {from_box}"
+    );
+    // BIPOP (6 of 6 with the box and 40 restarts): large runs double lambda from the first
+    // restart on; small runs in between draw lambda in [default, large / 2].
+    let (ok, populations) = run(2, RestartStrategy::Bipop, Some([-5.0, 5.0]), 40);
+    assert!(ok, "{populations:?}");
+    let default = populations[0];
+    let mut large = default;
+    let mut small_runs = 0;
+    for &p in &populations[1..] {
+        if p == 2 * large {
+            large = p;
+        } else {
+            assert!(p >= default && p <= large / 2, "{p} in {populations:?}");
+            small_runs += 1;
+        }
+    }
+    assert!(small_runs >= 1 && large >= 4 * default, "{populations:?}");
+    assert_eq!(
+        run(2, RestartStrategy::Bipop, Some([-5.0, 5.0]), 40).1,
+        populations
+    );
+}

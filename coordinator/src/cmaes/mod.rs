@@ -28,14 +28,14 @@ mod sampling;
 mod termination;
 
 pub use drift::Drift;
-pub use options::{Direction, Options, Selection, StopCriteria};
+pub use options::{Direction, Options, RestartStrategy, Selection, StopCriteria};
 pub use params::{Params, default_lambda};
 pub use termination::Termination;
 
 use deferred::Deferred;
 use eigen::{Decomposed, Factors};
 use nalgebra::{DMatrix, DVector};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sampling::{Ahead, Pending, Shape, draw};
 use serde::{Deserialize, Serialize};
@@ -123,6 +123,18 @@ enum Covariance {
     Diagonal { c: DVector<f64> },
 }
 
+/// BIPOP's two regimes: the evaluations each has used, the large regime's population, and
+/// which regime the current run belongs to (the first run counts as large).
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+struct Regimes {
+    large_lambda: usize,
+    large_evaluations: u64,
+    small_evaluations: u64,
+    /// Evaluations when the current run started.
+    since: u64,
+    small_now: bool,
+}
+
 /// The whole optimiser state. It serialises with serde (RNG included), so a checkpoint restores
 /// the run exactly: the resumed run draws the same candidates as an uninterrupted one.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -131,6 +143,11 @@ pub struct CmaEs {
     params: Params,
     x0: Vec<f64>,
     sigma0: f64,
+    /// Where and with which step size the current (re)start began.
+    start_point: Vec<f64>,
+    start_sigma: f64,
+    /// BIPOP's bookkeeping of its two regimes.
+    regimes: Regimes,
     mean: DVector<f64>,
     sigma: f64,
     cov: Covariance,
@@ -201,6 +218,12 @@ impl CmaEs {
             ps: DVector::zeros(n),
             recent: Recent::new(n, lambda),
             progress: Progress::default(),
+            start_point: x0.clone(),
+            start_sigma: sigma0,
+            regimes: Regimes {
+                large_lambda: lambda,
+                ..Regimes::default()
+            },
             x0,
             sigma0,
             params,
@@ -221,11 +244,11 @@ impl CmaEs {
         Ok(es)
     }
 
-    /// Back to x0, sigma0, C = I (a fresh start, or an IPOP restart).
+    /// Back to the start point and step size, C = I (a fresh start, or a restart).
     fn reset_distribution(&mut self) {
         let n = self.dimension();
-        self.mean = DVector::from_vec(self.x0.clone());
-        self.sigma = self.sigma0;
+        self.mean = DVector::from_vec(self.start_point.clone());
+        self.sigma = self.start_sigma;
         self.pc = DVector::zeros(n);
         self.ps = DVector::zeros(n);
         self.local_generation = 0;
@@ -312,7 +335,7 @@ impl CmaEs {
         let moved = self
             .mean
             .iter()
-            .zip(&self.x0)
+            .zip(&self.start_point)
             .map(|(m, x)| (m - x) * (m - x))
             .sum::<f64>()
             .sqrt();
@@ -498,13 +521,10 @@ impl CmaEs {
         self.progress.push(self.local_generation, &sorted_cost);
 
         if let Some(reason) = self.check_termination(&sorted_cost) {
-            let grown = (self.params.lambda as f64 * self.options.restart_population_factor).round()
-                as usize;
-            let room =
-                grown <= MAX_POPULATION && grown.saturating_mul(self.dimension()) <= MAX_SAMPLES;
-            if reason.is_local() && self.restarts < self.options.restarts && room {
-                self.restart(reason);
-            } else {
+            let restarted = reason.is_local()
+                && self.restarts < self.options.restarts
+                && self.restart(reason.clone());
+            if !restarted {
                 self.stopped = Some(reason);
             }
         }
@@ -697,7 +717,7 @@ impl CmaEs {
         {
             return Some(Termination::TolX);
         }
-        if self.sigma / self.max_d() > self.sigma0 * stop.tol_up_sigma {
+        if self.sigma / self.max_d() > self.start_sigma * stop.tol_up_sigma {
             return Some(Termination::TolUpSigma);
         }
         let (n, lambda) = (self.dimension(), self.params.lambda);
@@ -725,13 +745,66 @@ impl CmaEs {
         }
     }
 
-    /// IPOP: a fresh start from x0 with a larger population; counters and RNG carry on.
-    fn restart(&mut self, reason: Termination) {
+    /// A fresh start with the population and step size of the restart strategy, from x0 or a
+    /// point drawn in the restart box; counters and RNG carry on. False (nothing changed) when
+    /// the next population would be too large to allocate.
+    fn restart(&mut self, reason: Termination) -> bool {
+        let factor = self.options.restart_population_factor;
+        let default = self.regimes_default();
+        let mut regimes = self.regimes.clone();
+        let used = self.evaluations - regimes.since;
+        if regimes.small_now {
+            regimes.small_evaluations += used;
+        } else {
+            regimes.large_evaluations += used;
+        }
+        regimes.since = self.evaluations;
+        let mut rng = self.rng.clone();
+        let first = regimes.large_lambda == default;
+        let small = self.options.restart_strategy == RestartStrategy::Bipop
+            && !first
+            && regimes.small_evaluations < regimes.large_evaluations;
+        let (lambda, sigma) = if small {
+            // Hansen 2009: lambda_s = default (large / (2 default))^(u^2), sigma_s = sigma0 10^(-2v).
+            let (u, v): (f64, f64) = (rng.random(), rng.random());
+            let ratio = regimes.large_lambda as f64 / (2.0 * default as f64);
+            let lambda = (default as f64 * ratio.max(1.0).powf(u * u)).floor() as usize;
+            (lambda.max(2), self.sigma0 * 10f64.powf(-2.0 * v))
+        } else {
+            let lambda = match self.options.restart_strategy {
+                RestartStrategy::Ipop => self.params.lambda,
+                RestartStrategy::Bipop => regimes.large_lambda,
+            };
+            ((lambda as f64 * factor).round() as usize, self.sigma0)
+        };
+        if lambda > MAX_POPULATION || lambda.saturating_mul(self.dimension()) > MAX_SAMPLES {
+            return false;
+        }
+        if !small {
+            regimes.large_lambda = lambda;
+        }
+        regimes.small_now = small;
+        self.start_point = match self.options.restart_box {
+            Some([low, high]) => (0..self.dimension())
+                .map(|_| low + (high - low) * rng.random::<f64>())
+                .collect(),
+            None => self.x0.clone(),
+        };
+        self.start_sigma = sigma;
+        self.rng = rng;
+        self.regimes = regimes;
         self.restarts += 1;
         self.restart_reasons.push(reason);
-        let lambda = (self.params.lambda as f64 * self.options.restart_population_factor).round();
-        self.params = Params::new(self.dimension(), lambda as usize, &self.options);
+        self.params = Params::new(self.dimension(), lambda, &self.options);
         self.reset_distribution();
+        true
+    }
+
+    /// The population of the first run.
+    fn regimes_default(&self) -> usize {
+        self.options
+            .population
+            .unwrap_or_else(|| default_lambda(self.dimension()))
     }
 
     /// Convenience loop: ask, evaluate each candidate with `f`, tell, until a criterion fires.

@@ -117,6 +117,20 @@ impl Default for StopCriteria {
     }
 }
 
+/// How a restart chooses its population and step size (see [`Options::restarts`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum RestartStrategy {
+    /// IPOP (Auger and Hansen 2005): each restart multiplies lambda by
+    /// `restart_population_factor`, from sigma0.
+    #[default]
+    Ipop,
+    /// BIPOP (Hansen 2009): the first restart and every "large" one after it multiply the large
+    /// lambda by the factor, from sigma0; in between, "small" runs draw lambda in
+    /// [default, large / 2] and sigma in [sigma0 / 100, sigma0] (log-uniform shapes), and the
+    /// regime that has used fewer evaluations runs next.
+    Bipop,
+}
+
 /// All choices of a CMA-ES run. `Options::default()` is Hansen's tutorial / pycma's default.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Options {
@@ -137,6 +151,13 @@ pub struct Options {
     pub restarts: u32,
     /// IPOP: population growth factor at each restart.
     pub restart_population_factor: f64,
+    /// IPOP or BIPOP.
+    #[serde(default)]
+    pub restart_strategy: RestartStrategy,
+    /// Restart from a point drawn uniformly in `[low, high]^n` (from the run's RNG) instead of
+    /// x0: what IPOP and BIPOP do on multimodal functions, whose x0 may sit in a poor basin.
+    #[serde(default)]
+    pub restart_box: Option<[f64; 2]>,
     /// For n >= 256 (full covariance), compute the next generation's samples, C's update and
     /// the eigendecompositions on background threads while candidates are evaluated. Off, the
     /// same numbers are computed inline: the run is bit-identical either way.
@@ -160,6 +181,8 @@ impl Default for Options {
             stop: StopCriteria::default(),
             restarts: 0,
             restart_population_factor: 2.0,
+            restart_strategy: RestartStrategy::Ipop,
+            restart_box: None,
             background_threads: true,
         }
     }
