@@ -110,7 +110,10 @@ impl Run {
             history::remove(path)?;
         }
         let es = Box::new(es);
-        let search = Search::Evolve { config, es };
+        let search = Search::Evolve {
+            config: Box::new(config),
+            es,
+        };
         Run::from_parts(search, service, Vec::new(), bundle_sha256)
     }
 
@@ -158,7 +161,7 @@ impl Run {
             }
         }
         let search = Search::Evolve {
-            config: checkpoint.run,
+            config: Box::new(checkpoint.run),
             es: Box::new(checkpoint.es),
         };
         let best = checkpoint.best_per_generation;
@@ -734,7 +737,7 @@ impl Run {
             return Ok(());
         };
         let cp = Checkpoint::new(
-            config.clone(),
+            (**config).clone(),
             (**es).clone(),
             self.best_per_generation.clone(),
             &self.bundle_sha256,

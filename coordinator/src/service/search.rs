@@ -58,7 +58,7 @@ impl BatchConfig {
 
 pub enum Search {
     Evolve {
-        config: RunConfig,
+        config: Box<RunConfig>,
         es: Box<CmaEs>,
     },
     Batch {
@@ -113,7 +113,7 @@ impl Search {
     /// An evolution's configuration (None for a batch).
     pub fn run_config(&self) -> Option<&RunConfig> {
         match self {
-            Search::Evolve { config, .. } => Some(config),
+            Search::Evolve { config, .. } => Some(config.as_ref()),
             Search::Batch { .. } => None,
         }
     }
