@@ -7,6 +7,7 @@
 //!   the others with the sphere's value, as an honest worker would;
 //! - `silent`: opens `--streams` streams that say Hello, take tasks and never read or answer;
 //! - `long-id`: says Hello with a 15 MB worker id;
+//! - `liar`: answers every task with 0, the sphere's minimum, a forged best;
 //! - `away`: answers honestly (the sphere) until it gets a task of generation `--leave-at`,
 //!   then drops its connection, stays away `--away-seconds` and comes back under the same id,
 //!   expecting to hear that the run finished meanwhile.
@@ -122,6 +123,11 @@ async fn main() -> Result<()> {
                 _ => coordinator::Objective::Sphere.evaluate(x),
             };
             answer(&options, "hostile-huge", huge, None).await?;
+        }
+        "liar" => {
+            if let Err(e) = answer(&options, "liar", |_, _| 0.0, None).await {
+                println!("{e:#}");
+            }
         }
         "away" => {
             let sphere = |_: usize, x: &[f64]| coordinator::Objective::Sphere.evaluate(x);

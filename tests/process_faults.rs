@@ -317,7 +317,12 @@ impl Cluster {
 
     /// Starts `coordinator serve` (or resumes it) and waits until it answers Status.
     fn start_coordinator(&mut self, spec: RunSpec, resume: bool) -> usize {
+        self.start_coordinator_with(spec, resume, &[])
+    }
+
+    fn start_coordinator_with(&mut self, spec: RunSpec, resume: bool, extra: &[&str]) -> usize {
         let mut args: Vec<String> = vec!["serve".into()];
+        args.extend(extra.iter().map(|s| s.to_string()));
         if !resume {
             args.extend(
                 [
@@ -958,4 +963,78 @@ fn a_worker_that_cannot_serve_the_run_says_why_to_the_coordinator() {
             .find(|l| l.contains("no connected"))
             .unwrap_or("")
     );
+}
+
+/// The tasks a finished coordinator issued and the results it had verified, from its log.
+fn issued_and_verified(log: &str) -> (u64, u64) {
+    let field = |name: &str| {
+        log.lines()
+            .find(|l| l.contains("run finished"))
+            .and_then(|l| l.split(&format!("{name}=")).nth(1))
+            .and_then(|v| v.split_whitespace().next())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0)
+    };
+    (field("tasks_issued"), field("results_verified"))
+}
+
+#[test]
+fn verification_drops_a_worker_that_forges_a_best_and_the_run_ends_identical() {
+    let _serial = serial();
+    let spec = RunSpec::STANDARD;
+    reference(spec);
+    let evaluations = spec.generations * spec.population as u64;
+    // The cost, without a liar: a quarter of the candidates and each new best, again; beside
+    // the same run unverified.
+    let mut c = Cluster::new("verify-baseline");
+    let coord = c.start_coordinator(spec, false);
+    let honest = [c.start_worker(spec), c.start_worker(spec)];
+    let started = Instant::now();
+    c.finish_run(coord, Duration::from_secs(90), honest);
+    let baseline = started.elapsed().as_secs_f64();
+    drop(c);
+    let mut c = Cluster::new("verify-cost");
+    let coord = c.start_coordinator_with(
+        spec,
+        false,
+        &["--verify-fraction", "0.25", "--verify-seed", "3"],
+    );
+    let honest = [c.start_worker(spec), c.start_worker(spec)];
+    let started = Instant::now();
+    c.finish_run(coord, Duration::from_secs(90), honest);
+    let seconds = started.elapsed().as_secs_f64();
+    let (issued, verified) = issued_and_verified(&c.procs[coord].log_text());
+    println!(
+        "verify_cost: {issued} tasks for {evaluations} evaluations ({:.0}% more), {verified} \
+         results verified, {seconds:.1} s against {baseline:.1} s unverified",
+        100.0 * (issued as f64 / evaluations as f64 - 1.0)
+    );
+    assert!(verified > 0 && issued > evaluations);
+    assert!(assert_identical(&c, spec, "verify-cost"));
+    drop(c);
+
+    // A token holder that answers every task with 0, a forged best: its first answer is the
+    // generation's best, so a second worker evaluates it, a third decides, and it is out
+    // before CMA-ES hears any of it.
+    let mut c = Cluster::new("verify-liar");
+    let coord = c.start_coordinator_with(
+        spec,
+        false,
+        &["--verify-fraction", "0.25", "--verify-seed", "3"],
+    );
+    let liar = c.start_hostile_with("liar", &[]);
+    c.wait_status(Duration::from_secs(20), "the liar", |s| {
+        s.workers_connected >= 1
+    });
+    let honest = [c.start_worker(spec), c.start_worker(spec)];
+    c.finish_run(coord, Duration::from_secs(90), honest);
+    let exit = c.procs[liar].wait_for(Duration::from_secs(10));
+    let log = c.procs[liar].log_text();
+    assert!(exit.is_some(), "the liar is still connected");
+    assert!(
+        log.contains("PermissionDenied") && log.contains("differs from"),
+        "{log}"
+    );
+    println!("verify_liar: {}", log.lines().last().unwrap_or(""));
+    assert!(assert_identical(&c, spec, "verify-liar"));
 }

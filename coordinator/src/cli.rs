@@ -182,6 +182,14 @@ pub struct ServeArgs {
     pub max_workers: usize,
     #[arg(long, default_value_t = 16)]
     pub max_message_mb: usize,
+    /// Verify untrusted workers: this fraction of candidates (0 to 1), and every new best, is
+    /// evaluated again by a second worker and must match bit for bit; a worker whose result
+    /// two others contradict is dropped. All workers must run on one CPU type.
+    #[arg(long)]
+    pub verify_fraction: Option<f64>,
+    /// The key that picks the verified candidates (default: drawn from the OS, and logged).
+    #[arg(long, requires = "verify_fraction")]
+    pub verify_seed: Option<u64>,
     /// Also run N built-in workers in this process (one-machine runs and smoke tests).
     #[arg(long, default_value_t = 0)]
     pub local_workers: usize,
@@ -461,6 +469,15 @@ fn service_config(a: &ServeArgs) -> Result<ServiceConfig> {
     if a.max_workers == 0 {
         bail!("--max-workers must be at least 1");
     }
+    let verify = match a.verify_fraction {
+        Some(f) if (0.0..=1.0).contains(&f) => {
+            let seed = a.verify_seed.unwrap_or_else(rand::random);
+            tracing::info!(fraction = f, seed, "verifying workers");
+            Some(coordinator::service::Verification { fraction: f, seed })
+        }
+        Some(f) => bail!("--verify-fraction must be in [0, 1], got {f}"),
+        None => None,
+    };
     Ok(ServiceConfig {
         listen: a.listen,
         token: load_token(&a.token_env, a.token_file.as_deref())?,
@@ -480,6 +497,7 @@ fn service_config(a: &ServeArgs) -> Result<ServiceConfig> {
         lease: Duration::from_secs_f64(a.lease_seconds),
         max_workers: a.max_workers,
         max_message_bytes: a.max_message_mb * 1024 * 1024,
+        verify,
         ..ServiceConfig::default()
     })
 }

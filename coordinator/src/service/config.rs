@@ -123,6 +123,19 @@ impl RunConfig {
     }
 }
 
+/// Verification of untrusted workers. A token holder can forge a finite return and steer the
+/// search; the rollouts are deterministic, so a second worker's result must equal the first's
+/// bit for bit. A sample of the candidates (`fraction`, chosen by a keyed hash of `seed` that
+/// workers do not know) and every generation's best when it is a new best ever are evaluated
+/// by a second worker before CMA-ES is told. Two equal results settle a candidate; when they
+/// differ a third worker decides, and a worker in the minority is dropped for the run and
+/// named. All workers must run on one CPU type (vector kernels differ in the last bits).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Verification {
+    pub fraction: f64,
+    pub seed: u64,
+}
+
 /// Server-side TLS material (PEM files).
 #[derive(Clone, Debug)]
 pub struct ServerTls {
@@ -157,6 +170,8 @@ pub struct ServiceConfig {
     pub max_copies: usize,
     pub max_workers: usize,
     pub max_message_bytes: usize,
+    /// Check workers against each other (see [`Verification`]); None: trust every result.
+    pub verify: Option<Verification>,
     /// How long a finished run waits for a worker that left without hearing that it finished
     /// (it is reconnecting): the longest reconnect backoff (10 s) plus a connect timeout (10 s).
     pub return_linger: Duration,
@@ -199,6 +214,7 @@ impl Default for ServiceConfig {
             max_workers: 1024,
             max_message_bytes: 16 * 1024 * 1024,
             return_linger: Duration::from_secs(21),
+            verify: None,
         }
     }
 }

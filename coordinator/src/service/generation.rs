@@ -43,6 +43,73 @@ pub struct CandidateResult {
     pub episodes: Vec<EpisodeStats>,
 }
 
+impl CandidateResult {
+    /// The same numbers to the bit (rollouts are deterministic on one CPU type).
+    pub fn same(&self, other: &CandidateResult) -> bool {
+        let bits = |r: &CandidateResult| -> Vec<(u64, u64, u64)> {
+            r.episodes
+                .iter()
+                .map(|e| (e.seed, e.episode_return.to_bits(), e.steps))
+                .collect()
+        };
+        let rest = |r: &CandidateResult| -> Vec<(Vec<(String, u64)>, Vec<u8>)> {
+            r.episodes
+                .iter()
+                .map(|e| {
+                    let mut m: Vec<(String, u64)> = e
+                        .metrics
+                        .iter()
+                        .map(|(k, v)| (k.clone(), v.to_bits()))
+                        .collect();
+                    m.sort();
+                    (m, e.detail.clone())
+                })
+                .collect()
+        };
+        self.fitness.to_bits() == other.fitness.to_bits()
+            && bits(self) == bits(other)
+            && rest(self) == rest(other)
+    }
+}
+
+/// A valid result of a candidate, and the worker it came from.
+#[derive(Clone, Debug)]
+pub struct Opinion {
+    pub worker: WorkerKey,
+    pub worker_id: String,
+    pub result: CandidateResult,
+}
+
+/// What the opinions of a candidate under verification settle.
+#[derive(Debug, PartialEq)]
+pub enum Verdict {
+    /// Another worker's result is needed.
+    Wait,
+    /// Two agree: opinion `winner` stands, and the workers of `liars` gave other numbers.
+    Settled { winner: usize, liars: Vec<usize> },
+    /// Three or more workers, no two agreeing.
+    Split,
+}
+
+/// Two identical results settle a candidate; the others are wrong.
+pub fn verdict(opinions: &[Opinion]) -> Verdict {
+    for i in 0..opinions.len() {
+        for j in i + 1..opinions.len() {
+            if opinions[i].result.same(&opinions[j].result) {
+                let liars = (0..opinions.len())
+                    .filter(|&k| !opinions[k].result.same(&opinions[i].result))
+                    .collect();
+                return Verdict::Settled { winner: i, liars };
+            }
+        }
+    }
+    if opinions.len() >= 3 {
+        Verdict::Split
+    } else {
+        Verdict::Wait
+    }
+}
+
 pub struct Generation {
     pub index: u64,
     pub candidates: Vec<Vec<f64>>,
@@ -64,6 +131,22 @@ pub struct Generation {
     pub refused: Vec<Vec<Refusal>>,
     /// Candidates already logged as refused by every connected worker (once each).
     pub stranded: Vec<bool>,
+    /// Valid results per candidate, by worker. A candidate under verification is settled (its
+    /// `results` entry set) only once two of them agree.
+    pub opinions: Vec<Vec<Opinion>>,
+    /// Candidates whose result a second worker must confirm.
+    pub verify: Vec<bool>,
+}
+
+/// Whether verification with `seed` samples candidate `candidate` of generation `generation`:
+/// a keyed hash below `fraction`. Workers cannot tell which tasks will be checked without the
+/// seed, which stays with the coordinator.
+pub fn sampled(seed: u64, generation: u64, candidate: usize, fraction: f64) -> bool {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7665_7269_6679);
+    rng.set_stream(generation);
+    rng.set_word_pos(2 * candidate as u128);
+    let u = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+    u < fraction
 }
 
 /// The k episode seeds every candidate of generation `generation` shares (common random
@@ -95,6 +178,8 @@ impl Generation {
             nudged: vec![false; lambda],
             refused: vec![Vec::new(); lambda],
             stranded: vec![false; lambda],
+            opinions: vec![Vec::new(); lambda],
+            verify: vec![false; lambda],
         }
     }
 
@@ -104,8 +189,12 @@ impl Generation {
     /// that are merely still running are not copied: a copy would keep its worker busy into
     /// the next generation for nothing.
     pub fn pick(&self, worker: WorkerKey, max_copies: usize, now: Instant) -> Option<usize> {
+        // Never back to a worker that failed it, nor, for a second opinion, to the one whose
+        // result is to be confirmed.
         let open = |i: &usize| {
-            self.results[*i].is_none() && self.refused[*i].iter().all(|r| r.worker != worker)
+            self.results[*i].is_none()
+                && self.refused[*i].iter().all(|r| r.worker != worker)
+                && self.opinions[*i].iter().all(|o| o.worker != worker)
         };
         if let Some(i) = (0..self.candidates.len()).find(|i| open(i) && self.leases[*i].is_empty())
         {

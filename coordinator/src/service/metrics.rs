@@ -28,6 +28,7 @@ struct Metrics {
     results_duplicate: Counter,
     leases_expired: Counter,
     workers_failed: Counter,
+    results_verified: Counter,
     workers: Gauge,
     in_flight: Gauge,
     best: FGauge,
@@ -51,6 +52,7 @@ impl Metrics {
             results_duplicate: Counter::default(),
             leases_expired: Counter::default(),
             workers_failed: Counter::default(),
+            results_verified: Counter::default(),
             workers: Gauge::default(),
             in_flight: Gauge::default(),
             best: FGauge::default(),
@@ -97,6 +99,11 @@ impl Metrics {
             "workers_failed",
             "Workers that stopped on an error of their own (WorkerFailure)",
             m.workers_failed.clone(),
+        );
+        registry.register(
+            "results_verified",
+            "Candidates a second worker confirmed bit for bit (--verify-fraction)",
+            m.results_verified.clone(),
         );
         registry.register("workers", "Worker streams connected", m.workers.clone());
         registry.register(
@@ -151,6 +158,7 @@ impl Metrics {
         set_counter(&self.results_duplicate, counters.results_duplicate);
         set_counter(&self.leases_expired, counters.leases_expired);
         set_counter(&self.workers_failed, counters.workers_failed);
+        set_counter(&self.results_verified, counters.results_verified);
         self.workers.set(status.workers_connected as i64);
         self.in_flight.set(status.tasks_in_flight as i64);
         self.best.set(status.best_fitness);

@@ -13,6 +13,6 @@ pub mod run;
 pub mod search;
 mod server;
 
-pub use config::{RunConfig, ServerTls, ServiceConfig};
+pub use config::{RunConfig, ServerTls, ServiceConfig, Verification};
 pub use search::{BatchConfig, BatchTask};
 pub use server::{Coordinator, RunSummary};

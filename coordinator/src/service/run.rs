@@ -6,7 +6,8 @@
 use super::checkpoint::{Checkpoint, CheckpointWriter};
 use super::config::{RunConfig, ServiceConfig};
 use super::generation::{
-    CandidateResult, Generation, Lease, Refusal, UNEVALUABLE_AFTER, WorkerKey,
+    CandidateResult, Generation, Lease, Opinion, Refusal, UNEVALUABLE_AFTER, Verdict, WorkerKey,
+    sampled, verdict,
 };
 use super::history::{self, GenerationRecord, mean};
 use super::plot;
@@ -63,6 +64,8 @@ pub struct Counters {
     pub leases_expired: u64,
     /// Workers that stopped with a WorkerFailure.
     pub workers_failed: u64,
+    /// Candidates a second worker confirmed (verification).
+    pub results_verified: u64,
 }
 
 pub struct Run {
@@ -82,6 +85,15 @@ pub struct Run {
     left_at: HashMap<String, Instant>,
     /// Workers that stopped on an error of their own, and why (the last few).
     failures: Vec<(String, String)>,
+    /// Verification: workers whose results another two contradicted, to be dropped, and why.
+    liars: Vec<(WorkerKey, String, String)>,
+    /// Verification: a candidate no two workers agreed on (the run ends).
+    split: Option<String>,
+    /// Streams dropped for the run, and why: their serving loop closes them.
+    closed: HashMap<WorkerKey, String>,
+    /// Bumped whenever a candidate with a result opens again for other workers (a second
+    /// opinion wanted, a dropped liar's results undone), so that idle workers look.
+    reopened: u64,
     /// The bundle workers must hold ("" for none); checkpoints name it.
     bundle_sha256: String,
     pub counters: Counters,
@@ -215,6 +227,10 @@ impl Run {
             told: HashMap::new(),
             left_at: HashMap::new(),
             failures: Vec::new(),
+            liars: Vec::new(),
+            split: None,
+            closed: HashMap::new(),
+            reopened: 0,
             bundle_sha256: bundle_sha256.to_string(),
             counters: Counters::default(),
             best_per_generation: best,
@@ -234,6 +250,11 @@ impl Run {
             return Ok(());
         }
         self.generation = self.search.next_generation()?;
+        if let (Some(g), Some(v)) = (self.generation.as_mut(), &self.service.verify) {
+            for (c, flag) in g.verify.iter_mut().enumerate() {
+                *flag = sampled(v.seed, g.index, c, v.fraction);
+            }
+        }
         if self.generation.is_none() {
             self.finished = Some(Termination::External(super::search::BATCH_COMPLETE.into()));
         }
@@ -367,6 +388,16 @@ impl Run {
                 "no connected worker can serve this run; it waits for one that can"
             );
         }
+    }
+
+    /// Changes that other workers must look at: streams dropped, candidates reopened.
+    pub fn changes(&self) -> (usize, u64) {
+        (self.closed.len(), self.reopened)
+    }
+
+    /// Why stream `worker` was dropped for the run, if it was (its serving loop then closes it).
+    pub fn closed(&self, worker: WorkerKey) -> Option<&str> {
+        self.closed.get(&worker).map(String::as_str)
     }
 
     /// Why the worker `id` was dropped for this run, if it was.
@@ -513,10 +544,42 @@ impl Run {
                 Outcome::Accepted => self.counters.results_accepted += 1,
                 _ => self.counters.results_duplicate += 1,
             }
+            if let Some(split) = self.split.take() {
+                bail!("verification failed: {split}");
+            }
+            for (key, id, why) in std::mem::take(&mut self.liars) {
+                tracing::warn!(worker = %id, reason = %why, "worker dropped");
+                // What it alone vouched for in this generation is evaluated again.
+                if let Some(g) = self.generation.as_mut() {
+                    for c in 0..g.opinions.len() {
+                        let before = g.opinions[c].len();
+                        g.opinions[c].retain(|o| o.worker != key);
+                        if g.opinions[c].len() < before
+                            && g.results[c].is_some()
+                            && g.opinions[c].is_empty()
+                        {
+                            g.results[c] = None;
+                            g.remaining += 1;
+                        }
+                    }
+                }
+                self.dropped.insert(id, why.clone());
+                self.closed.insert(key, why);
+                self.leave(key);
+            }
             if outcome == Outcome::Accepted
                 && self.generation.as_ref().is_some_and(|g| g.remaining == 0)
             {
-                self.complete_generation()?;
+                match self.unverified_new_best() {
+                    Some(best) => {
+                        let g = self.generation.as_mut().expect("checked above");
+                        g.verify[best] = true;
+                        g.results[best] = None;
+                        g.remaining = 1;
+                        self.reopened += 1;
+                    }
+                    None => self.complete_generation()?,
+                }
             }
             return Ok(outcome);
         };
@@ -637,10 +700,12 @@ impl Run {
                 result.episodes.len()
             ));
         };
-        generation.results[candidate] = Some(CandidateResult {
-            fitness,
-            episodes: result.episodes.clone(),
-        });
+        if generation.opinions[candidate]
+            .iter()
+            .any(|o| o.worker == worker)
+        {
+            return Outcome::Duplicate;
+        }
         if let Some(lease) = generation.leases[candidate]
             .iter()
             .find(|l| l.task_id == result.task_id)
@@ -648,8 +713,84 @@ impl Run {
             generation.durations.push(lease.issued.elapsed());
         }
         generation.leases[candidate].clear();
+        let worker_id = self
+            .workers
+            .get(&worker)
+            .map_or("?".into(), |s| s.id.clone());
+        generation.opinions[candidate].push(Opinion {
+            worker,
+            worker_id,
+            result: CandidateResult {
+                fitness,
+                episodes: result.episodes.clone(),
+            },
+        });
+        let opinions = &generation.opinions[candidate];
+        let winner = if !generation.verify[candidate] {
+            0
+        } else {
+            match verdict(opinions) {
+                Verdict::Wait => {
+                    self.reopened += 1;
+                    return Outcome::Accepted;
+                }
+                Verdict::Split => {
+                    let said: Vec<String> = opinions
+                        .iter()
+                        .map(|o| format!("{}: {}", o.worker_id, o.result.fitness))
+                        .collect();
+                    self.split = Some(format!(
+                        "candidate {candidate} of generation {}: {} workers returned {} different \
+                         results ({}); are they on different CPU types?",
+                        generation.index,
+                        opinions.len(),
+                        opinions.len(),
+                        said.join(", ")
+                    ));
+                    return Outcome::Accepted;
+                }
+                Verdict::Settled { winner, liars } => {
+                    let truth = &opinions[winner];
+                    for k in liars {
+                        let liar = &opinions[k];
+                        self.liars.push((
+                            liar.worker,
+                            liar.worker_id.clone(),
+                            format!(
+                                "dropped from run {}: its result for generation {} candidate \
+                                 {candidate} (fitness {}) differs from {}'s ({}) bit for bit",
+                                self.search.run_id(),
+                                generation.index,
+                                liar.result.fitness,
+                                truth.worker_id,
+                                truth.result.fitness
+                            ),
+                        ));
+                    }
+                    self.counters.results_verified += 1;
+                    winner
+                }
+            }
+        };
+        generation.results[candidate] = Some(generation.opinions[candidate][winner].result.clone());
         generation.remaining -= 1;
         Outcome::Accepted
+    }
+
+    /// With verification on, the generation's best, once every candidate has a result, when it
+    /// is a new best ever and only one worker has vouched for it: it waits for a second.
+    fn unverified_new_best(&self) -> Option<usize> {
+        self.service.verify.as_ref()?;
+        let g = self.generation.as_ref()?;
+        let fitness = g.fitness()?;
+        let better = |a: f64, b: f64| {
+            if self.search.maximize() { a > b } else { a < b }
+        };
+        let best =
+            (0..fitness.len()).reduce(|a, b| if better(fitness[b], fitness[a]) { b } else { a })?;
+        let best_ever = self.search.es().and_then(|es| es.best()).map(|b| b.1);
+        let new_best = best_ever.is_none_or(|e| better(fitness[best], e));
+        (new_best && g.opinions[best].len() < 2).then_some(best)
     }
 
     fn complete_generation(&mut self) -> Result<()> {
@@ -689,7 +830,14 @@ impl Run {
             "generation complete"
         );
         if let Some(t) = &self.finished {
-            tracing::info!(termination = %t, generations = record.generation, "run finished");
+            let c = &self.counters;
+            tracing::info!(
+                termination = %t,
+                generations = record.generation,
+                tasks_issued = c.tasks_issued,
+                results_verified = c.results_verified,
+                "run finished"
+            );
         }
         if es.is_some() {
             self.record(&record, maximize)?;
@@ -995,6 +1143,57 @@ mod tests {
         assert!(
             e.contains("drawing generation 0") && e.contains("sigma0"),
             "{e}"
+        );
+    }
+
+    #[test]
+    fn verification_settles_on_two_equal_results_and_drops_the_one_that_differs() {
+        let service = ServiceConfig {
+            verify: Some(super::super::config::Verification {
+                fraction: 1.0,
+                seed: 1,
+            }),
+            ..ServiceConfig::default()
+        };
+        let config = RunConfig {
+            cma: Options {
+                population: Some(2),
+                ..Options::default()
+            },
+            ..RunConfig::sphere(3)
+        };
+        let mut r = Run::new(config, service, "").unwrap();
+        let liar = r.join("liar", 1, 0).unwrap();
+        let a = r.join("a", 1, 0).unwrap();
+        let b = r.join("b", 1, 0).unwrap();
+        let truth = |t: &Task| crate::client::constant_result(t, 7.0);
+        let lie = |t: &Task| crate::client::constant_result(t, 0.0);
+        let t = r.next_tasks(liar).0.remove(0);
+        assert_eq!(r.submit(liar, &lie(&t)).unwrap(), Outcome::Accepted);
+        // Its candidate now waits for a second opinion, which the liar is not asked for.
+        let second = r.next_tasks(a).0.remove(0);
+        assert_eq!(second.candidate, t.candidate);
+        assert_eq!(r.submit(a, &truth(&second)).unwrap(), Outcome::Accepted);
+        let third = r.next_tasks(b).0.remove(0);
+        assert_eq!(third.candidate, t.candidate);
+        assert_eq!(r.submit(b, &truth(&third)).unwrap(), Outcome::Accepted);
+        assert!(
+            r.dropped("liar")
+                .is_some_and(|w| w.contains("differs from a's"))
+        );
+        assert!(r.closed(liar).is_some());
+        assert_eq!(r.counters.results_verified, 1);
+        let g = r.generation.as_ref().unwrap();
+        assert_eq!(
+            g.results[t.candidate as usize].as_ref().unwrap().fitness,
+            7.0
+        );
+        assert_eq!(
+            verdict(&g.opinions[t.candidate as usize]),
+            Verdict::Settled {
+                winner: 0,
+                liars: vec![]
+            }
         );
     }
 

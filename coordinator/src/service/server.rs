@@ -246,6 +246,10 @@ async fn serve_worker(
     loop {
         let (tasks, finished, nudge) = {
             let mut run = shared.lock();
+            if let Some(why) = run.closed(key) {
+                let _ = tx.try_send(Err(Status::permission_denied(why.to_string())));
+                return;
+            }
             let (tasks, nudge) = run.next_tasks(key);
             (tasks, run.finished().cloned(), nudge)
         };
@@ -276,9 +280,11 @@ async fn serve_worker(
                 Ok(Some(WorkerMessage { kind: Some(In::Result(result)) })) => {
                     let (outcome, advanced) = {
                         let mut run = shared.lock();
-                        let before = run.generations();
+                        let before = (run.generations(), run.changes());
                         let outcome = run.submit(key, &result);
-                        let advanced = run.generations() != before || run.finished().is_some();
+                        // A new generation, the end, a stream to close or a candidate reopened.
+                        let advanced = (run.generations(), run.changes()) != before
+                            || run.finished().is_some();
                         (outcome, advanced)
                     };
                     match outcome {
