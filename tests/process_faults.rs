@@ -2,7 +2,10 @@
 //! `coordinator worker` processes (built-in sphere objective) on 127.0.0.1, hit by the faults an
 //! operator meets: `kill -9` of a worker mid-generation, `kill -9` of the coordinator and a
 //! restart with `--resume`, a worker frozen with SIGSTOP past its lease and thawed with SIGCONT,
-//! workers with a wrong token or a wrong bundle, and a bounded chaos run.
+//! workers with a wrong token or a wrong bundle, and a bounded chaos run; and hostile clients
+//! speaking the protocol from outside (`hostile_worker.rs`): NaN answerers, silent streams, a
+//! 15 MB worker id, returns of 1e308, a forger of bests under verification, and a worker away
+//! when the run finishes.
 //!
 //! Every faulty run must end in the same CMA-ES state as a fault-free run of the same
 //! settings, bit for bit: the final checkpoint's `es` (postcard, exact f64 bits) is compared
@@ -775,6 +778,13 @@ fn wrong_token_and_wrong_bundle_are_refused() {
     }
     let bundle_log = c.procs[wrong_bundle].log_text();
     assert!(bundle_log.contains("bundle"), "{bundle_log}");
+    // The coordinator's log names the refused worker and why, too.
+    let coord_log = c.procs[coord].log_text();
+    assert!(
+        coord_log.contains("worker refused") && coord_log.contains("holds model bundle"),
+        "{}",
+        tail(&coord_log)
+    );
     c.finish_run(coord, Duration::from_secs(60), good);
     assert!(assert_identical(&c, spec, "refused"));
 }
@@ -799,8 +809,13 @@ fn chaos_kill_and_replace_workers() {
     c.wait_status(Duration::from_secs(30), "generation 2", |s| {
         s.generation >= 2
     });
+    // Hostile clients join too: one answering NaN (dropped after 5 rejections, then refused
+    // under its id) and five streams that take tasks and never answer.
+    c.start_hostile("nan", 1);
+    c.start_hostile("silent", 5);
+    faults += 2;
     // Every 1.5 s: kill -9 a random worker and start a new one, for at most 8 rounds.
-    while faults < 8 && c.procs[coord].alive() && Instant::now() < deadline {
+    while faults < 10 && c.procs[coord].alive() && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(1500));
         match c.status() {
             Some(s) if !s.finished && s.generation + 3 < spec.generations => {}
@@ -818,7 +833,7 @@ fn chaos_kill_and_replace_workers() {
     let identical = assert_identical(&c, spec, "chaos");
     println!("faults_survived {faults}");
     println!("final_state_identical {identical}");
-    assert!(faults >= 3, "only {faults} faults were injected");
+    assert!(faults >= 5, "only {faults} faults were injected");
     assert!(identical);
 }
 

@@ -151,7 +151,12 @@ impl Evolution for EvolutionService {
                 "the first message of a Work stream must be Hello",
             ));
         };
-        let (concurrency, prefetch) = self.check_hello(&hello)?;
+        // Refusals go to the coordinator's log too (once per attempt, the id cut short): an
+        // operator watching it should see a worker with the wrong bundle or version.
+        let (concurrency, prefetch) = self.check_hello(&hello).inspect_err(|status| {
+            let id: String = hello.worker_id.chars().take(64).collect();
+            tracing::warn!(worker = %id, reason = %status.message(), "worker refused");
+        })?;
         let (key, welcome) = {
             let mut run = self.shared.lock();
             let key = run
