@@ -46,6 +46,12 @@ pub enum Command {
     Worker(WorkerArgs),
     /// Print a running coordinator's status.
     Status(StatusArgs),
+    /// Drive CMA-ES from another process, one JSON object per line: read {"x0": [...],
+    /// "sigma0": S, "options": {...}} (options over the defaults, as in a run config's "cma"),
+    /// then write {"ask": [[...], ...]} and read {"tell": [...]} (or {"stop": true}) until a
+    /// criterion fires, and end with {"stopped": NAME, "evaluations": N, "best": F}. The
+    /// benchmark harnesses (coordinator/bench/bbob.py) use it.
+    AskTell,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -276,6 +282,7 @@ pub async fn run(cli: Cli) -> Result<()> {
         Command::Serve(args) => serve(*args).await,
         Command::Worker(args) => worker(args).await,
         Command::Status(args) => status(args).await,
+        Command::AskTell => ask_tell(),
     }
 }
 
@@ -606,6 +613,57 @@ async fn worker(a: WorkerArgs) -> Result<()> {
         report.finish_reason, report.tasks_done
     );
     Ok(())
+}
+
+fn ask_tell() -> Result<()> {
+    use std::io::{BufRead, Write};
+    let stdin = std::io::stdin();
+    let mut lines = stdin.lock().lines();
+    let mut out = std::io::stdout().lock();
+    let mut next = || -> Result<serde_json::Value> {
+        let line = lines.next().context("stdin closed")??;
+        serde_json::from_str(&line).with_context(|| format!("not a JSON line: {line:.80}"))
+    };
+    let start = next()?;
+    let x0: Vec<f64> = serde_json::from_value(start["x0"].clone()).context("\"x0\": numbers")?;
+    let sigma0 = start["sigma0"].as_f64().context("\"sigma0\": a number")?;
+    let mut options = serde_json::to_value(Options::default())?;
+    merge(&mut options, &start["options"]);
+    let options: Options = serde_json::from_value(options).context("\"options\"")?;
+    let mut es = coordinator::CmaEs::new(x0, sigma0, options)?;
+    loop {
+        if let Some(t) = es.stopped() {
+            let best = es.best().map(|b| b.1);
+            let restarts: Vec<&str> = es.restart_reasons().iter().map(|r| r.name()).collect();
+            let end = serde_json::json!({
+                "stopped": t.name(), "evaluations": es.evaluations(), "best": best,
+                "restarts": restarts,
+            });
+            writeln!(out, "{end}")?;
+            return Ok(());
+        }
+        writeln!(out, "{}", serde_json::json!({ "ask": es.ask()? }))?;
+        out.flush()?;
+        let reply = next()?;
+        if reply["stop"].as_bool() == Some(true) {
+            return Ok(());
+        }
+        let fitness: Vec<f64> =
+            serde_json::from_value(reply["tell"].clone()).context("\"tell\": numbers")?;
+        es.tell(&fitness)?;
+    }
+}
+
+/// Writes `over`'s fields into `base`, object by object.
+fn merge(base: &mut serde_json::Value, over: &serde_json::Value) {
+    match (base, over) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(o)) => {
+            for (k, v) in o {
+                merge(b.entry(k.clone()).or_insert(serde_json::Value::Null), v);
+            }
+        }
+        (b, o) => *b = o.clone(),
+    }
 }
 
 async fn status(a: StatusArgs) -> Result<()> {

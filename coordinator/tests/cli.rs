@@ -305,3 +305,37 @@ fn bad_input_gives_a_clear_error() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("COORDINATOR_TOKEN is set but empty"));
 }
+
+#[test]
+fn ask_tell_drives_the_library_over_json_lines() {
+    use std::io::Write;
+    let mut child = coordinator(&["ask-tell"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let start = r#"{"x0": [1.0, 1.0, 1.0], "sigma0": 0.5, "options": {"seed": 3, "stop": {"target_fitness": 1e-10}}}"#;
+    writeln!(stdin, "{start}").unwrap();
+    let end = loop {
+        let msg: serde_json::Value = serde_json::from_str(&lines.next().unwrap().unwrap()).unwrap();
+        let Some(ask) = msg["ask"].as_array() else {
+            break msg;
+        };
+        let fitness: Vec<f64> = ask
+            .iter()
+            .map(|x| {
+                x.as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|v| v.as_f64().unwrap().powi(2))
+                    .sum()
+            })
+            .collect();
+        writeln!(stdin, "{}", serde_json::json!({ "tell": fitness })).unwrap();
+    };
+    assert_eq!(end["stopped"], "target_fitness", "{end}");
+    assert!(end["best"].as_f64().unwrap() <= 1e-10);
+    assert!(child.wait().unwrap().success());
+}

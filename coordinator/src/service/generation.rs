@@ -46,30 +46,31 @@ pub struct CandidateResult {
 impl CandidateResult {
     /// The same numbers to the bit (rollouts are deterministic on one CPU type).
     pub fn same(&self, other: &CandidateResult) -> bool {
-        let bits = |r: &CandidateResult| -> Vec<(u64, u64, u64)> {
-            r.episodes
-                .iter()
-                .map(|e| (e.seed, e.episode_return.to_bits(), e.steps))
-                .collect()
-        };
-        let rest = |r: &CandidateResult| -> Vec<(Vec<(String, u64)>, Vec<u8>)> {
-            r.episodes
-                .iter()
-                .map(|e| {
-                    let mut m: Vec<(String, u64)> = e
-                        .metrics
-                        .iter()
-                        .map(|(k, v)| (k.clone(), v.to_bits()))
-                        .collect();
-                    m.sort();
-                    (m, e.detail.clone())
-                })
-                .collect()
-        };
         self.fitness.to_bits() == other.fitness.to_bits()
-            && bits(self) == bits(other)
-            && rest(self) == rest(other)
+            && self.episodes.len() == other.episodes.len()
+            && self
+                .episodes
+                .iter()
+                .zip(&other.episodes)
+                .all(|(a, b)| same_episode(a, b))
     }
+}
+
+fn same_episode(a: &EpisodeStats, b: &EpisodeStats) -> bool {
+    let metrics = |e: &EpisodeStats| {
+        let mut m: Vec<(String, u64)> = e
+            .metrics
+            .iter()
+            .map(|(k, v)| (k.clone(), v.to_bits()))
+            .collect();
+        m.sort();
+        m
+    };
+    a.seed == b.seed
+        && a.episode_return.to_bits() == b.episode_return.to_bits()
+        && a.steps == b.steps
+        && a.detail == b.detail
+        && metrics(a) == metrics(b)
 }
 
 /// A valid result of a candidate, and the worker it came from.
