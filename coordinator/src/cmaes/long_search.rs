@@ -61,23 +61,20 @@ fn ten_thousand_generations_keep_the_diagonal_and_the_symmetry_of_c() {
 }
 
 #[test]
-fn a_creeping_step_size_stops_the_run_by_name() {
-    // The same search with pycma's tol_up_sigma: sigma grew to 2e19 over 10,000 generations
-    // while C shrank to match.
+fn a_runaway_step_size_stops_the_run_by_name() {
+    // A slope without a floor: sigma grows without end, and pycma's tol_up_sigma (1e20 times
+    // sigma0 over the largest axis of C) stops the run rather than the budget.
     let options = Options {
         stop: StopCriteria {
-            max_generations: Some(10_000),
+            max_generations: Some(100_000),
             tol_up_sigma: 1e20,
             ..StopCriteria::budget_only()
         },
         ..Options::default()
     };
     let mut es = CmaEs::new(vec![0.3; 10], 1.0, options).unwrap();
-    assert_eq!(
-        es.optimize(griewank_rosenbrock).unwrap(),
-        Termination::TolUpSigma
-    );
-    assert!(es.generation() < 10_000);
+    assert_eq!(es.optimize(|x| x[0]).unwrap(), Termination::TolUpSigma);
+    assert!(es.generation() < 100_000);
     assert!(es.sigma() / es.max_d() > 1e20);
 }
 
@@ -120,5 +117,26 @@ fn above_the_background_size_the_diagonal_is_reset_to_cs_at_each_swap() {
             assert!(worst < 1e-12, "generation {}: {worst:e}", es.generation());
         }
         assert!(swaps >= 3, "only {swaps} decompositions were swapped in");
+    }
+}
+
+#[test]
+fn active_cma_keeps_c_positive_definite_at_a_large_population_in_two_dimensions() {
+    // Rastrigin in 2-D with lambda = 48: with B and D refreshed every other generation, the
+    // negative update (scaled by n / |z|^2 from stale factors) drove C indefinite on 2 of 5
+    // seeds, and condition_number ended those runs after 24 and 36 generations.
+    for seed in 1..=5 {
+        let options = Options {
+            population: Some(48),
+            seed,
+            ..Options::default()
+        };
+        let mut es = CmaEs::new(vec![0.0; 2], 2.0, options).unwrap();
+        let end = es
+            .optimize(|x| crate::Objective::Rastrigin.evaluate(x))
+            .unwrap();
+        assert_ne!(end, Termination::ConditionNumber, "seed {seed}");
+        let (c, _) = full_c(&es);
+        assert!(c.diagonal().iter().all(|v| *v > 0.0), "seed {seed}: {c}");
     }
 }

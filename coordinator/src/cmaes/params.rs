@@ -98,7 +98,18 @@ impl Params {
         for (i, w) in raw.iter_mut().enumerate() {
             *w = if i < mu { *w / pos_sum } else { *w * neg_scale };
         }
-        let eigen_gap = ((lf / ((c1 + cmu) * nf * 10.0)).floor() as u64).max(1);
+        // With negative weights below the background size, pycma's lazy gap, 0.5 / ((c1 + cmu)
+        // n) generations: there C moves fast, and the negative update keeps C positive definite
+        // only with factors close to C's (with the gap below, C turned indefinite at lambda = 48
+        // in 2-D). Otherwise (no negative update, or large n, where C moves slowly) the gap that
+        // lets decompositions run in the background.
+        let negative = neg_scale > 0.0;
+        let eigen_gap = if negative && n < super::eigen::BACKGROUND_MIN_N {
+            (0.5 / ((c1 + cmu) * nf)).floor() as u64
+        } else {
+            (lf / ((c1 + cmu) * nf * 10.0)).floor() as u64
+        }
+        .max(1);
         Params {
             lambda,
             mu,
