@@ -434,6 +434,24 @@ impl Cluster {
         })
     }
 
+    /// The standard gRPC health check of the coordinator (no token needed).
+    fn health(&self) -> Option<tonic_health::pb::health_check_response::ServingStatus> {
+        use tonic_health::pb::health_check_response::ServingStatus;
+        self.rt.block_on(async {
+            let channel = tonic::transport::Endpoint::from_shared(self.url())
+                .ok()?
+                .connect()
+                .await
+                .ok()?;
+            let mut client = tonic_health::pb::health_client::HealthClient::new(channel);
+            let request = tonic_health::pb::HealthCheckRequest {
+                service: "evolution.v1.Evolution".into(),
+            };
+            let reply = client.check(request).await.ok()?.into_inner();
+            ServingStatus::try_from(reply.status).ok()
+        })
+    }
+
     /// One counter from the Prometheus endpoint (None when it cannot be read).
     fn metric(&self, name: &str) -> Option<f64> {
         let mut s = TcpStream::connect(("127.0.0.1", self.metrics_port)).ok()?;
@@ -919,6 +937,16 @@ fn a_worker_away_when_the_run_finishes_still_hears_it() {
     let leave_at = (spec.generations - 2).to_string();
     let away = c.start_hostile_with("away", &["--leave-at", &leave_at, "--away-seconds", "4"]);
     let honest = c.start_worker(spec);
+    // While it waits for the away worker, the finished coordinator says NOT_SERVING.
+    c.wait_status(Duration::from_secs(60), "the end of the run", |s| {
+        s.finished
+    });
+    let health = c.health();
+    println!("away: health while waiting for the away worker: {health:?}");
+    assert_eq!(
+        health,
+        Some(tonic_health::pb::health_check_response::ServingStatus::NotServing)
+    );
     c.finish_run(coord, Duration::from_secs(90), [honest]);
     let exit = c.procs[away].wait_for(Duration::from_secs(10));
     let log = c.procs[away].log_text();

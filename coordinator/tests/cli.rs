@@ -297,6 +297,27 @@ fn bad_input_gives_a_clear_error() {
         assert!(start.elapsed() < Duration::from_secs(90), "{flags:?}");
     }
 
+    // An --x0-file whose length is not --dimension (a worker would have failed on it).
+    let x0 = std::env::temp_dir().join(format!("cli-x0-{}.json", std::process::id()));
+    std::fs::write(&x0, "[1.0, 2.0, 3.0]").unwrap();
+    let out = coordinator(&[
+        "serve",
+        "--objective",
+        "sphere",
+        "--dimension",
+        "4",
+        "--x0-file",
+        x0.to_str().unwrap(),
+    ])
+    .output()
+    .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("has 3 numbers but --dimension is 4"),
+        "{err}"
+    );
+    let _ = std::fs::remove_file(&x0);
+
     // A token variable that is set but empty is a mistake, not a wish to run open.
     let out = coordinator(&["serve", "--objective", "sphere", "--dimension", "3"])
         .env("COORDINATOR_TOKEN", "")

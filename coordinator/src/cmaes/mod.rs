@@ -699,7 +699,8 @@ impl CmaEs {
         if stop.max_generations.is_some_and(|m| self.generation >= m) {
             return Some(Termination::MaxGenerations);
         }
-        if self.condition_number() > stop.max_condition {
+        // f64::MAX is "off" (a run config must stay JSON, which has no infinity).
+        if stop.max_condition < f64::MAX && self.condition_number() > stop.max_condition {
             return Some(Termination::ConditionNumber);
         }
         let generation_range = sorted_cost[sorted_cost.len() - 1] - sorted_cost[0];
@@ -717,7 +718,9 @@ impl CmaEs {
         {
             return Some(Termination::TolX);
         }
-        if self.sigma / self.max_d() > self.start_sigma * stop.tol_up_sigma {
+        if stop.tol_up_sigma > 0.0
+            && self.sigma / self.max_d() > self.start_sigma * stop.tol_up_sigma
+        {
             return Some(Termination::TolUpSigma);
         }
         let (n, lambda) = (self.dimension(), self.params.lambda);

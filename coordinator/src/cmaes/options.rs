@@ -59,10 +59,10 @@ pub struct StopCriteria {
     pub tol_fun: f64,
     /// Stop when every coordinate's standard deviation (and evolution path) is below this.
     pub tol_x: f64,
-    /// Stop when the covariance matrix's condition number exceeds this.
+    /// Stop when the covariance matrix's condition number exceeds this; f64::MAX: off.
     pub max_condition: f64,
     /// Stop when sigma / max(D) exceeds sigma0 times this: the step size grows while C shrinks
-    /// to match, a "creeping" search that only looks alive (pycma's `tolupsigma`).
+    /// to match, a "creeping" search that only looks alive (pycma's `tolupsigma`); 0: off.
     #[serde(default = "tol_up_sigma")]
     pub tol_up_sigma: f64,
     /// Stop when the medians of the recent best and median fitness are no better than those
@@ -91,8 +91,9 @@ impl StopCriteria {
         StopCriteria {
             tol_fun: 0.0,
             tol_x: 0.0,
-            max_condition: f64::INFINITY,
-            tol_up_sigma: f64::INFINITY,
+            // Finite, so that a run config with it reads back from JSON.
+            max_condition: f64::MAX,
+            tol_up_sigma: 0.0,
             tol_stagnation: Some(0),
             tol_flat_fitness: 0,
             ..StopCriteria::default()

@@ -218,3 +218,23 @@ impl Default for ServiceConfig {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cmaes::StopCriteria;
+
+    #[test]
+    fn a_run_config_reads_back_from_json_whatever_its_stopping_rules() {
+        // JSON has no infinity: a criterion turned off must stay a number (a run config
+        // written with an infinite one read back as null and was refused).
+        for stop in [StopCriteria::default(), StopCriteria::budget_only()] {
+            let mut run = RunConfig::sphere(3);
+            run.cma.stop = stop;
+            let text = serde_json::to_string(&run).unwrap();
+            let back: RunConfig = serde_json::from_str(&text).unwrap();
+            assert_eq!(back, run, "{text}");
+            assert_eq!(run.first_difference(&back), None);
+        }
+    }
+}

@@ -81,7 +81,7 @@ pub(super) fn run_config(
             // candidates crash alike early on) must not end it.
             stop: StopCriteria {
                 max_generations: Some(e.generations),
-                tol_up_sigma: f64::INFINITY,
+                tol_up_sigma: 0.0,
                 tol_stagnation: Some(0),
                 tol_flat_fitness: 0,
                 ..StopCriteria::default()
