@@ -548,7 +548,6 @@ impl Run {
                 bail!("verification failed: {split}");
             }
             for (key, id, why) in std::mem::take(&mut self.liars) {
-                tracing::warn!(worker = %id, reason = %why, "worker dropped");
                 // What it alone vouched for in this generation is evaluated again.
                 if let Some(g) = self.generation.as_mut() {
                     for c in 0..g.opinions.len() {
@@ -563,9 +562,7 @@ impl Run {
                         }
                     }
                 }
-                self.dropped.insert(id, why.clone());
-                self.closed.insert(key, why);
-                self.leave(key);
+                self.drop_worker(key, id, why);
             }
             if outcome == Outcome::Accepted
                 && self.generation.as_ref().is_some_and(|g| g.remaining == 0)
@@ -611,10 +608,17 @@ impl Run {
             "dropped from run {}: its last {in_a_row} results were rejected (the last: {reason})",
             self.search.run_id()
         );
-        tracing::warn!(worker = %worker_id, reason = %why, "worker dropped");
-        self.dropped.insert(worker_id, why.clone());
-        self.leave(worker);
+        self.drop_worker(worker, worker_id, why.clone());
         Ok(Outcome::Dropped(why))
+    }
+
+    /// Drops a worker for the run: its id is refused from now on, its stream is closed and its
+    /// leases go back to the pool.
+    fn drop_worker(&mut self, worker: WorkerKey, id: String, why: String) {
+        tracing::warn!(worker = %id, reason = %why, "worker dropped");
+        self.dropped.insert(id, why.clone());
+        self.closed.insert(worker, why);
+        self.leave(worker);
     }
 
     /// A candidate that UNEVALUABLE_AFTER workers failed ends the run; one that every connected
@@ -783,9 +787,11 @@ impl Run {
         self.service.verify.as_ref()?;
         let g = self.generation.as_ref()?;
         let fitness = g.fitness()?;
-        let better = |a: f64, b: f64| {
-            if self.search.maximize() { a > b } else { a < b }
+        let direction = match self.search.maximize() {
+            true => crate::cmaes::Direction::Maximize,
+            false => crate::cmaes::Direction::Minimize,
         };
+        let better = |a: f64, b: f64| direction.better(a, b);
         let best =
             (0..fitness.len()).reduce(|a, b| if better(fitness[b], fitness[a]) { b } else { a })?;
         let best_ever = self.search.es().and_then(|es| es.best()).map(|b| b.1);
