@@ -6,7 +6,6 @@ use coordinator::service::ServerTls;
 use coordinator::{Coordinator, Objective};
 use e2e::*;
 use std::sync::Arc;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_tls_coordinator_serves_tls_workers_only() {
@@ -46,20 +45,11 @@ async fn a_tls_coordinator_serves_tls_workers_only() {
     assert_eq!(c.wait().await.unwrap().generations, 6);
 }
 
-async fn http_get(addr: std::net::SocketAddr, path: &str) -> String {
-    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
-    let request = format!("GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
-    s.write_all(request.as_bytes()).await.unwrap();
-    let mut body = String::new();
-    s.read_to_string(&mut body).await.unwrap();
-    body
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn metrics_history_plot_and_status_report_the_run() {
     let dir = scratch_dir("ops");
     let mut service = service_config();
-    service.metrics_listen = Some("127.0.0.1:0".parse().unwrap());
+    service.http_listen = Some("127.0.0.1:0".parse().unwrap());
     // The outputs name a folder that does not exist yet: the service makes it at its start
     // (the history's append once failed there after the first generation, losing the run).
     let out = dir.join("outputs");
@@ -81,7 +71,7 @@ async fn metrics_history_plot_and_status_report_the_run() {
     assert_eq!(status.objective, "ellipsoid");
     assert!(status.best_ever_fitness <= status.best_fitness);
 
-    let text = http_get(metrics, "/metrics").await;
+    let text = http(metrics, "GET", "/metrics", &[], "").await.raw;
     assert!(text.starts_with("HTTP/1.1 200"), "{text}");
     assert!(
         text.to_ascii_lowercase().contains(&format!(

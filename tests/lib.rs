@@ -121,3 +121,49 @@ pub async fn join_all(workers: Vec<JoinHandle<anyhow::Result<WorkerReport>>>) {
     }
     assert!(finished > 0, "no worker saw the run finish");
 }
+
+/// An HTTP response as it came over the socket.
+pub struct HttpReply {
+    pub status: u16,
+    /// The status line, the headers and the body, as sent.
+    pub raw: String,
+    pub body: String,
+}
+
+impl HttpReply {
+    /// The first header of that name (case-insensitive).
+    pub fn header(&self, name: &str) -> Option<&str> {
+        let head = self.raw.split("\r\n\r\n").next().unwrap_or("");
+        head.lines().skip(1).find_map(|line| {
+            let (k, v) = line.split_once(':')?;
+            k.trim().eq_ignore_ascii_case(name).then_some(v.trim())
+        })
+    }
+}
+
+/// One HTTP/1.1 request on a fresh connection (closed after the response).
+pub async fn http(
+    addr: std::net::SocketAddr,
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    body: &str,
+) -> HttpReply {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let mut request = format!("{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n");
+    for (k, v) in headers {
+        request.push_str(&format!("{k}: {v}\r\n"));
+    }
+    request.push_str(&format!("Content-Length: {}\r\n\r\n{body}", body.len()));
+    s.write_all(request.as_bytes()).await.unwrap();
+    let mut raw = String::new();
+    s.read_to_string(&mut raw).await.unwrap();
+    let status = raw
+        .split(' ')
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or_else(|| panic!("not an HTTP response: {raw}"));
+    let body = raw.split_once("\r\n\r\n").map_or("", |(_, b)| b).to_string();
+    HttpReply { status, raw, body }
+}

@@ -178,9 +178,14 @@ pub struct ServeArgs {
     /// the bundle's SHA-256 and the drift), the file that `worker evaluate --controller` reads.
     #[arg(long)]
     pub best: Option<PathBuf>,
-    /// Serve Prometheus metrics at http://ADDR/metrics.
-    #[arg(long)]
-    pub metrics_listen: Option<SocketAddr>,
+    /// Serve the operator's page at http://ADDR/, its JSON at /api/status and Prometheus
+    /// metrics at /metrics. Port 0 picks a free port; the log names the address. The page and
+    /// its JSON need the token when one is set.
+    #[arg(long, alias = "metrics-listen", default_value = "127.0.0.1:0")]
+    pub http_listen: SocketAddr,
+    /// Serve no page and no metrics.
+    #[arg(long, conflicts_with = "http_listen")]
+    pub no_http: bool,
     /// Seconds a task stays leased before it is issued again.
     #[arg(long, default_value_t = 120.0)]
     pub lease_seconds: f64,
@@ -500,7 +505,7 @@ fn service_config(a: &ServeArgs) -> Result<ServiceConfig> {
         checkpoint_every: a.checkpoint_every,
         history: a.history.clone(),
         plot: a.plot.clone(),
-        metrics_listen: a.metrics_listen,
+        http_listen: (!a.no_http).then_some(a.http_listen),
         lease: Duration::from_secs_f64(a.lease_seconds),
         max_workers: a.max_workers,
         max_message_bytes: a.max_message_mb * 1024 * 1024,

@@ -7,7 +7,7 @@ pub const AUTHORIZATION: &str = "authorization";
 
 /// Compares in time independent of where the strings differ, so the token cannot be guessed
 /// byte by byte from response times.
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+pub(crate) fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     if a.len() != b.len() {
         return false;
     }

@@ -116,6 +116,15 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 /// up the next generation. Only the newest pending checkpoint is written: if generations finish
 /// faster than the disk, intermediate ones are skipped, never reordered. `flush` waits until the
 /// newest one is on disk.
+/// A checkpoint this writer put on disk.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Written {
+    pub path: std::path::PathBuf,
+    pub generation: u64,
+    pub at: std::time::SystemTime,
+    pub bytes: u64,
+}
+
 pub struct CheckpointWriter {
     shared: std::sync::Arc<(std::sync::Mutex<WriterState>, std::sync::Condvar)>,
     thread: Option<std::thread::JoinHandle<()>>,
@@ -127,6 +136,7 @@ struct WriterState {
     busy: bool,
     /// The generation of the newest checkpoint known to be on disk.
     written: u64,
+    last: Option<Written>,
     error: Option<String>,
     closed: bool,
 }
@@ -172,6 +182,11 @@ impl CheckpointWriter {
         self.state().written
     }
 
+    /// The newest checkpoint this writer wrote (none yet after a start or a resume).
+    pub fn last_written(&self) -> Option<Written> {
+        self.state().last.clone()
+    }
+
     /// Waits until every submitted checkpoint is written (or failed).
     pub fn flush(&self) -> Result<()> {
         let mut state = self.state();
@@ -195,12 +210,20 @@ fn writer_loop(shared: &(std::sync::Mutex<WriterState>, std::sync::Condvar)) {
             let generation = cp.es.generation();
             let written = cp
                 .to_bytes()
-                .and_then(|bytes| write_atomic(&path, &bytes))
+                .and_then(|bytes| write_atomic(&path, &bytes).map(|()| bytes.len() as u64))
                 .with_context(|| format!("writing checkpoint {}", path.display()));
             state = lock.lock().unwrap_or_else(|e| e.into_inner());
             state.busy = false;
             match written {
-                Ok(()) => state.written = generation,
+                Ok(bytes) => {
+                    state.written = generation;
+                    state.last = Some(Written {
+                        path,
+                        generation,
+                        at: std::time::SystemTime::now(),
+                        bytes,
+                    });
+                }
                 Err(e) => state.error = Some(format!("{e:#}")),
             }
             cond.notify_all();

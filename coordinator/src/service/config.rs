@@ -163,8 +163,9 @@ pub struct ServiceConfig {
     /// `plot_every` generations and at the end.
     pub plot: Option<PathBuf>,
     pub plot_every: u64,
-    /// Prometheus metrics over HTTP (`/metrics`).
-    pub metrics_listen: Option<SocketAddr>,
+    /// The operator's page (`/`), its JSON (`/api/status`) and Prometheus metrics (`/metrics`)
+    /// over HTTP.
+    pub http_listen: Option<SocketAddr>,
     pub lease: Duration,
     /// Leases of one unfinished candidate at once (duplicates of a generation's tail).
     pub max_copies: usize,
@@ -208,7 +209,7 @@ impl Default for ServiceConfig {
             history: None,
             plot: None,
             plot_every: 10,
-            metrics_listen: None,
+            http_listen: None,
             lease: Duration::from_secs(120),
             max_copies: 2,
             max_workers: 1024,

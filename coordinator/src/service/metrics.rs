@@ -1,7 +1,6 @@
-//! Prometheus metrics over HTTP (`GET /metrics`), read from the run's status at scrape time.
+//! Prometheus metrics (`GET /metrics`), read from the run's status at scrape time.
 
 use super::server::Shared;
-use anyhow::{Context, Result};
 use axum::Router;
 use axum::extract::State;
 use axum::routing::get;
@@ -9,10 +8,8 @@ use prometheus_client::encoding::text::encode;
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::registry::Registry;
-use std::net::SocketAddr;
 use std::sync::Arc;
 use std::sync::atomic::AtomicU64;
-use tokio::task::JoinHandle;
 
 type FGauge = Gauge<f64, AtomicU64>;
 
@@ -179,18 +176,11 @@ impl Metrics {
 /// The content type of prometheus_client's text encoding.
 pub const OPENMETRICS: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
 
-/// Serves `/metrics` on `at` until the task is aborted.
-pub(crate) async fn serve(
-    shared: Arc<Shared>,
-    at: SocketAddr,
-) -> Result<(JoinHandle<()>, SocketAddr)> {
-    let listener = tokio::net::TcpListener::bind(at)
-        .await
-        .with_context(|| format!("listening for metrics on {at}"))?;
-    let addr = listener.local_addr()?;
-    tracing::info!(%addr, "metrics at /metrics");
+/// `GET /metrics`, read from the run at each scrape. Not behind the token: Prometheus scrapes
+/// it, and it is bound to 127.0.0.1 unless told otherwise.
+pub(crate) fn router(shared: Arc<Shared>) -> Router {
     let metrics = Arc::new(Metrics::new());
-    let app = Router::new()
+    Router::new()
         .route(
             "/metrics",
             get(
@@ -204,11 +194,5 @@ pub(crate) async fn serve(
                 },
             ),
         )
-        .with_state((metrics, shared));
-    let task = tokio::spawn(async move {
-        if let Err(e) = axum::serve(listener, app).await {
-            tracing::warn!(error = %e, "metrics server stopped");
-        }
-    });
-    Ok((task, addr))
+        .with_state((metrics, shared))
 }

@@ -23,6 +23,9 @@ pub struct BatchConfig {
 pub struct BatchTask {
     pub parameters: Vec<f64>,
     pub episode_seeds: Vec<u64>,
+    /// What the operator's page counts it under (a benchmark's task and condition, say);
+    /// tasks of one label are shown as one row. Empty: the batch is one row.
+    pub label: String,
 }
 
 /// The termination a finished batch reports (RunFinished.reason, status).

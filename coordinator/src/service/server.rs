@@ -139,6 +139,7 @@ impl Evolution for EvolutionService {
         &self,
         request: Request<Streaming<WorkerMessage>>,
     ) -> Result<Response<Self::WorkStream>, Status> {
+        let peer = request.remote_addr();
         let mut inbound = request.into_inner();
         let first = tokio::time::timeout(HELLO_TIMEOUT, inbound.message())
             .await
@@ -162,6 +163,9 @@ impl Evolution for EvolutionService {
             let key = run
                 .join(&hello.worker_id, concurrency, prefetch)
                 .map_err(Status::resource_exhausted)?;
+            if let Some(peer) = peer {
+                run.note_address(&hello.worker_id, peer);
+            }
             (key, run.welcome())
         };
         tracing::info!(worker = %hello.worker_id, version = %hello.worker_version, concurrency, "worker joined");
@@ -465,8 +469,8 @@ impl Coordinator {
                 }),
         );
         tokio::spawn(lease_timer(shared.clone()));
-        let metrics = match config.metrics_listen {
-            Some(at) => Some(super::metrics::serve(shared.clone(), at).await?),
+        let metrics = match config.http_listen {
+            Some(at) => Some(super::http::serve(shared.clone(), at, config.token.clone()).await?),
             None => None,
         };
         tracing::info!(%addr, tls, token = config.token.is_some(), "coordinator listening");
@@ -484,7 +488,7 @@ impl Coordinator {
         self.addr
     }
 
-    /// Where `/metrics` is served, when it is.
+    /// Where the operator's page, `/api/status` and `/metrics` are served, when they are.
     pub fn metrics_addr(&self) -> Option<SocketAddr> {
         self.metrics.as_ref().map(|m| m.1)
     }
@@ -497,6 +501,11 @@ impl Coordinator {
 
     pub fn status(&self) -> StatusReply {
         self.shared.lock().status()
+    }
+
+    /// What the operator's page shows now (the JSON of `/api/status`).
+    pub fn dashboard(&self) -> super::run::Dashboard {
+        self.shared.lock().dashboard()
     }
 
     /// A copy of the optimiser's current state (None for a batch).

@@ -103,6 +103,11 @@ struct EvaluateArgs {
     /// With --serve: driving workers in this process, beside those that connect.
     #[arg(long, default_value_t = 0)]
     local_workers: usize,
+    /// With --serve: the progress page (episodes done per task and condition, success so far,
+    /// the workers) at http://ADDR/, its JSON at /api/status. Port 0 picks one; the log
+    /// names it.
+    #[arg(long, default_value = "127.0.0.1:0")]
+    http_listen: std::net::SocketAddr,
     /// With --serve: the variable holding the token workers must present.
     #[arg(long, default_value = "COORDINATOR_TOKEN")]
     token_env: String,
@@ -328,6 +333,7 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
                     a.token_file.as_deref(),
                 )?,
                 bundle: Some(a.files.bundle.clone()),
+                http_listen: Some(a.http_listen),
                 tls: a.tls_cert.zip(a.tls_key).map(|(cert_pem, key_pem)| {
                     coordinator::service::ServerTls { cert_pem, key_pem }
                 }),

@@ -22,27 +22,27 @@ use std::time::Duration;
 /// The batch of a benchmark evaluation: `opts.batch` episodes per task, in the order of
 /// [`EvaluationOptions::episodes`].
 pub fn batch(run_id: &str, params: &[f32], opts: &EvaluationOptions) -> BatchConfig {
-    let mut seeds = Vec::new();
+    let parameters: Vec<f64> = params.iter().map(|&v| v as f64).collect();
+    let mut tasks = Vec::new();
     for &t in &opts.tasks {
         for &c in &opts.conditions {
+            // Chunks stay within one task and condition, so the page can count each.
             let n = benchmark::episodes(t, c).len();
-            seeds.extend((0..n).map(|i| episode_seed(t, c, i)));
+            let seeds: Vec<u64> = (0..n).map(|i| episode_seed(t, c, i)).collect();
+            tasks.extend(seeds.chunks(opts.batch.max(1)).map(|chunk| BatchTask {
+                parameters: parameters.clone(),
+                episode_seeds: chunk.to_vec(),
+                label: format!("{} / {}", t.name(), c.name()),
+            }));
         }
     }
-    let parameters: Vec<f64> = params.iter().map(|&v| v as f64).collect();
     BatchConfig {
         run_id: run_id.to_string(),
         objective: BenchmarkDrive {
             governor_kmh: opts.governor_kmh,
         }
         .objective(),
-        tasks: seeds
-            .chunks(opts.batch.max(1))
-            .map(|chunk| BatchTask {
-                parameters: parameters.clone(),
-                episode_seeds: chunk.to_vec(),
-            })
-            .collect(),
+        tasks,
     }
 }
 
@@ -84,10 +84,10 @@ pub async fn evaluate_over_workers(
         tokio::select! {
             _ = coord.finished() => break,
             _ = tokio::time::sleep(Duration::from_secs(2)) => {
-                let done = coord.status().evaluations as usize;
+                let done = coord.dashboard().batch.map_or(0, |b| b.episodes_done);
                 if done != shown {
                     shown = done;
-                    progress((done * opts.batch.max(1)).min(all.len()), all.len());
+                    progress(done, all.len());
                 }
                 // A local worker that stopped before the batch ended stopped on an error (a
                 // refusal, a failing evaluator): say so instead of waiting for others.

@@ -3,6 +3,9 @@
 //! order, records the generation and checkpoints (or, for a batch, keeps the results). The gRPC
 //! layer only moves messages in and out.
 
+mod dashboard;
+pub use dashboard::{BatchGroup, BatchProgress, CheckpointInfo, Dashboard, HistoryPoint, RunInfo};
+
 use super::checkpoint::{Checkpoint, CheckpointWriter};
 use super::config::{RunConfig, ServiceConfig};
 use super::generation::{
@@ -11,6 +14,7 @@ use super::generation::{
 };
 use super::history::{self, GenerationRecord, mean};
 use super::plot;
+use super::roster::Roster;
 use super::search::{BatchConfig, Search};
 use crate::cmaes::{CmaEs, Termination};
 use anyhow::{Context, Result, bail};
@@ -53,8 +57,8 @@ pub enum Outcome {
     Dropped(String),
 }
 
-/// Counters for status and metrics.
-#[derive(Default, Clone, Debug)]
+/// Counters for status, metrics and the operator's page.
+#[derive(Default, Clone, Debug, serde::Serialize)]
 pub struct Counters {
     pub tasks_issued: u64,
     pub tasks_reissued: u64,
@@ -105,6 +109,8 @@ pub struct Run {
     started: Instant,
     evaluations_at_start: u64,
     writer: Option<CheckpointWriter>,
+    /// Every worker id that joined, for the operator's page.
+    roster: Roster,
 }
 
 impl Run {
@@ -238,6 +244,7 @@ impl Run {
             last: None,
             started: Instant::now(),
             evaluations_at_start,
+            roster: Roster::default(),
         };
         run.start_generation()?;
         Ok(run)
@@ -323,6 +330,7 @@ impl Run {
         self.next_worker += 1;
         self.told.insert(id.to_string(), false);
         self.left_at.remove(id);
+        self.roster.joined(id);
         self.workers.insert(
             key,
             WorkerSlot {
@@ -335,6 +343,11 @@ impl Run {
             },
         );
         Ok(key)
+    }
+
+    /// Where worker `id`'s stream comes from, for the operator's page.
+    pub fn note_address(&mut self, id: &str, address: std::net::SocketAddr) {
+        self.roster.address(id, address.to_string());
     }
 
     /// A batch whose workers evaluate with the bundle of hash `bundle_sha256`.
@@ -408,6 +421,7 @@ impl Run {
     /// A worker stream ended: its leases go back to the pool.
     pub fn leave(&mut self, worker: WorkerKey) {
         if let Some(slot) = self.workers.remove(&worker) {
+            self.roster.left(&slot.id);
             if self.told.get(&slot.id) == Some(&false) {
                 self.left_at.insert(slot.id.clone(), Instant::now());
             }
@@ -497,6 +511,9 @@ impl Run {
             tracing::warn!(expired, "leases missed their deadline; re-issuing");
         }
         for key in late {
+            if let Some(slot) = self.workers.get(&key) {
+                self.roster.lease_expired(&slot.id);
+            }
             if let Some(slot) = self.workers.get_mut(&key)
                 && !slot.overdue
             {
@@ -536,6 +553,16 @@ impl Run {
             slot.outstanding.remove(&result.task_id)
         });
         let outcome = self.check(worker, result, was_outstanding);
+        if let Some(slot) = self.workers.get(&worker) {
+            let steps = result.episodes.iter().map(|e| e.steps).sum();
+            match &outcome {
+                Outcome::Accepted => self.roster.answered(&slot.id, steps, false),
+                Outcome::Duplicate => self.roster.answered(&slot.id, steps, true),
+                Outcome::Rejected(why) | Outcome::Dropped(why) => {
+                    self.roster.rejected(&slot.id, why)
+                }
+            }
+        }
         let Outcome::Rejected(reason) = outcome else {
             if let Some(slot) = self.workers.get_mut(&worker) {
                 slot.rejected_in_a_row = 0;
@@ -1227,6 +1254,7 @@ mod tests {
             .map(|i| BatchTask {
                 parameters: vec![i as f64; 2],
                 episode_seeds: (0..=i).map(|k| 10 * i + k).collect(),
+                label: String::new(),
             })
             .collect();
         let batch = BatchConfig {
@@ -1271,6 +1299,7 @@ mod tests {
         let task = |n: usize| BatchTask {
             parameters: vec![0.0; n],
             episode_seeds: vec![1],
+            label: String::new(),
         };
         let batch = |tasks| BatchConfig {
             run_id: "b".into(),
