@@ -3,16 +3,18 @@
 #   docker compose -p driving -f deploy/docker-compose.yml up -d --scale worker=4
 #   (or docker-compose 1.29, the same arguments)
 #
-# deploy/demo.sh builds the images, prepares a bundle in the run volume and runs a short
-# evolution end to end. The token comes from an env file (TOKEN_ENV_FILE, default
-# deploy/token.env with a line COORDINATOR_TOKEN=...); the gRPC and metrics ports are
-# published on 127.0.0.1 only. The run directory (bundle, checkpoint, history, plot) is the
-# named volume `rundir`, mounted at /data.
+# deploy/demo.sh builds the images, prepares a bundle in the run volume and runs an evolution
+# end to end (the quick experiment's through docker-compose.run-config.yml, or with --smoke
+# the short run of the flags below). The token comes from an env file (TOKEN_ENV_FILE, default
+# deploy/token.env with a line COORDINATOR_TOKEN=...); the gRPC port and the operator's page
+# (with its JSON and the metrics) are published on 127.0.0.1 only. The run directory (bundle,
+# checkpoint, history, plot) is the named volume `rundir`, mounted at /data.
 #
 # The evolution's settings are variables (defaults: the demo's small run; OBJECTIVE has none,
 # deploy/demo.sh sets it):
 #   OBJECTIVE, DIMENSION (the bundle's controller parameters), POPULATION, GENERATIONS,
-#   EPISODES, GRPC_PORT, METRICS_PORT, COORDINATOR_IMAGE, WORKER_IMAGE.
+#   EPISODES, BUNDLE (/data/bundle), EVOLUTION (/data/evolution: checkpoint, history, best,
+#   report), GRPC_PORT, PAGE_PORT, EVAL_PAGE_PORT, COORDINATOR_IMAGE, WORKER_IMAGE.
 services:
   coordinator:
     image: ${COORDINATOR_IMAGE:-driving-coordinator:latest}
@@ -20,7 +22,8 @@ services:
     command:
       - serve
       - --listen=0.0.0.0:50051
-      - --metrics-listen=0.0.0.0:9100
+      # The operator's page at /, its JSON at /api/status, Prometheus metrics at /metrics.
+      - --http-listen=0.0.0.0:9100
       # The fitness as typed data (worker::fitness::DrivingConfig in JSON); deploy/demo.sh sets it.
       - --objective=${OBJECTIVE:?set OBJECTIVE to a driving objective as deploy/demo.sh does}
       - --dimension=${DIMENSION:-147}
@@ -30,17 +33,17 @@ services:
       - --selection=paper
       - --maximize
       - --sigma0=0.5
-      - --bundle=/data/bundle
-      - --checkpoint=/data/evolution/checkpoint
-      - --history=/data/evolution/history.jsonl
-      - --plot=/data/evolution/fitness.png
-      - --best=/data/evolution/best.json
+      - --bundle=${BUNDLE:-/data/bundle}
+      - --checkpoint=${EVOLUTION:-/data/evolution}/checkpoint.json
+      - --history=${EVOLUTION:-/data/evolution}/history.jsonl
+      - --plot=${EVOLUTION:-/data/evolution}/fitness.png
+      - --best=${EVOLUTION:-/data/evolution}/best.json
       - --lease-seconds=${LEASE_SECONDS:-120}
     volumes:
       - rundir:/data
     ports:
       - "127.0.0.1:${GRPC_PORT:-50051}:50051"
-      - "127.0.0.1:${METRICS_PORT:-9100}:9100"
+      - "127.0.0.1:${PAGE_PORT:-9100}:9100"
     networks: [ evolution ]
     restart: "no"
     stop_grace_period: 30s
@@ -70,14 +73,18 @@ services:
     env_file: [ "${TOKEN_ENV_FILE:-token.env}" ]
     command:
       - evaluate
-      - --bundle=/data/bundle
-      - --controller=/data/evolution/best.json
+      - --bundle=${BUNDLE:-/data/bundle}
+      - --controller=${EVOLUTION:-/data/evolution}/best.json
       - --serve=0.0.0.0:50052
+      # Episodes done per task and condition, success so far, the workers.
+      - --http-listen=0.0.0.0:9101
       - --batch=${EVAL_BATCH:-10}
       - --conditions=${EVAL_CONDITIONS:-training,new-weather,new-town,new-town-weather}
-      - --out=/data/report
+      - --out=${EVOLUTION:-/data/evolution}/report
     volumes:
       - rundir:/data
+    ports:
+      - "127.0.0.1:${EVAL_PAGE_PORT:-9101}:9101"
     networks: [ evolution ]
     restart: "no"
 

@@ -315,3 +315,71 @@ async fn chromium_renders_the_chart_with_its_axes_and_a_row_per_worker() {
     assert!(png.starts_with(b"\x89PNG") && png.len() > 10_000);
     eprintln!("screenshot of the page: {}", shot.display());
 }
+
+/// Every episode succeeds on even seeds, for the batch's success column.
+struct Judged;
+
+impl Evaluator for Judged {
+    fn evaluate(&self, _: &Welcome, task: &Task) -> anyhow::Result<Vec<EpisodeStats>> {
+        Ok(task
+            .episode_seeds
+            .iter()
+            .map(|&seed| EpisodeStats {
+                seed,
+                episode_return: 1.0,
+                steps: 10,
+                metrics: [("success".to_string(), (seed % 2 == 0) as u8 as f64)].into(),
+                ..Default::default()
+            })
+            .collect())
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_batch_shows_its_episodes_and_success_per_label() {
+    use coordinator::service::{BatchConfig, BatchTask};
+    let task = |label: &str, seeds: Vec<u64>| BatchTask {
+        parameters: vec![0.0; 3],
+        episode_seeds: seeds,
+        label: label.into(),
+    };
+    let batch = BatchConfig {
+        run_id: "evaluate-test".into(),
+        objective: "judged".into(),
+        tasks: vec![
+            task("Straight / Town01", vec![0, 1, 2]),
+            task("Straight / Town01", vec![4, 6]),
+            task("One turn / Town01", vec![7, 9, 11, 12]),
+        ],
+    };
+    let c = Coordinator::start_batch(batch, page_service()).await.unwrap();
+    let addr = c.metrics_addr().unwrap();
+    let before = json(addr, &[]).await;
+    assert_eq!(before["kind"], "batch");
+    assert_eq!(before["batch"]["episodes"], 9);
+    assert_eq!(before["batch"]["episodes_done"], 0);
+    let w = tokio::spawn(run_worker(worker_options(&c, "judge", 2), Arc::new(Judged)));
+    c.finished().await;
+    let j = json(addr, &[]).await;
+    let groups = j["batch"]["groups"].as_array().unwrap();
+    let row = |g: &Value| {
+        (
+            g["label"].as_str().unwrap().to_string(),
+            g["episodes_done"].as_u64().unwrap(),
+            g["episodes"].as_u64().unwrap(),
+            g["successes"].as_u64().unwrap(),
+            g["with_success"].as_u64().unwrap(),
+        )
+    };
+    assert_eq!(
+        groups.iter().map(row).collect::<Vec<_>>(),
+        vec![
+            ("Straight / Town01".to_string(), 5, 5, 4, 5),
+            ("One turn / Town01".to_string(), 4, 4, 1, 4),
+        ]
+    );
+    assert_eq!(j["batch"]["episodes_done"], 9);
+    assert_eq!(j["run"]["termination"], "batch_complete");
+    c.wait_batch().await.unwrap();
+    let _ = w.await;
+}

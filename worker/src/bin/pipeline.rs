@@ -31,9 +31,10 @@ struct Cli {
     /// Print the resolved experiment as TOML, and exit.
     #[arg(long)]
     print: bool,
-    /// Write each evolution's run configuration and print the `coordinator serve` and
-    /// `worker` commands that run the experiment's evolutions as a service for separate
-    /// `worker` processes (after the bundle stage), and exit.
+    /// Run (or continue) the stages up to the evolution (the data, V and M, the subspace),
+    /// write each evolution's run configuration and print the `coordinator serve` and `worker`
+    /// commands that run the experiment's evolutions as a service for separate `worker`
+    /// processes, and exit: same run, same seeds, same result as `pipeline` alone.
     #[arg(long, conflicts_with = "print")]
     serve_command: bool,
 }
@@ -59,14 +60,15 @@ fn run(cli: Cli) -> Result<()> {
     let dir = cli
         .dir
         .unwrap_or_else(|| PathBuf::from("runs").join(&loaded.name));
-    if cli.serve_command {
-        println!("{}", pipeline::serve_command(&dir, &loaded)?);
-        return Ok(());
-    }
     let options = RunOptions {
         workers: cli.workers as usize,
         command: std::env::args().collect(),
     };
+    if cli.serve_command {
+        pipeline::prepare(&dir, &loaded, &options, |line| eprintln!("{line}"))?;
+        println!("{}", pipeline::serve_command(&dir, &loaded)?);
+        return Ok(());
+    }
     let report = pipeline::run(&dir, &loaded, &options, |line| eprintln!("{line}"))?;
     println!("\nSuccess rate (%), CoRL2017 benchmark in the embedded simulator:\n");
     println!("{}", report.paper_table);

@@ -54,7 +54,7 @@ use model::dataset::Dataset;
 use run_dir::{Reads, RunDir, Stages};
 use serde::{Deserialize, Serialize};
 use sim::benchmark::Condition;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// The run directory's file of C's search subspace (with `evolution.controller.subspace`).
@@ -137,6 +137,40 @@ pub struct PipelineReport {
     pub ran: Vec<String>,
 }
 
+/// The stages before the evolution: the data, V and M (the bundle), and the subspace when the
+/// experiment searches one.
+fn model_stages(
+    run: &RunDir,
+    stages: &mut Stages,
+    experiment: &Experiment,
+    say: &mut dyn FnMut(&str),
+) -> Result<(PathBuf, Arc<Bundle>, Option<Subspace>)> {
+    models::train_models(stages, experiment, &mut *say)?;
+    let bundle_dir = run.path("bundle");
+    let bundle = Arc::new(Bundle::load(&bundle_dir)?);
+    say(&format!(
+        "bundle {} ({} controller parameters)",
+        bundle.hash(),
+        experiment.controller_dimension(&bundle)
+    ));
+    let subspace = search_subspace(stages, &bundle, experiment, say)?;
+    Ok((bundle_dir, bundle, subspace))
+}
+
+/// Runs (or continues) the stages of `loaded` in `dir` up to the evolution (the bundle, and the
+/// subspace when there is one), for evolutions served to workers elsewhere ([`serve_command`]).
+pub fn prepare(
+    dir: &Path,
+    loaded: &Loaded,
+    options: &RunOptions,
+    mut say: impl FnMut(&str),
+) -> Result<()> {
+    loaded.experiment.check()?;
+    let run = RunDir::open(dir, loaded, &options.command)?;
+    let mut stages = Stages::new(&run)?;
+    model_stages(&run, &mut stages, &loaded.experiment, &mut say).map(|_| ())
+}
+
 /// Runs (or continues) the whole pipeline of `loaded` in `dir`. `say` receives one line per
 /// event.
 pub fn run(
@@ -150,15 +184,7 @@ pub fn run(
     let workers = options.workers.max(1);
     let run = RunDir::open(dir, loaded, &options.command)?;
     let mut stages = Stages::new(&run)?;
-    models::train_models(&mut stages, experiment, &mut say)?;
-    let bundle_dir = run.path("bundle");
-    let bundle = Arc::new(Bundle::load(&bundle_dir)?);
-    say(&format!(
-        "bundle {} ({} controller parameters)",
-        bundle.hash(),
-        experiment.controller_dimension(&bundle)
-    ));
-    let subspace = search_subspace(&mut stages, &bundle, experiment, &mut say)?;
+    let (bundle_dir, bundle, subspace) = model_stages(&run, &mut stages, experiment, &mut say)?;
     let after_models: &[&str] = match subspace {
         Some(_) => &["bundle", "subspace"],
         None => &["bundle"],
