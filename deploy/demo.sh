@@ -140,7 +140,7 @@ quick_bundle() {
     echo "  copied the models of $bundle_from"
   fi
   in_volume pipeline quick --dir /data/quick --serve-command 2>&1 >/dev/null \
-    | { grep -v -e '^$' || true; } | sed 's/^/  /'
+    | { grep --line-buffered -v -e '^$' || true; } | sed -u 's/^/  /'
   in_volume model inspect "$BUNDLE" | sed 's/^/  /'
   # A fresh evolution each demo: drop the last one's checkpoint, history and best.
   in_volume sh -c "cd $EVOLUTION && rm -f checkpoint.json history.jsonl history.csv fitness.png best.json"

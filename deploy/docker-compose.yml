@@ -25,7 +25,9 @@ services:
       # The operator's page at /, its JSON at /api/status, Prometheus metrics at /metrics.
       - --http-listen=0.0.0.0:9100
       # The fitness as typed data (worker::fitness::DrivingConfig in JSON); deploy/demo.sh sets it.
-      - --objective=${OBJECTIVE:?set OBJECTIVE to a driving objective as deploy/demo.sh does}
+      # (Empty, the coordinator refuses to start; docker-compose.run-config.yml replaces these
+      # flags with a run-config file.)
+      - --objective=${OBJECTIVE:-}
       - --dimension=${DIMENSION:-147}
       - --population=${POPULATION:-8}
       - --max-generations=${GENERATIONS:-3}

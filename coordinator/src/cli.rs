@@ -397,9 +397,13 @@ fn run_config(a: &ServeArgs) -> Result<RunConfig> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
+    let objective = a.objective.clone().context("--objective is required")?;
+    if objective.trim().is_empty() {
+        bail!("--objective is empty: name what the workers compute (e.g. sphere, or driving:{{...}})");
+    }
     Ok(RunConfig {
         run_id: a.run_id.clone(),
-        objective: a.objective.clone().context("--objective is required")?,
+        objective,
         episodes_per_candidate: a.episodes,
         episode_seed: a.episode_seed,
         x0,

@@ -325,6 +325,13 @@ fn bad_input_gives_a_clear_error() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("COORDINATOR_TOKEN is set but empty"));
+
+    // An empty objective (a variable that was not set, in a compose file) is refused.
+    let out = coordinator(&["serve", "--objective", "", "--dimension", "3", "--no-http"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--objective is empty"));
 }
 
 #[test]

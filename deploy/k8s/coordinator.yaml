@@ -1,5 +1,6 @@
 # The coordinator: one replica (it holds the CMA-ES state), a persistent volume for the bundle,
-# checkpoints and history, and a Service for workers (gRPC 50051) and Prometheus (9100).
+# checkpoints and history, and a Service for workers (gRPC 50051) and for the operator's page,
+# its JSON and Prometheus's metrics (http 9100; the page and JSON need the token).
 # A restarted pod resumes from its checkpoint (--resume when the file is there), and the
 # workers reconnect by themselves. Readiness and liveness use the standard grpc.health.v1
 # service (exempt from the token), which reports NOT_SERVING once the run has ended.
@@ -12,7 +13,7 @@ spec:
   selector: { app.kubernetes.io/name: coordinator }
   ports:
     - { name: grpc, port: 50051, targetPort: grpc, appProtocol: grpc }
-    - { name: metrics, port: 9100, targetPort: metrics }
+    - { name: http, port: 9100, targetPort: http }
 ---
 apiVersion: v1
 kind: ConfigMap
@@ -77,7 +78,7 @@ spec:
             - |
               set -e
               mkdir -p /data/evolution
-              common="--listen 0.0.0.0:50051 --metrics-listen 0.0.0.0:9100 --bundle /data/bundle \
+              common="--listen 0.0.0.0:50051 --http-listen 0.0.0.0:9100 --bundle /data/bundle \
                 --checkpoint /data/evolution/checkpoint --history /data/evolution/history.jsonl \
                 --plot /data/evolution/fitness.png --lease-seconds $LEASE_SECONDS"
               if [ -f /data/evolution/checkpoint ]; then
@@ -92,7 +93,7 @@ spec:
             - secretRef: { name: coordinator-token }
           ports:
             - { name: grpc, containerPort: 50051 }
-            - { name: metrics, containerPort: 9100 }
+            - { name: http, containerPort: 9100 }
           readinessProbe:
             grpc: { port: 50051 }
             periodSeconds: 5
