@@ -58,7 +58,7 @@ async fn metrics_history_plot_and_status_report_the_run() {
     service.plot_every = 5;
     let run = run_config(Objective::Ellipsoid, 6, 12, 2);
     let c = Coordinator::start(run, service).await.unwrap();
-    let metrics = c.metrics_addr().unwrap();
+    let metrics = c.http_addr().unwrap();
     let workers = spawn_workers(&c, 2, 2);
     c.finished().await;
 

@@ -21,7 +21,7 @@ impl Evaluator for Flaky {
     }
     fn evaluate(&self, run: &Welcome, task: &Task) -> anyhow::Result<Vec<EpisodeStats>> {
         let mut episodes = self.0.evaluate(run, task)?;
-        if task.generation % 3 == 0 && task.candidate == 0 {
+        if task.generation.is_multiple_of(3) && task.candidate == 0 {
             for e in &mut episodes {
                 e.episode_return = f64::NAN;
             }
@@ -59,7 +59,7 @@ async fn the_json_agrees_with_the_coordinators_state_during_and_after_a_run() {
     service.checkpoint = Some(dir.join("run.ckpt"));
     let run = run_config(Objective::Ellipsoid, 6, 60, 1);
     let c = Coordinator::start(run, service).await.unwrap();
-    let addr = c.metrics_addr().unwrap();
+    let addr = c.http_addr().unwrap();
     let slow = BuiltinEvaluator {
         delay: Duration::from_millis(15),
     };
@@ -91,7 +91,11 @@ async fn the_json_agrees_with_the_coordinators_state_during_and_after_a_run() {
         assert!(before.run.generation <= g && g <= after.run.generation);
         let r = j["counters"]["results_rejected"].as_u64().unwrap();
         assert!(before.counters.results_rejected <= r && r <= after.counters.results_rejected);
-        assert_eq!(rejected_per_worker(&j), r, "one snapshot: rows and counters agree");
+        assert_eq!(
+            rejected_per_worker(&j),
+            r,
+            "one snapshot: rows and counters agree"
+        );
         assert_eq!(j["run"]["workers_connected"], 2);
         assert_eq!(j["workers"].as_array().unwrap().len(), 2);
         assert_eq!(j["kind"], "evolution");
@@ -159,7 +163,7 @@ async fn with_a_token_the_page_and_its_json_need_it() {
     service.token = Some("s3cret-page-token".into());
     let run = run_config(Objective::Sphere, 4, 100_000, 1);
     let c = Coordinator::start(run, service).await.unwrap();
-    let addr = c.metrics_addr().unwrap();
+    let addr = c.http_addr().unwrap();
 
     let page = http(addr, "GET", "/", &[], "").await;
     assert_eq!(page.status, 401);
@@ -170,7 +174,10 @@ async fn with_a_token_the_page_and_its_json_need_it() {
     assert!(j.body.contains("requires a token"), "{}", j.body);
     assert!(!j.body.contains("run_id"));
     let wrong = [("Authorization", "Bearer guess")];
-    assert_eq!(http(addr, "GET", "/api/status", &wrong, "").await.status, 401);
+    assert_eq!(
+        http(addr, "GET", "/api/status", &wrong, "").await.status,
+        401
+    );
     let right = [("Authorization", "Bearer s3cret-page-token")];
     assert_eq!(json(addr, &right).await["token_required"], true);
 
@@ -184,7 +191,10 @@ async fn with_a_token_the_page_and_its_json_need_it() {
     assert_eq!(login.header("location"), Some("/"));
     let cookie = login.header("set-cookie").unwrap().to_string();
     assert!(cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"));
-    assert!(!cookie.contains("s3cret"), "the cookie holds a hash: {cookie}");
+    assert!(
+        !cookie.contains("s3cret"),
+        "the cookie holds a hash: {cookie}"
+    );
     let session = cookie.split(';').next().unwrap();
     let with_cookie = [("Cookie", session)];
     let page = http(addr, "GET", "/", &with_cookie, "").await;
@@ -255,7 +265,7 @@ async fn chromium_renders_the_chart_with_its_axes_and_a_row_per_worker() {
     };
     let run = run_config(Objective::Rosenbrock, 8, 100_000, 1);
     let c = Coordinator::start(run, page_service()).await.unwrap();
-    let url = format!("http://{}/", c.metrics_addr().unwrap());
+    let url = format!("http://{}/", c.http_addr().unwrap());
     let workers = spawn_slow_workers(&c, 2, 1, Duration::from_millis(5));
     while c.status().generation < 20 || c.status().workers_connected < 2 {
         tokio::time::sleep(Duration::from_millis(20)).await;
@@ -303,7 +313,10 @@ async fn chromium_renders_the_chart_with_its_axes_and_a_row_per_worker() {
     assert!(text_of("x-tick").len() >= 3, "x axis ticks");
     assert!(text_of("y-tick").len() >= 3, "y axis ticks");
     assert!(dom.contains("class=\"axis x-axis\"") && dom.contains("class=\"axis y-axis\""));
-    assert!(dom.matches("class=\"series\"").count() >= 2, "best, mean, median lines");
+    assert!(
+        dom.matches("class=\"series\"").count() >= 2,
+        "best, mean, median lines"
+    );
     for id in ["worker-0", "worker-1"] {
         assert!(
             dom.contains(&format!("class=\"worker-row\" data-id=\"{id}\"")),
@@ -352,8 +365,10 @@ async fn a_batch_shows_its_episodes_and_success_per_label() {
             task("One turn / Town01", vec![7, 9, 11, 12]),
         ],
     };
-    let c = Coordinator::start_batch(batch, page_service()).await.unwrap();
-    let addr = c.metrics_addr().unwrap();
+    let c = Coordinator::start_batch(batch, page_service())
+        .await
+        .unwrap();
+    let addr = c.http_addr().unwrap();
     let before = json(addr, &[]).await;
     assert_eq!(before["kind"], "batch");
     assert_eq!(before["batch"]["episodes"], 9);

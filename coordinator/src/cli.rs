@@ -399,7 +399,9 @@ fn run_config(a: &ServeArgs) -> Result<RunConfig> {
     }
     let objective = a.objective.clone().context("--objective is required")?;
     if objective.trim().is_empty() {
-        bail!("--objective is empty: name what the workers compute (e.g. sphere, or driving:{{...}})");
+        bail!(
+            "--objective is empty: name what the workers compute (e.g. sphere, or driving:{{...}})"
+        );
     }
     Ok(RunConfig {
         run_id: a.run_id.clone(),

@@ -489,7 +489,7 @@ impl Coordinator {
     }
 
     /// Where the operator's page, `/api/status` and `/metrics` are served, when they are.
-    pub fn metrics_addr(&self) -> Option<SocketAddr> {
+    pub fn http_addr(&self) -> Option<SocketAddr> {
         self.metrics.as_ref().map(|m| m.1)
     }
 

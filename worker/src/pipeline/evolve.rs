@@ -122,6 +122,8 @@ pub(super) fn evolve(
         checkpoint: Some(evo.join("checkpoint.json")),
         history: Some(evo.join("history.jsonl")),
         plot: Some(evo.join("fitness.png")),
+        // The operator's page on a free local port, for whoever wants to watch.
+        http_listen: Some("127.0.0.1:0".parse()?),
         ..ServiceConfig::default()
     };
     let run = run_config(experiment, &run_id, seed, dimension, subspace);
@@ -133,6 +135,9 @@ pub(super) fn evolve(
         } else {
             Coordinator::start(run, service.clone()).await?
         };
+        if let Some(page) = coord.http_addr() {
+            say(&format!("  the coordinator's page: http://{page}/"));
+        }
         let connect = ConnectOptions::new(coord.url());
         let workers = spawn_local_workers(&connect, &bundle_sha, &bundle, workers.max(1));
         // A resumed run's status has no figures for the generation it restored: say where it

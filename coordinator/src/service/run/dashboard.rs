@@ -177,7 +177,12 @@ impl Run {
 
     /// Seconds left at the evaluation rate of this process so far (None without a budget, or
     /// before the first result).
-    fn eta(&self, elapsed: f64, max_generations: Option<u64>, max_evaluations: Option<u64>) -> Option<f64> {
+    fn eta(
+        &self,
+        elapsed: f64,
+        max_generations: Option<u64>,
+        max_evaluations: Option<u64>,
+    ) -> Option<f64> {
         if self.finished.is_some() {
             return Some(0.0);
         }
