@@ -9,11 +9,12 @@ use serde_json::Value;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
-/// A built-in worker that returns NaN for candidate 0 of every third generation: its results
-/// are rejected now and then, never five times in a row (it is not dropped).
-struct Flaky(BuiltinEvaluator);
+/// A built-in worker whose every third result is NaN: rejected now and then, never twice in a
+/// row (it is not dropped).
+struct Flaky(BuiltinEvaluator, AtomicU64);
 
 impl Evaluator for Flaky {
     fn prepare(&self, run: &Welcome) -> anyhow::Result<()> {
@@ -21,7 +22,7 @@ impl Evaluator for Flaky {
     }
     fn evaluate(&self, run: &Welcome, task: &Task) -> anyhow::Result<Vec<EpisodeStats>> {
         let mut episodes = self.0.evaluate(run, task)?;
-        if task.generation.is_multiple_of(3) && task.candidate == 0 {
+        if self.1.fetch_add(1, Ordering::Relaxed) % 3 == 2 {
             for e in &mut episodes {
                 e.episode_return = f64::NAN;
             }
@@ -70,7 +71,7 @@ async fn the_json_agrees_with_the_coordinators_state_during_and_after_a_run() {
         )),
         tokio::spawn(run_worker(
             worker_options(&c, "flaky", 1),
-            Arc::new(Flaky(slow)),
+            Arc::new(Flaky(slow, AtomicU64::new(0))),
         )),
     ];
     while c.status().workers_connected < 2 {
