@@ -134,8 +134,9 @@ smoke_bundle() {
 quick_bundle() {
   if [ -n "$bundle_from" ]; then
     # The run directory's stage records and models, not its data: the stages are done.
-    compose run --rm --no-deps -T -v "$bundle_from:/from:ro" tools sh -c \
-      'mkdir -p /data/quick && cd /from && cp -r bundle *.done experiment.toml run.json /data/quick/ && { cp subspace.json /data/quick/ 2>/dev/null || true; }' \
+    # As root: the host's files need not be readable by the image's user, who then owns them.
+    compose run --rm --no-deps -T -u 0 -v "$bundle_from:/from:ro" tools sh -c \
+      'mkdir -p /data/quick && cd /from && cp -r bundle *.done experiment.toml run.json /data/quick/ && { cp subspace.json /data/quick/ 2>/dev/null || true; } && chown -R 10001:10001 /data/quick' \
       2> >(grep -v '^Creating driving_tools_run' >&2)
     echo "  copied the models of $bundle_from"
   fi
@@ -150,7 +151,7 @@ quick_bundle() {
 page_line() {
   local token; token=$(sed -n 's/^COORDINATOR_TOKEN=//p' "$TOKEN_ENV_FILE")
   curl -sf -H "Authorization: Bearer $token" "http://127.0.0.1:$1/api/status" 2>/dev/null \
-    | jq -r '"generation \(.run.generation) of \(.run.max_generations), \(.run.workers_connected) workers, \(.throughput.env_steps_per_second | floor) env steps/s, time to finish \(.run.eta_seconds // 0 | floor) s"' 2>/dev/null
+    | jq -r '"generation \(.run.generation) of \(.run.max_generations), \(.run.workers_connected) workers, \(.throughput.env_steps_per_second | floor) env steps/s, time to finish \(if .run.eta_seconds == null then "not known yet" else "\(.run.eta_seconds | floor) s" end)"' 2>/dev/null
 }
 
 evolution() {

@@ -108,7 +108,12 @@ impl Run {
             evaluations: status.evaluations,
             max_evaluations,
             elapsed_seconds: elapsed,
-            eta_seconds: self.eta(elapsed, max_generations, max_evaluations),
+            eta_seconds: self.eta(
+                elapsed,
+                status.evaluations,
+                max_generations,
+                max_evaluations,
+            ),
             sigma: finite(status.sigma),
             best_fitness: finite(status.best_fitness),
             best_ever_fitness: finite(status.best_ever_fitness),
@@ -176,22 +181,22 @@ impl Run {
     }
 
     /// Seconds left at the evaluation rate of this process so far (None without a budget, or
-    /// before the first result).
+    /// before the first result). `evaluations` counts a batch's tasks done so far.
     fn eta(
         &self,
         elapsed: f64,
+        evaluations: u64,
         max_generations: Option<u64>,
         max_evaluations: Option<u64>,
     ) -> Option<f64> {
         if self.finished.is_some() {
             return Some(0.0);
         }
-        let done = self.search.evaluations() - self.evaluations_at_start;
+        let done = evaluations.saturating_sub(self.evaluations_at_start);
         let rate = done as f64 / elapsed;
         if done == 0 || !rate.is_finite() {
             return None;
         }
-        let evaluations = self.search.evaluations();
         let left = match &self.search {
             Search::Batch { config, .. } => Some(config.tasks.len() as u64),
             Search::Evolve { .. } => {

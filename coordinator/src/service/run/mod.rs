@@ -1294,6 +1294,62 @@ mod tests {
     }
 
     #[test]
+    fn the_dashboard_counts_a_batch_as_it_goes_and_names_each_worker() {
+        use crate::service::search::BatchTask;
+        let tasks = (0..4)
+            .map(|i| BatchTask {
+                parameters: vec![0.0; 2],
+                episode_seeds: vec![2 * i, 2 * i + 1],
+                label: if i < 2 { "a" } else { "b" }.into(),
+            })
+            .collect();
+        let batch = BatchConfig {
+            run_id: "b".into(),
+            objective: "anything".into(),
+            tasks,
+        };
+        let mut r = Run::batch(batch, ServiceConfig::default()).unwrap();
+        assert_eq!(r.dashboard().run.eta_seconds, None, "no result yet");
+        let w = r.join("w", 1, 0).unwrap();
+        let (issued, _) = r.next_tasks(w);
+        std::thread::sleep(std::time::Duration::from_millis(5));
+        let nan = crate::client::constant_result(&issued[0], f64::NAN);
+        assert!(matches!(r.submit(w, &nan).unwrap(), Outcome::Rejected(_)));
+        let (issued, _) = r.next_tasks(w);
+        r.submit(w, &crate::client::constant_result(&issued[0], 1.0))
+            .unwrap();
+        let d = r.dashboard();
+        let b = d.batch.unwrap();
+        assert_eq!((b.episodes_done, b.episodes), (2, 8));
+        assert_eq!(
+            b.groups
+                .iter()
+                .map(|g| (g.label.as_str(), g.episodes_done, g.episodes))
+                .collect::<Vec<_>>(),
+            vec![("a", 2, 4), ("b", 0, 4)]
+        );
+        // One of four tasks done: three more at that rate.
+        let eta = d.run.eta_seconds.unwrap();
+        assert!(
+            eta > 2.0 * d.run.elapsed_seconds,
+            "{eta} after {}",
+            d.run.elapsed_seconds
+        );
+        let row = &d.workers[0];
+        assert_eq!((row.id.as_str(), row.tasks_done, row.rejected), ("w", 1, 1));
+        assert!(
+            row.connected
+                && row
+                    .last_rejection
+                    .as_deref()
+                    .unwrap()
+                    .contains("not finite")
+        );
+        r.leave(w);
+        assert!(!r.dashboard().workers[0].connected);
+    }
+
+    #[test]
     fn a_batch_without_tasks_or_with_uneven_vectors_is_refused() {
         use crate::service::search::BatchTask;
         let task = |n: usize| BatchTask {
