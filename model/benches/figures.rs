@@ -95,6 +95,34 @@ fn main() {
             rate(1, 1.0, || bundle.memory.step(&z, [0.1, 0.2], &mut state))
         );
     }
+    // M's training step at the paper's sizes (latent 128, LSTM 256), batch 32 x 32 steps, as
+    // model/bench/torch_lstm.sh times PyTorch's fused nn.LSTM.
+    let name = "memory_train_steps_per_s";
+    if want(name) {
+        let (batch, seq, latent) = (32, 32, 128);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut t = |d: usize| {
+            let v: Vec<f32> = (0..batch * seq * d)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            candle_core::Tensor::from_vec(v, (batch, seq, d), &candle_core::Device::Cpu).unwrap()
+        };
+        let window = model::memory::Window {
+            z: t(latent),
+            logvar: t(latent),
+            action: t(2),
+            next_mu: t(latent),
+            next_logvar: t(latent),
+        };
+        let memory = Memory::new(&MemoryConfig::default(), 1).unwrap();
+        let mut trainer = model::train_memory::MemoryTrainer::new(memory, 1e-3, 0.0).unwrap();
+        println!(
+            "{name} {:.2}",
+            rate(1, 3.0, || {
+                trainer.step(&window).unwrap();
+            })
+        );
+    }
     let n = Controller::param_count(128, 256);
     for k in [1, 8, 32] {
         let name = format!("policy_steps_per_s_b{k}");
