@@ -107,6 +107,8 @@ services:
     image: ${WORKER_IMAGE:-driving-worker:latest}
     profiles: [ "tools" ]
     entrypoint: [ "sh", "-c", 'exec "$$@"', "tools" ]
+    # The worker image's check asks a coordinator; a one-shot command has none.
+    healthcheck: { disable: true }
     volumes:
       - rundir:/data
     network_mode: none
