@@ -16,7 +16,8 @@ pub struct Dashboard {
     /// Whether larger fitness is better (the driving objectives) or smaller (textbook ones).
     pub maximize: bool,
     /// Best, mean and median fitness per completed generation (null where not known: the
-    /// generations before a resume without a history file).
+    /// generations before a resume without a history file). A long run's is thinned to at most
+    /// [`HISTORY_POINTS`] generations, evenly spaced, the last one always kept.
     pub history: Vec<HistoryPoint>,
     pub workers: Vec<WorkerRow>,
     pub throughput: Throughput,
@@ -86,6 +87,24 @@ pub struct BatchGroup {
     pub with_success: usize,
 }
 
+/// The most generations the page's JSON carries: it is fetched every two seconds, and a chart
+/// 900 pixels wide shows no more.
+pub const HISTORY_POINTS: usize = 2000;
+
+/// Every `stride`-th point of `points` and the last, with the stride that keeps them within
+/// `max`.
+fn thinned<T: Clone>(points: &[T], max: usize) -> Vec<T> {
+    if points.len() <= max {
+        return points.to_vec();
+    }
+    let stride = points.len().div_ceil(max.max(2) - 1).max(1);
+    let mut out: Vec<T> = points.iter().step_by(stride).cloned().collect();
+    if !(points.len() - 1).is_multiple_of(stride) {
+        out.extend(points.last().cloned());
+    }
+    out
+}
+
 fn finite(v: f64) -> Option<f64> {
     v.is_finite().then_some(v)
 }
@@ -123,8 +142,7 @@ impl Run {
             termination: self.finished.as_ref().map(|t| t.to_string()),
             restarts: status.restarts,
         };
-        let history = self
-            .curve
+        let history = thinned(&self.curve, HISTORY_POINTS)
             .iter()
             .map(|p| HistoryPoint {
                 generation: p.generation,
@@ -247,5 +265,29 @@ impl Run {
             episodes: groups.iter().map(|g| g.episodes).sum(),
             groups,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::thinned;
+
+    #[test]
+    fn a_long_history_is_thinned_evenly_and_keeps_its_last_generation() {
+        let short: Vec<u32> = (1..=10).collect();
+        assert_eq!(thinned(&short, 2000), short);
+        assert!(thinned::<u32>(&[], 2000).is_empty());
+        for n in [2000, 2001, 4000, 9999, 300_000] {
+            let all: Vec<u32> = (1..=n).collect();
+            let t = thinned(&all, 2000);
+            assert!(t.len() <= 2000, "{n}: {}", t.len());
+            assert!(t.len() >= 1000, "{n}: {}", t.len());
+            assert_eq!((t[0], *t.last().unwrap()), (1, n));
+            let gaps: Vec<u32> = t.windows(2).map(|w| w[1] - w[0]).collect();
+            assert!(
+                gaps[..gaps.len() - 1].iter().all(|g| *g == gaps[0]),
+                "{n}: even"
+            );
+        }
     }
 }
