@@ -1021,6 +1021,9 @@ fn issued_and_verified(log: &str) -> (u64, u64) {
     (field("tasks_issued"), field("results_verified"))
 }
 
+/// The verification the two verified runs below use.
+const VERIFY: [&str; 4] = ["--verify-fraction", "0.25", "--verify-seed", "3"];
+
 #[test]
 fn verification_drops_a_worker_that_forges_a_best_and_the_run_ends_identical() {
     let _serial = serial();
@@ -1037,11 +1040,7 @@ fn verification_drops_a_worker_that_forges_a_best_and_the_run_ends_identical() {
     let baseline = started.elapsed().as_secs_f64();
     drop(c);
     let mut c = Cluster::new("verify-cost");
-    let coord = c.start_coordinator_with(
-        spec,
-        false,
-        &["--verify-fraction", "0.25", "--verify-seed", "3"],
-    );
+    let coord = c.start_coordinator_with(spec, false, &VERIFY);
     let honest = [c.start_worker(spec), c.start_worker(spec)];
     let started = Instant::now();
     c.finish_run(coord, Duration::from_secs(90), honest);
@@ -1060,11 +1059,7 @@ fn verification_drops_a_worker_that_forges_a_best_and_the_run_ends_identical() {
     // generation's best, so a second worker evaluates it, a third decides, and it is out
     // before CMA-ES hears any of it.
     let mut c = Cluster::new("verify-liar");
-    let coord = c.start_coordinator_with(
-        spec,
-        false,
-        &["--verify-fraction", "0.25", "--verify-seed", "3"],
-    );
+    let coord = c.start_coordinator_with(spec, false, &VERIFY);
     let liar = c.start_hostile_with("liar", &[]);
     c.wait_status(Duration::from_secs(20), "the liar", |s| {
         s.workers_connected >= 1

@@ -171,12 +171,6 @@ impl Roster {
     pub fn throughput(&self) -> Throughput {
         let now = Instant::now();
         let span = now.duration_since(self.started).min(WINDOW).as_secs_f64();
-        let recent = self
-            .answered
-            .iter()
-            .filter(|(t, _)| now.duration_since(*t) <= WINDOW);
-        let (tasks, steps) = recent.fold((0u64, 0u64), |(n, s), (_, e)| (n + 1, s + e));
-        let per_second = |v: u64| if span > 0.0 { v as f64 / span } else { 0.0 };
         let buckets = (WINDOW.as_secs() / BUCKET.as_secs()) as usize;
         let mut counts = vec![(0u64, 0u64); buckets];
         for (t, e) in &self.answered {
@@ -187,6 +181,11 @@ impl Roster {
                 b.1 += e;
             }
         }
+        // The buckets span the window.
+        let (tasks, steps) = counts
+            .iter()
+            .fold((0u64, 0u64), |(n, s), (bn, bs)| (n + bn, s + bs));
+        let per_second = |v: u64| if span > 0.0 { v as f64 / span } else { 0.0 };
         let width = BUCKET.as_secs_f64();
         // Buckets from before the start would read as idle time; they are left out.
         let since_start = now.duration_since(self.started).as_secs_f64();

@@ -382,7 +382,8 @@ pub struct Coordinator {
     addr: SocketAddr,
     tls: bool,
     server: JoinHandle<Result<(), tonic::transport::Error>>,
-    metrics: Option<(JoinHandle<()>, SocketAddr)>,
+    /// The page, its JSON and the metrics (`--http-listen`), when served.
+    http: Option<(JoinHandle<()>, SocketAddr)>,
     health: tonic_health::server::HealthReporter,
 }
 
@@ -469,7 +470,7 @@ impl Coordinator {
                 }),
         );
         tokio::spawn(lease_timer(shared.clone()));
-        let metrics = match config.http_listen {
+        let http = match config.http_listen {
             Some(at) => Some(super::http::serve(shared.clone(), at, config.token.clone()).await?),
             None => None,
         };
@@ -479,7 +480,7 @@ impl Coordinator {
             addr,
             tls,
             server,
-            metrics,
+            http,
             health,
         })
     }
@@ -490,7 +491,7 @@ impl Coordinator {
 
     /// Where the operator's page, `/api/status` and `/metrics` are served, when they are.
     pub fn http_addr(&self) -> Option<SocketAddr> {
-        self.metrics.as_ref().map(|m| m.1)
+        self.http.as_ref().map(|m| m.1)
     }
 
     /// The address workers connect to, e.g. `http://127.0.0.1:50051`.
@@ -589,7 +590,7 @@ impl Coordinator {
         }
         self.shared.stopping.send_replace(true);
         let served = self.server.await;
-        if let Some((m, _)) = self.metrics {
+        if let Some((m, _)) = self.http {
             m.abort();
         }
         if let Some(e) = self

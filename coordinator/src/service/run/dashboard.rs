@@ -6,6 +6,7 @@ use super::super::roster::{Throughput, WorkerRow};
 use super::super::search::Search;
 use super::{Counters, Run};
 use serde::Serialize;
+use std::collections::HashMap;
 use std::time::UNIX_EPOCH;
 
 #[derive(Clone, Debug, Serialize)]
@@ -136,7 +137,7 @@ impl Run {
             sigma: finite(status.sigma),
             best_fitness: finite(status.best_fitness),
             best_ever_fitness: finite(status.best_ever_fitness),
-            workers_connected: self.workers.len(),
+            workers_connected: status.workers_connected as usize,
             tasks_in_flight: status.tasks_in_flight as usize,
             finished: status.finished,
             termination: self.finished.as_ref().map(|t| t.to_string()),
@@ -151,14 +152,13 @@ impl Run {
                 median: finite(p.median),
             })
             .collect();
+        // A worker id may have more than one stream open (a reconnect before the old one closed).
+        let mut in_flight: HashMap<&str, usize> = HashMap::new();
+        for slot in self.workers.values() {
+            *in_flight.entry(slot.id.as_str()).or_default() += slot.outstanding.len();
+        }
         let workers = self.roster.rows(
-            |id| {
-                self.workers
-                    .values()
-                    .filter(|s| s.id == id)
-                    .map(|s| s.outstanding.len())
-                    .sum()
-            },
+            |id| in_flight.get(id).copied().unwrap_or(0),
             |id| {
                 self.dropped.get(id).cloned().or_else(|| {
                     self.failures

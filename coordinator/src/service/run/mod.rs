@@ -497,7 +497,6 @@ impl Run {
         (out, nudge)
     }
 
-    /// Drops leases past their deadline (their candidates are issued again); true if any.
     /// Drops leases past their deadline and marks the stragglers due by `now`; true if idle
     /// workers should look for work again.
     pub fn expire_leases(&mut self, now: Instant) -> bool {
@@ -511,12 +510,11 @@ impl Run {
             tracing::warn!(expired, "leases missed their deadline; re-issuing");
         }
         for key in late {
-            if let Some(slot) = self.workers.get(&key) {
-                self.roster.lease_expired(&slot.id);
-            }
-            if let Some(slot) = self.workers.get_mut(&key)
-                && !slot.overdue
-            {
+            let Some(slot) = self.workers.get_mut(&key) else {
+                continue;
+            };
+            self.roster.lease_expired(&slot.id);
+            if !slot.overdue {
                 slot.overdue = true;
                 tracing::warn!(worker = %slot.id, "worker missed a lease; no new work until it answers");
             }
@@ -1021,16 +1019,20 @@ mod tests {
     use super::*;
     use crate::cmaes::Options;
 
-    fn run(lambda: usize) -> Run {
-        let config = RunConfig {
+    /// A 3-D sphere run of population `lambda`.
+    fn sphere(lambda: usize) -> RunConfig {
+        RunConfig {
             sigma0: 1.0,
             cma: Options {
                 population: Some(lambda),
                 ..Options::default()
             },
             ..RunConfig::sphere(3)
-        };
-        Run::new(config, ServiceConfig::default(), "").unwrap()
+        }
+    }
+
+    fn run(lambda: usize) -> Run {
+        Run::new(sphere(lambda), ServiceConfig::default(), "").unwrap()
     }
 
     fn nan_result(t: &Task) -> TaskResult {
@@ -1042,11 +1044,7 @@ mod tests {
         // Two episodes returning 1e308 each: their sum overflows, their mean does not.
         let config = RunConfig {
             episodes_per_candidate: 2,
-            cma: Options {
-                population: Some(2),
-                ..Options::default()
-            },
-            ..RunConfig::sphere(3)
+            ..sphere(2)
         };
         let mut r = Run::new(config, ServiceConfig::default(), "").unwrap();
         let w = r.join("w", 2, 0).unwrap();
@@ -1137,14 +1135,7 @@ mod tests {
             lease: std::time::Duration::from_millis(1),
             ..ServiceConfig::default()
         };
-        let config = RunConfig {
-            cma: Options {
-                population: Some(6),
-                ..Options::default()
-            },
-            ..RunConfig::sphere(3)
-        };
-        let mut r = Run::new(config, service, "").unwrap();
+        let mut r = Run::new(sphere(6), service, "").unwrap();
         let silent = r.join("silent", 2, 0).unwrap();
         let (held, _) = r.next_tasks(silent);
         assert_eq!(held.len(), 2);
@@ -1188,14 +1179,7 @@ mod tests {
             }),
             ..ServiceConfig::default()
         };
-        let config = RunConfig {
-            cma: Options {
-                population: Some(2),
-                ..Options::default()
-            },
-            ..RunConfig::sphere(3)
-        };
-        let mut r = Run::new(config, service, "").unwrap();
+        let mut r = Run::new(sphere(2), service, "").unwrap();
         let liar = r.join("liar", 1, 0).unwrap();
         let a = r.join("a", 1, 0).unwrap();
         let b = r.join("b", 1, 0).unwrap();
