@@ -140,31 +140,49 @@ impl SegFrame {
     }
 }
 
-/// One pixel's ray in the car's frame (x forward, y left, z up), from the camera.
+/// The part of a pixel's ray that is the same along its image row: the camera has no roll, so
+/// a row's rays share their forward and vertical components (car frame: x forward, y left,
+/// z up), and so the ray parameter where they meet the ground.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct RowRay {
+    pub dx: f32,
+    pub dz: f32,
+    /// Ray parameter where the row's rays meet the ground (infinite if they never do).
+    pub t_ground: f32,
+}
+
+/// What the renderer reads of a pixel's ray for every pixel (the ray's y component is its
+/// column's, [`Rays::cols`]). Kept small: the frame loop streams one per pixel.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct PixelRay {
-    pub dx: f32,
-    pub dy: f32,
-    pub dz: f32,
     /// Length of the ray's horizontal part, for turning ray parameters into ground distances.
     pub rho: f32,
+    /// Horizontal distance where the ray meets the ground (infinite if never).
+    pub ground_dist: f32,
     /// Index of the wall-depth bin holding the ray's horizontal direction.
     pub bin: u16,
-    /// Ray parameter and horizontal distance where the ray meets the ground (infinite if never).
-    pub t_ground: f32,
-    pub ground_dist: f32,
-    /// Sine of the ray's elevation, its square root (for the sky gradient) and the Fresnel
-    /// reflectance of a wet ground seen along it: all fixed per pixel, so computed once.
+}
+
+/// What only the sky's and the wet ground's pixels read: the sine of the ray's elevation, its
+/// square root (for the sky gradient), the Fresnel reflectance of a wet ground seen along it
+/// and the ray's inverse length. All fixed per pixel, so computed once.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct SkyRay {
     pub elevation: f32,
     pub sky_mix: f32,
     pub fresnel: f32,
     pub inv_len: f32,
 }
 
-/// The camera's rays, computed once per configuration.
+/// The camera's rays, computed once per configuration. Pixel `i` is row `i / width`, column
+/// `i % width`; its ray is `(rows[row].dx, cols[col], rows[row].dz)`.
 pub(crate) struct Rays {
     pub cfg: CameraConfig,
+    pub rows: Vec<RowRay>,
+    /// Each column's ray y component.
+    pub cols: Vec<f32>,
     pub pixels: Vec<PixelRay>,
+    pub sky: Vec<SkyRay>,
     /// Horizontal angle (relative to the car's heading) of each wall-depth bin.
     pub bin_angles: Vec<f32>,
     /// Cosine and sine of each bin's angle.
@@ -184,59 +202,70 @@ impl Rays {
         let tan_half_v = tan_half_h * h as f32 / w as f32;
         let pitch = cfg.pitch_deg.to_radians();
         let (sp, cp) = pitch.sin_cos();
-        let mut raw = Vec::with_capacity(w * h);
-        let (mut lo, mut hi) = (f32::MAX, f32::MIN);
-        for i in 0..h {
-            for j in 0..w {
-                let cx = ((j as f32 + 0.5) / w as f32 * 2.0 - 1.0) * tan_half_h;
+        // forward = (cos p, 0, sin p), up = (-sin p, 0, cos p), right = (0, -1, 0)
+        let rows: Vec<RowRay> = (0..h)
+            .map(|i| {
                 let cy = (1.0 - (i as f32 + 0.5) / h as f32 * 2.0) * tan_half_v;
-                // forward = (cos p, 0, sin p), up = (-sin p, 0, cos p), right = (0, -1, 0)
-                let (dx, dy, dz) = (cp - sp * cy, -cx, sp + cp * cy);
-                let phi = dy.atan2(dx);
-                lo = lo.min(phi);
-                hi = hi.max(phi);
-                raw.push((dx, dy, dz, phi));
-            }
-        }
-        let bins = BINS_PER_COLUMN * w;
-        let scale = (bins - 1) as f32 / (hi - lo);
-        let pixels = raw
-            .iter()
-            .map(|&(dx, dy, dz, phi)| {
-                let rho = (dx * dx + dy * dy).sqrt();
-                let inv_len = 1.0 / (rho * rho + dz * dz).sqrt();
-                let elevation = dz * inv_len;
+                let (dx, dz) = (cp - sp * cy, sp + cp * cy);
                 let t_ground = if dz < -1e-6 {
                     cfg.height_m / -dz
                 } else {
                     f32::INFINITY
                 };
-                PixelRay {
-                    dx,
-                    dy,
-                    dz,
+                RowRay { dx, dz, t_ground }
+            })
+            .collect();
+        let cols: Vec<f32> = (0..w)
+            .map(|j| -(((j as f32 + 0.5) / w as f32 * 2.0 - 1.0) * tan_half_h))
+            .collect();
+        let phis: Vec<f32> = rows
+            .iter()
+            .flat_map(|r| cols.iter().map(move |&dy| dy.atan2(r.dx)))
+            .collect();
+        let lo = phis.iter().copied().fold(f32::MAX, f32::min);
+        let hi = phis.iter().copied().fold(f32::MIN, f32::max);
+        let bins = BINS_PER_COLUMN * w;
+        let scale = (bins - 1) as f32 / (hi - lo);
+        let (mut pixels, mut sky) = (Vec::with_capacity(w * h), Vec::with_capacity(w * h));
+        for (i, r) in rows.iter().enumerate() {
+            for (j, &dy) in cols.iter().enumerate() {
+                let (dx, dz) = (r.dx, r.dz);
+                let rho = (dx * dx + dy * dy).sqrt();
+                let inv_len = 1.0 / (rho * rho + dz * dz).sqrt();
+                let elevation = dz * inv_len;
+                pixels.push(PixelRay {
                     rho,
-                    bin: ((phi - lo) * scale).round() as u16,
-                    t_ground,
-                    ground_dist: t_ground * rho,
+                    ground_dist: r.t_ground * rho,
+                    bin: ((phis[i * w + j] - lo) * scale).round() as u16,
+                });
+                sky.push(SkyRay {
                     elevation,
                     sky_mix: elevation.max(0.0).sqrt(),
                     fresnel: 0.02 + 0.98 * (1.0 + elevation.min(0.0)).powi(5),
                     inv_len,
-                }
-            })
-            .collect();
+                });
+            }
+        }
         let bin_angles: Vec<f32> = (0..bins).map(|b| lo + b as f32 / scale).collect();
         let bin_dirs = bin_angles.iter().map(|a| (a.cos(), a.sin())).collect();
         Rays {
             cfg: cfg.clone(),
+            rows,
+            cols,
             pixels,
+            sky,
             bin_angles,
             bin_dirs,
             tan_half_h,
             tan_half_v,
             pitch,
         }
+    }
+
+    /// The ray of pixel (column `x`, row `y`) in the car's frame.
+    pub fn ray(&self, x: usize, y: usize) -> [f32; 3] {
+        let r = self.rows[y];
+        [r.dx, self.cols[x], r.dz]
     }
 
     /// Pixel coordinates of a point given relative to the camera in the car's frame, if it is in
@@ -264,15 +293,14 @@ mod tests {
     #[test]
     fn centre_ray_looks_fifteen_degrees_down_and_projects_back() {
         let rays = Rays::new(&CameraConfig::sized(129, 129));
-        let c = rays.pixels[64 * 129 + 64];
-        assert!((c.dz / c.rho + 15f32.to_radians().tan()).abs() < 1e-4);
-        assert!(c.dy.abs() < 1e-6);
-        let (u, v) = rays
-            .project([c.dx * 10.0, c.dy * 10.0, c.dz * 10.0])
-            .unwrap();
+        let [dx, dy, dz] = rays.ray(64, 64);
+        let rho = rays.pixels[64 * 129 + 64].rho;
+        assert!((dz / rho + 15f32.to_radians().tan()).abs() < 1e-4);
+        assert!(dy.abs() < 1e-6);
+        let (u, v) = rays.project([dx * 10.0, dy * 10.0, dz * 10.0]).unwrap();
         assert!((u - 64.5).abs() < 1e-3 && (v - 64.5).abs() < 1e-3);
         // The top row looks above the horizon, the bottom row at the ground close ahead.
-        assert!(rays.pixels[0].dz > 0.0 && rays.pixels[129 * 128].dz < 0.0);
+        assert!(rays.rows[0].dz > 0.0 && rays.rows[128].dz < 0.0);
     }
 
     #[test]

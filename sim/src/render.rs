@@ -7,8 +7,16 @@
 //! nearest wall hits (a 1D depth buffer, as in a ray-casting game), and each pixel then only
 //! compares its ground distance with its bin's walls and the height its ray has at each. Cars
 //! and pedestrians are boxes, tested only over their projected screen rectangle.
+//!
+//! The camera has no roll, so a row's rays share their forward and vertical parts and meet the
+//! ground at one ray parameter. A frame is drawn row by row: first the ground under the whole
+//! row, in branch-free passes that the compiler vectorises ([`Scene::ground_row`]), then walls
+//! and sky over it pixel by pixel. What depends only on the frame (light, fog, surface colours,
+//! each wall hit's colours, the cloud texture's column per direction) is tabulated before the
+//! pixels, and on x86-64 the loop is compiled for AVX2 when the CPU has it. None of this changes
+//! a pixel: `cargo run --release -p sim --example frame_digest` prints the same digest as before.
 
-use crate::camera::{CameraConfig, Frame, PixelRay, Rays, SegClass, SegFrame};
+use crate::camera::{CameraConfig, Frame, Rays, SegClass, SegFrame, SkyRay};
 use crate::error::SimError;
 use crate::geom::{Pose, Vec2};
 use crate::town::{CELLS_PER_M, Surface, Town};
@@ -25,11 +33,60 @@ pub struct ActorBox {
     pub class: SegClass,
 }
 
+/// A wall a direction bin's rays meet, with what a pixel needs of its building.
 #[derive(Clone, Copy, Default)]
 struct WallHit {
     dist: f32,
-    building: u32,
+    height: f32,
     face: u8,
+    building: u32,
+}
+
+/// A [`WallHit`]'s colours at its distance, fog included: by whether the ray's direction
+/// along the face's axis is negative, then window, brick near the ground, brick.
+type WallColours = [[[f32; 3]; 3]; 2];
+
+/// How walls look in this frame: their light by face (0: facing along x, 1: along y) and by
+/// whether the ray's direction along that axis is negative, the windows' colour, the bricks'
+/// colour gains, and the fog.
+struct WallLook {
+    light: [[[f32; 3]; 2]; 2],
+    window: [f32; 3],
+    gains: [f32; 3],
+    fog_colour: [f32; 3],
+}
+
+impl WallLook {
+    fn new(look: &Look, pal: &Palette) -> WallLook {
+        let sun_h = Vec2::new(look.sun_dir[0], look.sun_dir[1]);
+        let light = [0, 1].map(|face| {
+            [1.0f32, -1.0].map(|sign| {
+                let n = if face == 0 {
+                    Vec2::new(-sign, 0.0)
+                } else {
+                    Vec2::new(0.0, -sign)
+                };
+                let lit = (n.dot(sun_h)).max(0.0);
+                [0, 1, 2].map(|k| look.ambient[k] * 1.5 + look.sun_colour[k] * (0.2 + 0.7 * lit))
+            })
+        });
+        let sky = mix(look.sky_horizon, look.sky_zenith, 0.3);
+        WallLook {
+            light,
+            window: mix(pal.window, sky, 0.35),
+            gains: pal.walls,
+            fog_colour: look.fog_colour,
+        }
+    }
+
+    /// The colours of a [`WallHit`] on `face` of a building of colour `albedo`, under `fog`.
+    fn colours(&self, face: u8, albedo: [f32; 3], fog: f32) -> WallColours {
+        self.light[face as usize].map(|light| {
+            let brick = |base: f32| rgb(|k| albedo[k] * base * self.gains[k]);
+            [self.window, brick(0.6), brick(1.0)]
+                .map(|a| mix(rgb(|k| a[k] * light[k]), self.fog_colour, fog))
+        })
+    }
 }
 
 const FOG_STEPS: usize = 512;
@@ -40,13 +97,22 @@ const HITS: usize = 3;
 pub struct Renderer {
     rays: Rays,
     hits: Vec<WallHit>,
+    hit_colours: Vec<WallColours>,
     counts: Vec<u8>,
     depth: Vec<f32>,
-    /// The frame in float colour, converted to bytes at the end.
-    colour: Vec<f32>,
-    /// Fog over each pixel's ground distance, for the fog density it was computed for.
+    /// One row of the frame in float colour, converted to bytes once the row is drawn.
+    row_colour: Vec<f32>,
+    ground_row: GroundRow,
+    /// Per frame: each direction bin's column in the cloud texture.
+    cloud_columns: Vec<u32>,
+    /// Where the puddle texture holds a puddle, for the puddle level it was computed for.
+    puddles: Vec<bool>,
+    puddle_level: f32,
+    /// Fog over each pixel's ground distance, and over a wall's distance in `FOG_STEPS` steps
+    /// to the farthest wall drawn, for the fog density they were computed for.
     ground_fog: Vec<f32>,
-    ground_fog_density: f32,
+    wall_fog: Vec<f32>,
+    fog_density: f32,
     near: Vec<u32>,
     /// Each surface's colour gains (red, green, blue), by surface code: all 1 draws the town
     /// as it is. [`Renderer::set_material_gains`].
@@ -92,19 +158,22 @@ const PUDDLE_RES: f32 = 2.0;
 const PUDDLE_SIDE: usize = 512;
 
 impl NoiseTables {
-    #[inline]
-    fn cloud(&self, azimuth: f32, elevation: f32) -> f32 {
-        let a = (azimuth * (CLOUD_AZ as f32 / std::f32::consts::TAU)).rem_euclid(CLOUD_AZ as f32)
-            as usize
-            % CLOUD_AZ;
-        let e = ((elevation * CLOUD_EL as f32) as usize).min(CLOUD_EL - 1);
-        self.cloud[e * CLOUD_AZ + a]
+    /// The cloud texture's column for an azimuth (once per direction bin and frame: the
+    /// remainder is a call to fmod).
+    fn cloud_column(azimuth: f32) -> u32 {
+        ((azimuth * (CLOUD_AZ as f32 / std::f32::consts::TAU)).rem_euclid(CLOUD_AZ as f32) as usize
+            % CLOUD_AZ) as u32
     }
-    #[inline]
-    fn puddle(&self, x: f32, y: f32) -> f32 {
+    #[inline(always)]
+    fn cloud(&self, column: u32, elevation: f32) -> f32 {
+        let e = ((elevation * CLOUD_EL as f32) as usize).min(CLOUD_EL - 1);
+        self.cloud[e * CLOUD_AZ + column as usize]
+    }
+    #[inline(always)]
+    fn puddle_texel(x: f32, y: f32) -> usize {
         let xi = ((x * PUDDLE_RES) as i32).rem_euclid(PUDDLE_SIDE as i32) as usize;
         let yi = ((y * PUDDLE_RES) as i32).rem_euclid(PUDDLE_SIDE as i32) as usize;
-        self.puddle[yi * PUDDLE_SIDE + xi]
+        yi * PUDDLE_SIDE + xi
     }
 }
 
@@ -155,6 +224,13 @@ fn value_noise(x: f32, y: f32, seed: u32) -> f32 {
     a + (b - a) * sy
 }
 
+/// A colour from its channels: `[0, 1, 2].map(f)`, but always inlined (in the pixel loops
+/// `map` was a call per pixel).
+#[inline(always)]
+fn rgb(f: impl Fn(usize) -> f32) -> [f32; 3] {
+    [f(0), f(1), f(2)]
+}
+
 #[inline]
 fn mix(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
     [
@@ -164,23 +240,23 @@ fn mix(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
     ]
 }
 
-/// Float colours to bytes, in one pass that the compiler vectorises.
-fn to_bytes(colour: &[f32], out: &mut [u8]) {
-    for (o, &c) in out.iter_mut().zip(colour) {
-        // max/min (unlike clamp) also turn NaN into 0, so v is always in 0.5..=255.5.
-        #[allow(clippy::manual_clamp)]
-        let v = c.max(0.0).min(1.0) * 255.0 + 0.5;
-        // SAFETY: v is finite and within i32's range (see above).
-        *o = unsafe { v.to_int_unchecked::<i32>() } as u8;
-    }
+/// A float colour channel to its byte.
+#[inline(always)]
+fn to_byte(c: f32) -> u8 {
+    // max/min (unlike clamp) also turn NaN into 0, so v is always in 0.5..=255.5.
+    #[allow(clippy::manual_clamp)]
+    let v = c.max(0.0).min(1.0) * 255.0 + 0.5;
+    // SAFETY: v is finite and within i32's range (see above).
+    unsafe { v.to_int_unchecked::<i32>() as u8 }
 }
 
 /// `v` modulo `m` for the window pattern, without a call to fmod or a division (coordinates
-/// are > -1000 m).
+/// are > -1000 m, so the quotient is positive and far inside i32: truncating it is what
+/// `as i32 as f32` did, in one instruction).
 #[inline(always)]
 fn wrap(v: f32, m: f32) -> f32 {
     let v = v + 999.0 * m;
-    v - (v * (1.0 / m)) as i32 as f32 * m
+    v - (v * (1.0 / m)).trunc() * m
 }
 
 /// Colours of the town's surfaces, looked up by surface code.
@@ -230,11 +306,17 @@ impl Renderer {
         let bins = rays.bin_angles.len();
         Ok(Renderer {
             hits: vec![WallHit::default(); bins * HITS],
+            hit_colours: vec![[[[0.0; 3]; 3]; 2]; bins * HITS],
             counts: vec![0; bins],
             depth: vec![0.0; cfg.width * cfg.height],
-            colour: vec![0.0; cfg.width * cfg.height * 3],
+            row_colour: vec![0.0; cfg.width * 3],
+            ground_row: GroundRow::new(cfg.width),
+            cloud_columns: vec![0; bins],
+            puddles: vec![false; PUDDLE_SIDE * PUDDLE_SIDE],
+            puddle_level: f32::NAN,
             ground_fog: vec![0.0; cfg.width * cfg.height],
-            ground_fog_density: f32::NAN,
+            wall_fog: vec![0.0; FOG_STEPS],
+            fog_density: f32::NAN,
             near: Vec::new(),
             rays,
             material_gains: NO_MATERIAL_GAINS,
@@ -251,8 +333,17 @@ impl Renderer {
         &self.rays.cfg
     }
 
-    /// Fills each direction bin with its nearest wall hits.
-    fn cast_walls(&mut self, town: &Town, cam: Vec2, yaw: f32, max_dist: f32) {
+    /// Fills each direction bin with its nearest wall hits within `max_dist`, and their
+    /// colours (fog over `fog_step` steps).
+    fn cast_walls(
+        &mut self,
+        town: &Town,
+        look: &Look,
+        (cam, yaw): (Vec2, f32),
+        max_dist: f32,
+        fog_step: f32,
+    ) {
+        let walls = WallLook::new(look, &Palette::new(town, &self.material_gains));
         self.counts.fill(0);
         town.buildings_near(cam, max_dist, &mut self.near);
         let angles = &self.rays.bin_angles;
@@ -304,10 +395,20 @@ impl Renderer {
                 }
                 slot[k] = WallHit {
                     dist,
-                    building: bi,
+                    height: town.buildings[bi as usize].height,
                     face,
+                    building: bi,
                 };
                 self.counts[b] = (n + 1).min(HITS) as u8;
+            }
+        }
+        // The colours of the hits kept, once each.
+        for (b, &n) in self.counts.iter().enumerate() {
+            for k in b * HITS..b * HITS + n as usize {
+                let hit = self.hits[k];
+                let fog = self.wall_fog[((hit.dist / fog_step) as usize).min(FOG_STEPS - 1)];
+                let colour = unit(town.buildings[hit.building as usize].colour);
+                self.hit_colours[k] = walls.colours(hit.face, colour, fog);
             }
         }
     }
@@ -325,8 +426,7 @@ impl Renderer {
         frame: &mut Frame,
         mut seg: Option<&mut SegFrame>,
     ) {
-        let cfg = self.rays.cfg.clone();
-        let (w, h) = (cfg.width, cfg.height);
+        let (w, h) = (self.rays.cfg.width, self.rays.cfg.height);
         if frame.width != w || frame.height != h {
             *frame = Frame::new(w, h);
         }
@@ -335,172 +435,60 @@ impl Renderer {
         {
             *s = SegFrame::new(w, h);
         }
-        let cam = pose.to_world(Vec2::new(cfg.forward_m, 0.0));
-        let hc = cfg.height_m;
+        let cam = pose.to_world(Vec2::new(self.rays.cfg.forward_m, 0.0));
         let max_dist = (3.0 / look.fog_density).min(220.0);
-        self.cast_walls(town, cam, pose.yaw, max_dist);
-        let pal = Palette::new(town, &self.material_gains);
-        let (sy, cy) = pose.yaw.sin_cos();
-        let ground = &town.ground;
-        let sun_h = Vec2::new(look.sun_dir[0], look.sun_dir[1]);
-        let ground_light =
-            [0, 1, 2].map(|k| look.ambient[k] + look.sun_colour[k] * look.sun_dir[2]);
-        let wet = look.wetness;
-
-        let noise = noise_tables();
-        // Fog as a table over distance: exp per pixel would cost more than the rest of a pixel.
+        // Fog as tables: exp per pixel would cost more than the rest of a pixel.
         let fog_step = max_dist / (FOG_STEPS - 1) as f32;
-        let fog: Vec<f32> = (0..FOG_STEPS)
-            .map(|k| 1.0 - (-(k as f32 * fog_step) * look.fog_density).exp())
-            .collect();
-        let fog_at = |d: f32| fog[((d / fog_step) as usize).min(FOG_STEPS - 1)];
-        if self.ground_fog_density != look.fog_density {
+        if self.fog_density != look.fog_density {
             for (f, r) in self.ground_fog.iter_mut().zip(&self.rays.pixels) {
                 *f = 1.0 - (-r.ground_dist * look.fog_density).exp();
             }
-            self.ground_fog_density = look.fog_density;
+            for (k, f) in self.wall_fog.iter_mut().enumerate() {
+                *f = 1.0 - (-(k as f32 * fog_step) * look.fog_density).exp();
+            }
+            self.fog_density = look.fog_density;
         }
-        let cloud_cover = 0.75 - 0.6 * look.cloudiness;
-        let cloud_colour =
-            mix([0.92, 0.92, 0.94], look.sky_horizon, 0.4).map(|v| v * (1.0 - 0.4 * look.rain));
-        let sky_wet = [0, 1, 2].map(|k| look.sky_horizon[k]);
-        for (i, r) in self.rays.pixels.iter().enumerate() {
-            let PixelRay {
-                dx,
-                dy,
-                dz,
-                rho,
-                bin,
-                t_ground,
-                ground_dist: g,
-                elevation: e,
-                sky_mix,
-                fresnel,
-                inv_len,
-            } = *r;
-            let (wx, wy) = (dx * cy - dy * sy, dx * sy + dy * cy);
-            let mut colour;
-            let class;
-            let mut dist = g;
-            let mut wall = None;
-            let b = bin as usize;
-            for k in 0..self.counts[b] as usize {
-                let hit = self.hits[b * HITS + k];
-                if hit.dist >= g {
-                    break;
-                }
-                let z = hc + hit.dist * dz / rho;
-                if z >= 0.0 && z <= town.buildings[hit.building as usize].height {
-                    wall = Some((hit, z));
-                    break;
-                }
+        self.cast_walls(town, look, (cam, pose.yaw), max_dist, fog_step);
+        let puddle_level = look.puddles * 0.55;
+        if self.puddle_level != puddle_level {
+            for (p, &n) in self.puddles.iter_mut().zip(&noise_tables().puddle) {
+                *p = n < puddle_level;
             }
-            if let Some((hit, z)) = wall {
-                dist = hit.dist;
-                let bld = &town.buildings[hit.building as usize];
-                let p = cam + Vec2::new(wx, wy) * (hit.dist / rho);
-                let (u, n) = if hit.face == 0 {
-                    (p.y, Vec2::new(-wx.signum(), 0.0))
-                } else {
-                    (p.x, Vec2::new(0.0, -wy.signum()))
-                };
-                let lit = (n.dot(sun_h)).max(0.0);
-                let light = [0, 1, 2]
-                    .map(|k| look.ambient[k] * 1.5 + look.sun_colour[k] * (0.2 + 0.7 * lit));
-                let window = z > 1.2
-                    && z < bld.height - 0.8
-                    && wrap(u, 3.0) > 0.9
-                    && wrap(z - 0.6, 3.2) > 1.1;
-                let albedo = if window {
-                    let sky = mix(look.sky_horizon, look.sky_zenith, 0.3);
-                    mix(pal.window, sky, 0.35)
-                } else {
-                    let base = if z < 0.5 { 0.6 } else { 1.0 };
-                    let c = unit(bld.colour);
-                    [0, 1, 2].map(|k| c[k] * base * pal.walls[k])
-                };
-                colour = [
-                    albedo[0] * light[0],
-                    albedo[1] * light[1],
-                    albedo[2] * light[2],
-                ];
-                class = SegClass::Building;
-            } else if g < max_dist {
-                let (px, py) = (cam.x + wx * t_ground, cam.y + wy * t_ground);
-                let ix = ((px - ground.origin.x) * CELLS_PER_M) as i32;
-                let iy = ((py - ground.origin.y) * CELLS_PER_M) as i32;
-                let code = ground.code_at_cell_clamped(ix, iy);
-                let surface = Surface::from_code(code);
-                // Asphalt grain: a cheap per-cell hash, +-10% brightness.
-                let grain = 0.9
-                    + 0.2 / 255.0
-                        * ((ix.wrapping_mul(73_856_093) ^ iy.wrapping_mul(19_349_663)) as u32 >> 24)
-                            as f32;
-                let mut albedo = pal.surface[surface as usize];
-                let paved = !matches!(surface, Surface::Offroad | Surface::Building);
-                if wet > 0.0 && paved {
-                    albedo = albedo.map(|v| v * grain * (1.0 - 0.45 * wet));
-                    colour = [
-                        albedo[0] * ground_light[0],
-                        albedo[1] * ground_light[1],
-                        albedo[2] * ground_light[2],
-                    ];
-                    let puddle = noise.puddle(px, py) < look.puddles * 0.55;
-                    let refl = if puddle {
-                        0.35 + 0.6 * fresnel
-                    } else {
-                        wet * (0.08 + 0.7 * fresnel)
-                    };
-                    colour = mix(colour, sky_wet, refl.min(0.95));
-                } else {
-                    colour = [
-                        albedo[0] * grain * ground_light[0],
-                        albedo[1] * grain * ground_light[1],
-                        albedo[2] * grain * ground_light[2],
-                    ];
-                }
-                class = seg_class(surface);
-            } else {
-                let mut sky = mix(look.sky_horizon, look.sky_zenith, sky_mix);
-                if look.sun_glow > 0.0 {
-                    let sun = (wx * look.sun_dir[0] + wy * look.sun_dir[1] + dz * look.sun_dir[2])
-                        * inv_len;
-                    if sun > 0.9 {
-                        let glow = look.sun_glow * sun.powi(48);
-                        sky = [0, 1, 2].map(|k| sky[k] + look.sun_colour[k] * glow);
-                    }
-                }
-                if look.cloudiness > 0.05 && e > 0.0 {
-                    let az = pose.yaw + self.rays.bin_angles[b];
-                    let cover = ((noise.cloud(az, e) - cloud_cover) * 4.0).clamp(0.0, 1.0)
-                        * look.cloudiness;
-                    sky = mix(sky, cloud_colour, cover);
-                }
-                colour = if look.rain > 0.0 {
-                    mix(
-                        sky,
-                        look.fog_colour,
-                        (1.0 - e.max(0.0) * 6.0).clamp(0.0, 1.0) * look.rain.min(1.0) * 0.8,
-                    )
-                } else {
-                    sky
-                };
-                dist = f32::INFINITY;
-                class = SegClass::Sky;
-            }
-            if wall.is_some() {
-                colour = mix(colour, look.fog_colour, fog_at(dist));
-            } else if dist.is_finite() {
-                colour = mix(colour, look.fog_colour, self.ground_fog[i]);
-            }
-            self.depth[i] = dist;
-            self.colour[i * 3..i * 3 + 3].copy_from_slice(&colour);
-            if let Some(s) = seg.as_deref_mut() {
-                s.classes[i] = class as u8;
-            }
+            self.puddle_level = puddle_level;
         }
-        self.draw_actors(look, pose, cam, actors, seg);
-        to_bytes(&self.colour, &mut frame.rgb);
+        for (c, &a) in self.cloud_columns.iter_mut().zip(&self.rays.bin_angles) {
+            *c = NoiseTables::cloud_column(pose.yaw + a);
+        }
+        let scene = Scene {
+            hc: self.rays.cfg.height_m,
+            max_dist,
+            cloud_columns: &self.cloud_columns,
+            puddles: &self.puddles,
+            ..Scene::new(town, look, pose, cam, &self.material_gains)
+        };
+        let classes = seg.as_deref_mut().map(|s| s.classes.as_mut_slice());
+        let target = Target {
+            depth: &mut self.depth,
+            row_colour: &mut self.row_colour,
+            scratch: &mut self.ground_row,
+            rgb: &mut frame.rgb,
+            classes,
+        };
+        let walls = Walls {
+            hits: &self.hits,
+            colours: &self.hit_colours,
+            counts: &self.counts,
+        };
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has the features this copy of the loop is compiled for.
+            unsafe { draw_town_avx2(&scene, &self.rays, walls, &self.ground_fog, target) };
+        } else {
+            draw_town(&scene, &self.rays, walls, &self.ground_fog, target);
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        draw_town(&scene, &self.rays, walls, &self.ground_fog, target);
+        self.draw_actors(look, pose, cam, actors, frame, seg);
         if look.rain > 0.0 {
             draw_rain(look.rain, noise_seed, frame);
         }
@@ -512,6 +500,7 @@ impl Renderer {
         pose: Pose,
         cam: Vec2,
         actors: &[ActorBox],
+        frame: &mut Frame,
         mut seg: Option<&mut SegFrame>,
     ) {
         let cfg = &self.rays.cfg;
@@ -552,19 +541,19 @@ impl Renderer {
             for y in y0..y1 {
                 for x in x0..x1 {
                     let i = y * cfg.width + x;
-                    let r = self.rays.pixels[i];
-                    let (wx, wy) = (r.dx * cy - r.dy * sy, r.dx * sy + r.dy * cy);
+                    let [dx, dy, dz] = self.rays.ray(x, y);
+                    let (wx, wy) = (dx * cy - dy * sy, dx * sy + dy * cy);
                     let (lx, ly) = (wx * ca + wy * sa, -wx * sa + wy * ca);
-                    let Some((t, face)) = slab([ox, oy, hc], [lx, ly, r.dz], [hl, hw, a.height])
+                    let Some((t, face)) = slab([ox, oy, hc], [lx, ly, dz], [hl, hw, a.height])
                     else {
                         continue;
                     };
-                    let d = t * r.rho;
+                    let d = t * self.rays.pixels[i].rho;
                     if d >= self.depth[i] {
                         continue;
                     }
                     self.depth[i] = d;
-                    let zhit = hc + t * r.dz;
+                    let zhit = hc + t * dz;
                     let glass = a.class == SegClass::Vehicle && zhit > a.height * 0.6 && face != 2;
                     let shade = [0.75, 0.9, 1.0][face as usize];
                     let albedo = if glass {
@@ -577,12 +566,348 @@ impl Renderer {
                     let c = [0, 1, 2]
                         .map(|k| albedo[k] * shade * (look.ambient[k] + look.sun_colour[k] * 0.8));
                     let c = mix(c, look.fog_colour, 1.0 - (-d * look.fog_density).exp());
-                    self.colour[i * 3..i * 3 + 3].copy_from_slice(&c);
+                    for (o, c) in frame.rgb[i * 3..i * 3 + 3].iter_mut().zip(c) {
+                        *o = to_byte(c);
+                    }
                     if let Some(s) = seg.as_deref_mut() {
                         s.classes[i] = a.class as u8;
                     }
                 }
             }
+        }
+    }
+}
+
+/// Where a frame's town is drawn: each pixel's distance, colour (a row of floats, then bytes)
+/// and class.
+struct Target<'a> {
+    depth: &'a mut [f32],
+    row_colour: &'a mut [f32],
+    scratch: &'a mut GroundRow,
+    rgb: &'a mut [u8],
+    classes: Option<&'a mut [u8]>,
+}
+
+/// The nearest wall hits of each direction bin ([`Renderer::cast_walls`]).
+#[derive(Clone, Copy)]
+struct Walls<'a> {
+    hits: &'a [WallHit],
+    colours: &'a [WallColours],
+    counts: &'a [u8],
+}
+
+/// [`draw_town`] compiled for AVX2, which the to-bytes pass and the rounding use. The same
+/// instructions on wider registers: the pixels are bit for bit the same.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn draw_town_avx2(
+    scene: &Scene,
+    rays: &Rays,
+    walls: Walls,
+    ground_fog: &[f32],
+    target: Target,
+) {
+    draw_town(scene, rays, walls, ground_fog, target)
+}
+
+/// Draws the town's walls, ground and sky, row by row: everything but the actors and the rain.
+#[inline(always)]
+fn draw_town(scene: &Scene, rays: &Rays, walls: Walls, ground_fog: &[f32], mut target: Target) {
+    let w = rays.cols.len();
+    for (y, row) in rays.rows.iter().enumerate() {
+        let span = y * w..(y + 1) * w;
+        // The row's share of each ray's world direction, once per row.
+        let (dxc, dxs) = (row.dx * scene.cy, row.dx * scene.sy);
+        let mut seg_row = target.classes.as_deref_mut().map(|c| &mut c[span.clone()]);
+        if row.t_ground.is_finite() {
+            scene.ground_row(
+                row.t_ground,
+                (dxc, dxs),
+                &rays.cols,
+                &rays.sky[span.clone()],
+                &ground_fog[span.clone()],
+                target.scratch,
+                target.row_colour,
+            );
+        }
+        let pixels = rays.pixels[span.clone()]
+            .iter()
+            .zip(&rays.sky[span.clone()])
+            .zip(&rays.cols)
+            .zip(target.depth[span.clone()].iter_mut())
+            .zip(target.row_colour.chunks_exact_mut(3));
+        for (x, ((((p, sky), &dy), depth), rgb)) in pixels.enumerate() {
+            let (wx, wy) = (dxc - dy * scene.sy, dxs + dy * scene.cy);
+            let g = p.ground_dist;
+            let b = p.bin as usize;
+            let hits = &walls.hits[b * HITS..b * HITS + walls.counts[b] as usize];
+            let mut wall = None;
+            for (k, hit) in hits.iter().enumerate() {
+                if hit.dist >= g {
+                    break;
+                }
+                let z = scene.hc + hit.dist * row.dz / p.rho;
+                if z >= 0.0 && z <= hit.height {
+                    wall = Some((hit, b * HITS + k, z));
+                    break;
+                }
+            }
+            let (class, dist) = if let Some((hit, k, z)) = wall {
+                let colours = &walls.colours[k];
+                rgb.copy_from_slice(&scene.wall(hit, colours, z, wx, wy, p.rho));
+                (SegClass::Building as u8, hit.dist)
+            } else if g < scene.max_dist {
+                // The ground pass has drawn it.
+                (target.scratch.class[x], g)
+            } else {
+                rgb.copy_from_slice(&scene.sky(wx, wy, row.dz, sky, scene.cloud_columns[b]));
+                (SegClass::Sky as u8, f32::INFINITY)
+            };
+            *depth = dist;
+            if let Some(s) = seg_row.as_deref_mut() {
+                s[x] = class;
+            }
+        }
+        // A row at a time, in one pass that the compiler vectorises.
+        for (o, &c) in target.rgb[span.start * 3..span.end * 3]
+            .iter_mut()
+            .zip(target.row_colour.iter())
+        {
+            *o = to_byte(c);
+        }
+    }
+}
+
+/// One row's ground, per pixel: the cell under it (its index in the map, then its surface
+/// code), its grain, where it is, and its class.
+struct GroundRow {
+    cell: Vec<u32>,
+    grain: Vec<f32>,
+    px: Vec<f32>,
+    py: Vec<f32>,
+    class: Vec<u8>,
+}
+
+impl GroundRow {
+    fn new(width: usize) -> GroundRow {
+        GroundRow {
+            cell: vec![0; width],
+            grain: vec![0.0; width],
+            px: vec![0.0; width],
+            py: vec![0.0; width],
+            class: vec![0; width],
+        }
+    }
+}
+
+/// What every pixel of one frame shares: the camera's place, the weather's light and the
+/// town's colours, turned into per-frame tables so that a pixel only looks them up.
+struct Scene<'a> {
+    look: &'a Look,
+    ground_map: &'a crate::town::GroundMap,
+    cam: Vec2,
+    sy: f32,
+    cy: f32,
+    hc: f32,
+    /// Beyond this distance the ground is lost in the fog: sky is drawn.
+    max_dist: f32,
+    /// By surface code (its low four bits): the albedo by channel, the class and whether it
+    /// is paved (paved surfaces get wet, and may hold puddles).
+    ground_albedo: [[f32; 16]; 3],
+    ground_class: [u8; 16],
+    ground_paved: [bool; 16],
+    ground_light: [f32; 3],
+    cloud_cover: f32,
+    cloud_colour: [f32; 3],
+    noise: &'static NoiseTables,
+    /// Each direction bin's column in the cloud texture.
+    cloud_columns: &'a [u32],
+    /// Whether each puddle texel holds a puddle in this weather.
+    puddles: &'a [bool],
+}
+
+impl<'a> Scene<'a> {
+    fn new(
+        town: &'a Town,
+        look: &'a Look,
+        pose: Pose,
+        cam: Vec2,
+        gains: &MaterialGains,
+    ) -> Scene<'a> {
+        let pal = Palette::new(town, gains);
+        let (sy, cy) = pose.yaw.sin_cos();
+        let surface = |code: usize| Surface::from_code(code as u8);
+        let ground_albedo =
+            [0, 1, 2].map(|k| std::array::from_fn(|code| pal.surface[surface(code) as usize][k]));
+        let ground_class = std::array::from_fn(|code| seg_class(surface(code)) as u8);
+        let ground_paved = std::array::from_fn(|code| {
+            !matches!(surface(code), Surface::Offroad | Surface::Building)
+        });
+        Scene {
+            look,
+            ground_map: &town.ground,
+            cam,
+            sy,
+            cy,
+            hc: 0.0,
+            max_dist: 0.0,
+            ground_albedo,
+            ground_class,
+            ground_paved,
+            ground_light: [0, 1, 2].map(|k| look.ambient[k] + look.sun_colour[k] * look.sun_dir[2]),
+            cloud_cover: 0.75 - 0.6 * look.cloudiness,
+            cloud_colour: mix([0.92, 0.92, 0.94], look.sky_horizon, 0.4)
+                .map(|v| v * (1.0 - 0.4 * look.rain)),
+            noise: noise_tables(),
+            cloud_columns: &[],
+            puddles: &[],
+        }
+    }
+
+    /// A wall pixel: `hit` at height `z` on the ray (`wx`, `wy`) of horizontal length `rho`.
+    #[inline(always)]
+    fn wall(
+        &self,
+        hit: &WallHit,
+        colours: &WallColours,
+        z: f32,
+        wx: f32,
+        wy: f32,
+        rho: f32,
+    ) -> [f32; 3] {
+        let s = hit.dist / rho;
+        let (u, negative) = if hit.face == 0 {
+            (self.cam.y + wy * s, wx.is_sign_negative())
+        } else {
+            (self.cam.x + wx * s, wy.is_sign_negative())
+        };
+        let window =
+            z > 1.2 && z < hit.height - 0.8 && wrap(u, 3.0) > 0.9 && wrap(z - 0.6, 3.2) > 1.1;
+        let kind = if window {
+            0
+        } else if z < 0.5 {
+            1
+        } else {
+            2
+        };
+        colours[negative as usize][kind]
+    }
+
+    /// The ground under one row's rays, met at ray parameter `t`, for every pixel of the row
+    /// (the main loop then draws walls and sky over it): colours into `colour`, classes into
+    /// `scratch.class`. `dxc`, `dxs` are the row's share of the rays' world directions. In
+    /// passes without branches, which the compiler vectorises.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn ground_row(
+        &self,
+        t: f32,
+        (dxc, dxs): (f32, f32),
+        cols: &[f32],
+        sky: &[SkyRay],
+        fog: &[f32],
+        scratch: &mut GroundRow,
+        colour: &mut [f32],
+    ) {
+        let look = self.look;
+        let map = self.ground_map;
+        let GroundRow {
+            cell,
+            grain,
+            px,
+            py,
+            class,
+        } = scratch;
+        let n = cols.len();
+        let (cell, grain, px, py) = (&mut cell[..n], &mut grain[..n], &mut px[..n], &mut py[..n]);
+        let (ox, oy) = (map.origin.x, map.origin.y);
+        let (sy, cy, cam) = (self.sy, self.cy, self.cam);
+        let (max_x, max_y) = (map.width as i32 - 1, map.height as i32 - 1);
+        for x in 0..n {
+            let dy = cols[x];
+            let (wx, wy) = (dxc - dy * sy, dxs + dy * cy);
+            (px[x], py[x]) = (cam.x + wx * t, cam.y + wy * t);
+            let ix = ((px[x] - ox) * CELLS_PER_M) as i32;
+            let iy = ((py[x] - oy) * CELLS_PER_M) as i32;
+            cell[x] = map.tile_index(ix.clamp(0, max_x) as u32, iy.clamp(0, max_y) as u32);
+            // Asphalt grain: a cheap per-cell hash, +-10% brightness (the hash's top byte is
+            // exact as an i32).
+            let hash = (ix.wrapping_mul(73_856_093) ^ iy.wrapping_mul(19_349_663)) as u32 >> 24;
+            grain[x] = 0.9 + 0.2 / 255.0 * hash as i32 as f32;
+        }
+        let cells = map.cells();
+        let class = &mut class[..n];
+        for x in 0..n {
+            // SAFETY: `tile_index` of a clamped cell is inside the map.
+            let code = unsafe { *cells.get_unchecked(cell[x] as usize) } & 0x0f;
+            cell[x] = code as u32;
+            class[x] = self.ground_class[code as usize];
+        }
+        let light = self.ground_light;
+        let wet = look.wetness;
+        let albedo = &self.ground_albedo;
+        let (fog, colour, sky) = (&fog[..n], &mut colour[..3 * n], &sky[..n]);
+        let fog_colour = look.fog_colour;
+        if wet > 0.0 {
+            let dry = 1.0 - 0.45 * wet;
+            for x in 0..n {
+                let code = cell[x] as usize & 0x0f;
+                let a = rgb(|k| albedo[k][code] * grain[x]);
+                let c = if self.ground_paved[code] {
+                    let c = rgb(|k| a[k] * dry * light[k]);
+                    let fresnel = sky[x].fresnel;
+                    let refl = if self.puddles[NoiseTables::puddle_texel(px[x], py[x])] {
+                        0.35 + 0.6 * fresnel
+                    } else {
+                        wet * (0.08 + 0.7 * fresnel)
+                    };
+                    mix(c, look.sky_horizon, refl.min(0.95))
+                } else {
+                    rgb(|k| a[k] * light[k])
+                };
+                colour[3 * x..3 * x + 3].copy_from_slice(&mix(c, fog_colour, fog[x]));
+            }
+        } else {
+            for x in 0..n {
+                let code = cell[x] as usize & 0x0f;
+                let c = rgb(|k| albedo[k][code] * grain[x] * light[k]);
+                let c = mix(c, fog_colour, fog[x]);
+                colour[3 * x] = c[0];
+                colour[3 * x + 1] = c[1];
+                colour[3 * x + 2] = c[2];
+            }
+        }
+    }
+
+    /// A sky pixel: the ray (`wx`, `wy`, `dz`), whose direction bin looks at `cloud_column` of
+    /// the cloud texture.
+    #[inline(always)]
+    fn sky(&self, wx: f32, wy: f32, dz: f32, ray: &SkyRay, cloud_column: u32) -> [f32; 3] {
+        let look = self.look;
+        let e = ray.elevation;
+        let mut sky = mix(look.sky_horizon, look.sky_zenith, ray.sky_mix);
+        if look.sun_glow > 0.0 {
+            let sun =
+                (wx * look.sun_dir[0] + wy * look.sun_dir[1] + dz * look.sun_dir[2]) * ray.inv_len;
+            if sun > 0.9 {
+                let glow = look.sun_glow * sun.powi(48);
+                sky = rgb(|k| sky[k] + look.sun_colour[k] * glow);
+            }
+        }
+        if look.cloudiness > 0.05 && e > 0.0 {
+            let cover = ((self.noise.cloud(cloud_column, e) - self.cloud_cover) * 4.0)
+                .clamp(0.0, 1.0)
+                * look.cloudiness;
+            sky = mix(sky, self.cloud_colour, cover);
+        }
+        if look.rain > 0.0 {
+            mix(
+                sky,
+                look.fog_colour,
+                (1.0 - e.max(0.0) * 6.0).clamp(0.0, 1.0) * look.rain.min(1.0) * 0.8,
+            )
+        } else {
+            sky
         }
     }
 }

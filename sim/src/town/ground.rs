@@ -88,7 +88,7 @@ pub struct GroundMap {
 
 impl GroundMap {
     /// Position of cell (cx, cy) in the tiled storage.
-    #[inline]
+    #[inline(always)]
     pub fn index(&self, cx: usize, cy: usize) -> usize {
         ((cy / TILE) * (self.width / TILE) + cx / TILE) * (TILE * TILE)
             + (cy % TILE) * TILE
@@ -109,9 +109,28 @@ impl GroundMap {
     /// than a branch.
     #[inline]
     pub fn code_at_cell_clamped(&self, cx: i32, cy: i32) -> u8 {
+        self.cells[self.index_clamped(cx, cy)]
+    }
+
+    /// Where [`GroundMap::code_at_cell_clamped`] reads cell (cx, cy), in [`GroundMap::cells`].
+    #[inline(always)]
+    pub fn index_clamped(&self, cx: i32, cy: i32) -> usize {
         let cx = cx.clamp(0, self.width as i32 - 1) as usize;
         let cy = cy.clamp(0, self.height as i32 - 1) as usize;
-        self.cells[self.index(cx, cy)]
+        self.index(cx, cy)
+    }
+
+    /// [`GroundMap::index`] in 32 bits, for cells inside the map (a frame's pixels compute it
+    /// eight at a time).
+    #[inline(always)]
+    pub fn tile_index(&self, cx: u32, cy: u32) -> u32 {
+        const T: u32 = TILE as u32;
+        ((cy / T) * (self.width as u32 / T) + cx / T) * (T * T) + (cy % T) * T + cx % T
+    }
+
+    /// The finished map's cells, in tiles ([`GroundMap::index`]).
+    pub fn cells(&self) -> &[u8] {
+        &self.cells
     }
 
     #[inline]
