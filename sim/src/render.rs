@@ -10,7 +10,7 @@
 //!
 //! The camera has no roll, so a row's rays share their forward and vertical parts and meet the
 //! ground at one ray parameter. A frame is drawn row by row: first the ground under the whole
-//! row, in branch-free passes that the compiler vectorises ([`Scene::ground_row`]), then walls
+//! row, in branch-free passes that the compiler vectorises (`Scene::ground_row`), then walls
 //! and sky over it pixel by pixel. What depends only on the frame (light, fog, surface colours,
 //! each wall hit's colours, the cloud texture's column per direction) is tabulated before the
 //! pixels, and on x86-64 the loop is compiled for AVX2 when the CPU has it. None of this changes
