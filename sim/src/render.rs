@@ -39,12 +39,11 @@ struct WallHit {
     dist: f32,
     height: f32,
     face: u8,
-    building: u32,
+    /// The building's colour.
+    albedo: [f32; 3],
+    /// How much of the fog's colour covers the wall at this distance.
+    fog: f32,
 }
-
-/// A [`WallHit`]'s colours at its distance, fog included: by whether the ray's direction
-/// along the face's axis is negative, then window, brick near the ground, brick.
-type WallColours = [[[f32; 3]; 3]; 2];
 
 /// How walls look in this frame: their light by face (0: facing along x, 1: along y) and by
 /// whether the ray's direction along that axis is negative, the windows' colour, the bricks'
@@ -78,15 +77,6 @@ impl WallLook {
             fog_colour: look.fog_colour,
         }
     }
-
-    /// The colours of a [`WallHit`] on `face` of a building of colour `albedo`, under `fog`.
-    fn colours(&self, face: u8, albedo: [f32; 3], fog: f32) -> WallColours {
-        self.light[face as usize].map(|light| {
-            let brick = |base: f32| rgb(|k| albedo[k] * base * self.gains[k]);
-            [self.window, brick(0.6), brick(1.0)]
-                .map(|a| mix(rgb(|k| a[k] * light[k]), self.fog_colour, fog))
-        })
-    }
 }
 
 const FOG_STEPS: usize = 512;
@@ -97,7 +87,6 @@ const HITS: usize = 3;
 pub struct Renderer {
     rays: Rays,
     hits: Vec<WallHit>,
-    hit_colours: Vec<WallColours>,
     counts: Vec<u8>,
     depth: Vec<f32>,
     /// One row of the frame in float colour, converted to bytes once the row is drawn.
@@ -306,7 +295,6 @@ impl Renderer {
         let bins = rays.bin_angles.len();
         Ok(Renderer {
             hits: vec![WallHit::default(); bins * HITS],
-            hit_colours: vec![[[[0.0; 3]; 3]; 2]; bins * HITS],
             counts: vec![0; bins],
             depth: vec![0.0; cfg.width * cfg.height],
             row_colour: vec![0.0; cfg.width * 3],
@@ -333,17 +321,9 @@ impl Renderer {
         &self.rays.cfg
     }
 
-    /// Fills each direction bin with its nearest wall hits within `max_dist`, and their
-    /// colours (fog over `fog_step` steps).
-    fn cast_walls(
-        &mut self,
-        town: &Town,
-        look: &Look,
-        (cam, yaw): (Vec2, f32),
-        max_dist: f32,
-        fog_step: f32,
-    ) {
-        let walls = WallLook::new(look, &Palette::new(town, &self.material_gains));
+    /// Fills each direction bin with its nearest wall hits within `max_dist` (with their fog,
+    /// tabulated in `fog_step` steps).
+    fn cast_walls(&mut self, town: &Town, cam: Vec2, yaw: f32, max_dist: f32, fog_step: f32) {
         self.counts.fill(0);
         town.buildings_near(cam, max_dist, &mut self.near);
         let angles = &self.rays.bin_angles;
@@ -393,22 +373,15 @@ impl Renderer {
                     slot[k] = slot[k - 1];
                     k -= 1;
                 }
+                let building = &town.buildings[bi as usize];
                 slot[k] = WallHit {
                     dist,
-                    height: town.buildings[bi as usize].height,
+                    height: building.height,
                     face,
-                    building: bi,
+                    albedo: unit(building.colour),
+                    fog: self.wall_fog[((dist / fog_step) as usize).min(FOG_STEPS - 1)],
                 };
                 self.counts[b] = (n + 1).min(HITS) as u8;
-            }
-        }
-        // The colours of the hits kept, once each.
-        for (b, &n) in self.counts.iter().enumerate() {
-            for k in b * HITS..b * HITS + n as usize {
-                let hit = self.hits[k];
-                let fog = self.wall_fog[((hit.dist / fog_step) as usize).min(FOG_STEPS - 1)];
-                let colour = unit(town.buildings[hit.building as usize].colour);
-                self.hit_colours[k] = walls.colours(hit.face, colour, fog);
             }
         }
     }
@@ -448,7 +421,7 @@ impl Renderer {
             }
             self.fog_density = look.fog_density;
         }
-        self.cast_walls(town, look, (cam, pose.yaw), max_dist, fog_step);
+        self.cast_walls(town, cam, pose.yaw, max_dist, fog_step);
         let puddle_level = look.puddles * 0.55;
         if self.puddle_level != puddle_level {
             for (p, &n) in self.puddles.iter_mut().zip(&noise_tables().puddle) {
@@ -476,7 +449,6 @@ impl Renderer {
         };
         let walls = Walls {
             hits: &self.hits,
-            colours: &self.hit_colours,
             counts: &self.counts,
         };
         #[cfg(target_arch = "x86_64")]
@@ -592,7 +564,6 @@ struct Target<'a> {
 #[derive(Clone, Copy)]
 struct Walls<'a> {
     hits: &'a [WallHit],
-    colours: &'a [WallColours],
     counts: &'a [u8],
 }
 
@@ -642,19 +613,18 @@ fn draw_town(scene: &Scene, rays: &Rays, walls: Walls, ground_fog: &[f32], mut t
             let b = p.bin as usize;
             let hits = &walls.hits[b * HITS..b * HITS + walls.counts[b] as usize];
             let mut wall = None;
-            for (k, hit) in hits.iter().enumerate() {
+            for hit in hits {
                 if hit.dist >= g {
                     break;
                 }
                 let z = scene.hc + hit.dist * row.dz / p.rho;
                 if z >= 0.0 && z <= hit.height {
-                    wall = Some((hit, b * HITS + k, z));
+                    wall = Some((hit, z));
                     break;
                 }
             }
-            let (class, dist) = if let Some((hit, k, z)) = wall {
-                let colours = &walls.colours[k];
-                rgb.copy_from_slice(&scene.wall(hit, colours, z, wx, wy, p.rho));
+            let (class, dist) = if let Some((hit, z)) = wall {
+                rgb.copy_from_slice(&scene.wall(hit, z, wx, wy, p.rho));
                 (SegClass::Building as u8, hit.dist)
             } else if g < scene.max_dist {
                 // The ground pass has drawn it.
@@ -717,6 +687,7 @@ struct Scene<'a> {
     ground_class: [u8; 16],
     ground_paved: [bool; 16],
     ground_light: [f32; 3],
+    walls: WallLook,
     cloud_cover: f32,
     cloud_colour: [f32; 3],
     noise: &'static NoiseTables,
@@ -754,6 +725,7 @@ impl<'a> Scene<'a> {
             ground_albedo,
             ground_class,
             ground_paved,
+            walls: WallLook::new(look, &pal),
             ground_light: [0, 1, 2].map(|k| look.ambient[k] + look.sun_colour[k] * look.sun_dir[2]),
             cloud_cover: 0.75 - 0.6 * look.cloudiness,
             cloud_colour: mix([0.92, 0.92, 0.94], look.sky_horizon, 0.4)
@@ -766,31 +738,29 @@ impl<'a> Scene<'a> {
 
     /// A wall pixel: `hit` at height `z` on the ray (`wx`, `wy`) of horizontal length `rho`.
     #[inline(always)]
-    fn wall(
-        &self,
-        hit: &WallHit,
-        colours: &WallColours,
-        z: f32,
-        wx: f32,
-        wy: f32,
-        rho: f32,
-    ) -> [f32; 3] {
+    fn wall(&self, hit: &WallHit, z: f32, wx: f32, wy: f32, rho: f32) -> [f32; 3] {
+        let walls = &self.walls;
         let s = hit.dist / rho;
-        let (u, negative) = if hit.face == 0 {
-            (self.cam.y + wy * s, wx.is_sign_negative())
+        let (u, light) = if hit.face == 0 {
+            (
+                self.cam.y + wy * s,
+                &walls.light[0][wx.is_sign_negative() as usize],
+            )
         } else {
-            (self.cam.x + wx * s, wy.is_sign_negative())
+            (
+                self.cam.x + wx * s,
+                &walls.light[1][wy.is_sign_negative() as usize],
+            )
         };
         let window =
             z > 1.2 && z < hit.height - 0.8 && wrap(u, 3.0) > 0.9 && wrap(z - 0.6, 3.2) > 1.1;
-        let kind = if window {
-            0
-        } else if z < 0.5 {
-            1
+        let albedo = if window {
+            walls.window
         } else {
-            2
+            let base = if z < 0.5 { 0.6 } else { 1.0 };
+            rgb(|k| hit.albedo[k] * base * walls.gains[k])
         };
-        colours[negative as usize][kind]
+        mix(rgb(|k| albedo[k] * light[k]), walls.fog_colour, hit.fog)
     }
 
     /// The ground under one row's rays, met at ray parameter `t`, for every pixel of the row
