@@ -68,7 +68,12 @@ impl Mul<f32> for Vec2 {
 
 /// Wraps an angle to (-pi, pi].
 pub fn wrap_angle(a: f32) -> f32 {
-    let mut a = a % (2.0 * PI);
+    // The remainder is a call to fmod, and the identity for the angles met most.
+    let mut a = if a.abs() < 2.0 * PI {
+        a
+    } else {
+        a % (2.0 * PI)
+    };
     if a > PI {
         a -= 2.0 * PI
     } else if a <= -PI {
@@ -180,13 +185,20 @@ impl Aabb {
     /// Entry distance and entry face (0: x faces, 1: y faces) of a ray from `o` along the unit
     /// vector `d`, or None when the ray misses or starts inside.
     pub fn ray_entry(&self, o: Vec2, d: Vec2) -> Option<(f32, u8)> {
+        self.ray_entry_inv(o, d, Vec2::new(1.0 / d.x, 1.0 / d.y))
+    }
+
+    /// [`Aabb::ray_entry`] given also `inv`, the reciprocals of `d`'s components (for many boxes
+    /// against one ray).
+    #[inline]
+    pub fn ray_entry_inv(&self, o: Vec2, d: Vec2, inv: Vec2) -> Option<(f32, u8)> {
         let (mut t0, mut t1) = (0.0f32, f32::INFINITY);
         let mut face = 0u8;
         for axis in 0..2 {
-            let (oc, dc, lo, hi) = if axis == 0 {
-                (o.x, d.x, self.min.x, self.max.x)
+            let (oc, dc, inv, lo, hi) = if axis == 0 {
+                (o.x, d.x, inv.x, self.min.x, self.max.x)
             } else {
-                (o.y, d.y, self.min.y, self.max.y)
+                (o.y, d.y, inv.y, self.min.y, self.max.y)
             };
             if dc.abs() < 1e-9 {
                 if oc < lo || oc > hi {
@@ -194,7 +206,6 @@ impl Aabb {
                 }
                 continue;
             }
-            let inv = 1.0 / dc;
             let (mut a, mut b) = ((lo - oc) * inv, (hi - oc) * inv);
             if a > b {
                 std::mem::swap(&mut a, &mut b);

@@ -81,6 +81,10 @@ impl WallLook {
 
 const FOG_STEPS: usize = 512;
 
+/// How far past the camera's sides (radians, about 3 degrees) a building's corners must all be
+/// for the building to be skipped without its angles.
+const BEHIND: f32 = 0.05;
+
 /// Wall hits kept per direction bin: enough to see a tall building over a low one.
 const HITS: usize = 3;
 
@@ -103,6 +107,11 @@ pub struct Renderer {
     wall_fog: Vec<f32>,
     fog_density: f32,
     near: Vec<u32>,
+    /// Per frame: each direction bin's world direction and its reciprocals.
+    bin_world: Vec<(Vec2, Vec2)>,
+    /// Whether every bin looks more than `BEHIND` radians inside the sides, so that a
+    /// building wholly behind the camera can be skipped at once.
+    cull_behind: bool,
     /// Each surface's colour gains (red, green, blue), by surface code: all 1 draws the town
     /// as it is. [`Renderer::set_material_gains`].
     material_gains: MaterialGains,
@@ -306,6 +315,11 @@ impl Renderer {
             wall_fog: vec![0.0; FOG_STEPS],
             fog_density: f32::NAN,
             near: Vec::new(),
+            bin_world: vec![(Vec2::new(0.0, 0.0), Vec2::new(0.0, 0.0)); bins],
+            cull_behind: rays
+                .bin_angles
+                .iter()
+                .all(|a| a.abs() < std::f32::consts::FRAC_PI_2 - 2.0 * BEHIND),
             rays,
             material_gains: NO_MATERIAL_GAINS,
         })
@@ -330,6 +344,15 @@ impl Renderer {
         let (lo, hi) = (angles[0], angles[angles.len() - 1]);
         let (sy, cy) = yaw.sin_cos();
         let scale = (angles.len() - 1) as f32 / (hi - lo);
+        // Each bin's direction turned by the car's heading, and its reciprocals.
+        for (world, &(c, sn)) in self.bin_world.iter_mut().zip(&self.rays.bin_dirs) {
+            let dir = Vec2::new(c * cy - sn * sy, c * sy + sn * cy);
+            *world = (dir, Vec2::new(1.0 / dir.x, 1.0 / dir.y));
+        }
+        // Buildings wholly behind the camera are skipped before their corners' angles are
+        // taken: every corner more than BEHIND radians past the side, where no bin looks
+        // (`Renderer::new` checks that the bins keep this far from the sides).
+        let behind = |rel: Vec2| rel.x * cy + rel.y * sy < -BEHIND * (rel.x.abs() + rel.y.abs());
         for &bi in &self.near {
             let rect = town.buildings[bi as usize].rect;
             let corners = [
@@ -338,6 +361,9 @@ impl Renderer {
                 rect.max,
                 Vec2::new(rect.min.x, rect.max.y),
             ];
+            if self.cull_behind && corners.iter().all(|&c| behind(c - cam)) {
+                continue;
+            }
             let (mut amin, mut amax) = (f32::MAX, f32::MIN);
             for c in corners {
                 let a = crate::geom::wrap_angle((c - cam).angle() - yaw);
@@ -351,10 +377,8 @@ impl Renderer {
             }
             let b0 = ((amin - lo) * scale).floor().max(0.0) as usize;
             let b1 = (((amax - lo) * scale).ceil() as usize).min(angles.len() - 1);
-            for (b, &(c, sn)) in self.rays.bin_dirs.iter().enumerate().take(b1 + 1).skip(b0) {
-                // The bin's direction turned by the car's heading (no sin/cos per bin).
-                let dir = Vec2::new(c * cy - sn * sy, c * sy + sn * cy);
-                let Some((dist, face)) = rect.ray_entry(cam, dir) else {
+            for (b, &(dir, inv)) in self.bin_world.iter().enumerate().take(b1 + 1).skip(b0) {
+                let Some((dist, face)) = rect.ray_entry_inv(cam, dir, inv) else {
                     continue;
                 };
                 if dist > max_dist {
