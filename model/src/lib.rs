@@ -11,6 +11,7 @@ pub mod conv;
 pub mod dataset;
 pub mod encode;
 pub mod fast;
+pub mod imitate;
 pub mod memory;
 pub mod npy;
 pub mod optim;

@@ -43,6 +43,42 @@ enum Command {
     /// Score the segmentation V draws against the simulator's, per weather: pixel accuracy and
     /// the drivable surface's IoU and recall (e.g. on frames collected in Town02).
     ScoreVae(ScoreVaeArgs),
+    /// Fit C's own form to the expert's clean actions on a bundle's z and h, with no evolution
+    /// ("IL on z", the baselines' ablation); writes a controller file for `worker evaluate
+    /// --controller`.
+    Imitate(ImitateArgs),
+}
+
+#[derive(Args)]
+struct ImitateArgs {
+    /// The frozen V + M bundle whose z and h C reads.
+    #[arg(long)]
+    bundle: PathBuf,
+    /// Frame data set with `clean_actions` and `command` (what `model collect` records), at the
+    /// bundle's image size: usually the data V and M were trained on.
+    #[arg(long)]
+    data: PathBuf,
+    /// The controller file to write (JSON).
+    #[arg(long)]
+    out: PathBuf,
+    /// 1: the paper's C; 4: a branch per command.
+    #[arg(long, default_value_t = 1)]
+    heads: usize,
+    /// C on z alone.
+    #[arg(long)]
+    z_only: bool,
+    #[arg(long, default_value_t = 30)]
+    epochs: usize,
+    #[arg(long, default_value_t = 256)]
+    batch: usize,
+    /// Adam's step size.
+    #[arg(long, default_value_t = 0.01)]
+    lr: f32,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Fraction of the shards held out (the last ones).
+    #[arg(long, default_value_t = 0.1)]
+    val_fraction: f64,
 }
 
 #[derive(Args)]
@@ -258,7 +294,43 @@ fn run(cli: Cli) -> Result<()> {
         Command::Inspect(a) => inspect(a),
         Command::Recon(a) => recon(a),
         Command::ScoreVae(a) => score_vae(a),
+        Command::Imitate(a) => imitate(a),
     }
+}
+
+fn imitate(a: ImitateArgs) -> Result<()> {
+    let bundle = Bundle::load(&a.bundle)?;
+    let opts = model::imitate::FitOptions {
+        heads: a.heads,
+        z_only: a.z_only,
+        epochs: a.epochs,
+        batch: a.batch,
+        lr: a.lr,
+        seed: a.seed,
+    };
+    let f = model::imitate::imitate(
+        &bundle,
+        &Dataset::open(&a.data)?,
+        a.val_fraction,
+        &opts,
+        &a.out,
+    )?;
+    for (e, (t, h)) in f.train_loss.iter().zip(&f.held_out_loss).enumerate() {
+        tracing::info!(
+            "IL epoch {}: train loss {t:.5}, held-out loss {h:.5}",
+            e + 1
+        );
+    }
+    println!(
+        "{}: held-out loss {:.5} (C at zero: {:.5}) on {} rows, {} imitated; controller in {}",
+        f.approach,
+        f.held_out_loss.last().copied().unwrap_or(f32::NAN),
+        f.held_out_loss_at_zero,
+        f.held_out_rows,
+        f.rows,
+        a.out.display()
+    );
+    Ok(())
 }
 
 fn collect(a: CollectArgs) -> Result<()> {
