@@ -141,9 +141,9 @@ impl Default for FitOptions {
         FitOptions {
             heads: 1,
             z_only: false,
-            epochs: 30,
+            epochs: 100,
             batch: 256,
-            lr: 0.01,
+            lr: 0.003,
             seed: 0,
         }
     }

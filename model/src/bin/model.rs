@@ -67,12 +67,13 @@ struct ImitateArgs {
     /// C on z alone.
     #[arg(long)]
     z_only: bool,
-    #[arg(long, default_value_t = 30)]
+    #[arg(long, default_value_t = 100)]
     epochs: usize,
     #[arg(long, default_value_t = 256)]
     batch: usize,
-    /// Adam's step size.
-    #[arg(long, default_value_t = 0.01)]
+    /// Adam's step size (with --epochs, chosen in Town01's validation copies: docs/experiments.md,
+    /// "IL on z").
+    #[arg(long, default_value_t = 0.003)]
     lr: f32,
     #[arg(long, default_value_t = 0)]
     seed: u64,
