@@ -98,6 +98,18 @@ struct ControllerFile {
     /// The model's own hash, which files written before `bundle_sha256` named it by.
     #[serde(default)]
     bundle_hash: String,
+    /// Which approach made it, for a controller not evolved here (`model imitate`'s files).
+    #[serde(default)]
+    approach: Option<String>,
+}
+
+/// The approach a controller file names ("IL on z", ...), or [`crate::evaluate::OURS`] for an
+/// evolution's `best.json` or an ensemble's average, which name none.
+pub fn approach(path: &Path) -> Result<String> {
+    let file: ControllerFile = support::read_json(path)?;
+    Ok(file
+        .approach
+        .unwrap_or_else(|| crate::evaluate::OURS.to_string()))
 }
 
 /// Reads the parameters of a `best.json` or an ensemble's file, refusing one that names a

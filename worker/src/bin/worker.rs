@@ -323,7 +323,7 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
         "--camera-height-jitter and --material-jitter are evaluated here only, not with --serve"
     );
     let progress = |d, n| eprintln!("evaluated {d}/{n} episodes");
-    let eval = match a.serve {
+    let mut eval = match a.serve {
         None => evaluate::evaluate(&bundle, &params, &opts, progress)?,
         Some(listen) => {
             let service = coordinator::ServiceConfig {
@@ -352,6 +352,7 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
             ))?
         }
     };
+    eval.approach = worker::controller::approach(&a.files.controller)?;
     eval.write(&a.out)?;
     evaluate::write_gifs(&bundle, &params, &eval, opts.drive_options(), &a.out)?;
     if opts.stressed() {

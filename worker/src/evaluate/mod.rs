@@ -79,8 +79,19 @@ pub struct EpisodeRecord {
     pub trajectory: Vec<Vec2>,
 }
 
+/// The approach of this project's agent: C evolved by CMA-ES on eq. 1's returns.
+pub const OURS: &str = "ours";
+
+fn ours() -> String {
+    OURS.to_string()
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Evaluation {
+    /// Which approach drove: [`OURS`] for an evolved C, or what the controller file names
+    /// (`model imitate` writes "IL on z").
+    #[serde(default = "ours")]
+    pub approach: String,
     pub results: Vec<ConditionResult>,
     pub episodes: Vec<EpisodeRecord>,
     /// The speed governor the agent drove with ([`EvaluationOptions::governor_kmh`]).
@@ -209,6 +220,7 @@ impl Evaluation {
             }
         }
         Evaluation {
+            approach: ours(),
             results,
             episodes,
             governor_kmh: opts.governor_kmh,
@@ -231,8 +243,9 @@ impl Evaluation {
     /// our rate's 95 % interval: the paper's numbers are one run of 50 to 100 episodes too, so a
     /// point or two either way of them is within what the benchmark can resolve.
     pub fn paper_table(&self) -> String {
-        let mut s = String::from(
-            "| condition | MP | IL | RL | paper | ours | ours, 95 % interval |\n|---|---|---|---|---|---|---|\n",
+        let a = &self.approach;
+        let mut s = format!(
+            "| condition | MP | IL | RL | paper | {a} | {a}, 95 % interval |\n|---|---|---|---|---|---|---|\n",
         );
         let ours = |c: Condition| {
             self.result(Task::Straight, c)
@@ -323,7 +336,8 @@ impl Evaluation {
         };
         let _ = writeln!(
             s,
-            "| ours (our simulator) | {} | {} | {} | {} |",
+            "| {} (our simulator) | {} | {} | {} | {} |",
+            self.approach,
             ours(Task::Straight),
             ours(Task::OneTurn),
             ours(Task::Navigation),
@@ -423,6 +437,7 @@ impl Evaluation {
         if self.beyond_straight() {
             for t in Task::ALL {
                 let part = Evaluation {
+                    approach: self.approach.clone(),
                     results: self
                         .results
                         .iter()
@@ -562,6 +577,7 @@ mod tests {
             .map(|x| (x.episode, x.summary.clone()))
             .collect();
         Evaluation {
+            approach: crate::evaluate::OURS.to_string(),
             results: vec![ConditionResult::from_episodes(
                 Task::Straight,
                 Condition::NewWeather,
@@ -600,6 +616,7 @@ mod tests {
         let json = serde_json::to_value(&plain).unwrap();
         assert!(json.get("governor_kmh").is_none());
         let governed = Evaluation {
+            approach: crate::evaluate::OURS.to_string(),
             governor_kmh: Some(30.0),
             ..plain
         };
@@ -640,5 +657,28 @@ mod tests {
             "{table}"
         );
         assert!(!table.contains("| training |"), "{table}");
+        assert!(
+            table.contains("| paper | ours | ours, 95 % interval |"),
+            "{table}"
+        );
+    }
+
+    #[test]
+    fn a_baseline_is_named_in_its_tables_and_its_json() {
+        let mut eval = evaluation_failing_pose_7();
+        eval.approach = "IL on z".into();
+        assert!(
+            eval.paper_table()
+                .contains("| paper | IL on z | IL on z, 95 % interval |"),
+            "{}",
+            eval.paper_table()
+        );
+        let json = serde_json::to_value(&eval).unwrap();
+        assert_eq!(json["approach"], "IL on z");
+        // Files written before the field read as this project's agent.
+        let mut old = json;
+        old.as_object_mut().unwrap().remove("approach");
+        let read: Evaluation = serde_json::from_value(old).unwrap();
+        assert_eq!(read.approach, OURS);
     }
 }

@@ -170,6 +170,7 @@ mod tests {
 
     fn straight(results: Vec<ConditionResult>) -> Evaluation {
         Evaluation {
+            approach: crate::evaluate::OURS.to_string(),
             results,
             episodes: Vec::new(),
             governor_kmh: None,
