@@ -237,11 +237,17 @@ fn pipeline_from_frames_to_bundle() {
         "0.34",
     ]);
     assert!(ok, "{err}");
-    assert!(out.contains("IL on z (conditional): held-out loss"), "{out}");
+    assert!(
+        out.contains("IL on z (conditional): held-out loss"),
+        "{out}"
+    );
     let il: model::imitate::ImitationFile = support::read_json(&root.join("il.json")).unwrap();
     assert_eq!(il.parameters.len(), 4 * 75);
     assert_eq!(il.bundle_hash, hash.trim());
-    assert_eq!((il.rows, il.held_out_rows, il.held_out_loss.len()), (24, 12, 3));
+    assert_eq!(
+        (il.rows, il.held_out_rows, il.held_out_loss.len()),
+        (24, 12, 3)
+    );
 
     let png = p("recon.png");
     let (ok, _, err) = model(&[
