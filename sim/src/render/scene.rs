@@ -152,6 +152,10 @@ pub(super) struct Walls<'a> {
 
 /// [`draw_town`] compiled for AVX2, which the to-bytes pass and the rounding use. The same
 /// instructions on wider registers: the pixels are bit for bit the same.
+///
+/// # Safety
+///
+/// The CPU must have AVX2 (`is_x86_feature_detected!("avx2")`).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 pub(super) unsafe fn draw_town_avx2(
