@@ -70,7 +70,8 @@ pub fn demonstrations(bundle: &Bundle, data: &Dataset, shards: &[usize]) -> Resu
         ..Demonstrations::default()
     };
     let mut state = LstmState::zeros(hidden);
-    // The episode of the last row read, if it was the row just before the next shard's first.
+    // The shard and episode of the last row read: an episode carries on only into the shard
+    // right after it.
     let mut last: Option<(usize, u32)> = None;
     for &s in shards {
         let names = ["frames", "actions", "clean_actions", "command", "episode"];
@@ -122,7 +123,7 @@ pub fn demonstrations(bundle: &Bundle, data: &Dataset, shards: &[usize]) -> Resu
 }
 
 /// How C is fitted.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct FitOptions {
     /// 1: the paper's C; [`BRANCHES`]: a conditional C, a branch per command.
     pub heads: usize,
@@ -176,7 +177,9 @@ fn heads_for(command: u8, heads: usize) -> impl Iterator<Item = usize> {
     std::iter::once(0).chain(branch)
 }
 
-/// C's three outputs for row `i` (pre-squash).
+/// C's three outputs for row `i` (pre-squash), as `Controller::outputs` gives them, read
+/// straight from the flat vector being fitted (z-only or not) rather than from a controller
+/// built at every step.
 fn outputs(params: &[f32], d: &Demonstrations, i: usize, opts: &FitOptions) -> [f32; OUTPUTS] {
     let (n, each) = head_size(d, opts);
     let x = &d.row(i)[..n];
@@ -239,11 +242,7 @@ pub fn fit(train: &Demonstrations, held_out: &Demonstrations, opts: &FitOptions)
     let (beta1, beta2, eps) = (0.9f32, 0.999f32, 1e-8f32);
     let mut step = 0i32;
     let mut order: Vec<usize> = (0..train.len()).collect();
-    let mut report = Fit {
-        params: Vec::new(),
-        train_loss: Vec::new(),
-        held_out_loss: Vec::new(),
-    };
+    let (mut train_loss, mut held_out_loss) = (Vec::new(), Vec::new());
     for epoch in 0..opts.epochs {
         order.shuffle(&mut ChaCha8Rng::seed_from_u64(
             opts.seed.wrapping_add(epoch as u64),
@@ -273,15 +272,18 @@ pub fn fit(train: &Demonstrations, held_out: &Demonstrations, opts: &FitOptions)
                 *p -= opts.lr * (*m / c1) / ((*v / c2).sqrt() + eps);
             }
         }
-        report.train_loss.push(loss(&params, train, opts));
-        report.held_out_loss.push(loss(&params, held_out, opts));
+        train_loss.push(loss(&params, train, opts));
+        held_out_loss.push(loss(&params, held_out, opts));
     }
     ensure!(
         params.iter().all(|p| p.is_finite()),
         "the fit diverged (lower the learning rate)"
     );
-    report.params = params;
-    Ok(report)
+    Ok(Fit {
+        params,
+        train_loss,
+        held_out_loss,
+    })
 }
 
 /// What `model imitate` writes: a controller file that `worker evaluate --controller` reads
@@ -294,12 +296,8 @@ pub struct ImitationFile {
     pub parameters: Vec<f64>,
     /// The bundle whose z and h it reads.
     pub bundle_hash: String,
-    pub heads: usize,
-    pub z_only: bool,
-    pub epochs: usize,
-    pub batch: usize,
-    pub lr: f32,
-    pub seed: u64,
+    #[serde(flatten)]
+    pub options: FitOptions,
     /// Rows imitated, and rows of the held-out shards.
     pub rows: usize,
     pub held_out_rows: usize,
@@ -341,12 +339,7 @@ pub fn imitate(
         approach: approach(opts),
         parameters: fit.params.iter().map(|&p| p as f64).collect(),
         bundle_hash: bundle.hash().to_string(),
-        heads: opts.heads,
-        z_only: opts.z_only,
-        epochs: opts.epochs,
-        batch: opts.batch,
-        lr: opts.lr,
-        seed: opts.seed,
+        options: opts.clone(),
         rows: train.len(),
         held_out_rows: held.len(),
         train_loss: fit.train_loss,

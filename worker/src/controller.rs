@@ -103,18 +103,20 @@ struct ControllerFile {
     approach: Option<String>,
 }
 
-/// The approach a controller file names ("IL on z", ...), or [`crate::evaluate::OURS`] for an
-/// evolution's `best.json` or an ensemble's average, which name none.
-pub fn approach(path: &Path) -> Result<String> {
-    let file: ControllerFile = support::read_json(path)?;
-    Ok(file
-        .approach
-        .unwrap_or_else(|| crate::evaluate::OURS.to_string()))
-}
-
 /// Reads the parameters of a `best.json` or an ensemble's file, refusing one that names a
 /// bundle other than `bundle` (loaded from `bundle_dir`).
 pub fn read_parameters(path: &Path, bundle: &Bundle, bundle_dir: &Path) -> Result<Vec<f32>> {
+    Ok(read_controller(path, bundle, bundle_dir)?.0)
+}
+
+/// [`read_parameters`], with the approach the file names ("IL on z", ...), or
+/// [`crate::evaluate::OURS`] for an evolution's `best.json` or an ensemble's average, which
+/// name none.
+pub fn read_controller(
+    path: &Path,
+    bundle: &Bundle,
+    bundle_dir: &Path,
+) -> Result<(Vec<f32>, String)> {
     let file: ControllerFile = support::read_json(path)?;
     if !file.bundle_sha256.is_empty() {
         let sha = coordinator::service::bundle::hash_path(bundle_dir)?;
@@ -134,7 +136,13 @@ pub fn read_parameters(path: &Path, bundle: &Bundle, bundle_dir: &Path) -> Resul
         bundle_dir.display(),
         bundle.hash()
     );
-    Ok(file.parameters.iter().map(|&v| v as f32).collect())
+    let approach = file
+        .approach
+        .unwrap_or_else(|| crate::evaluate::OURS.to_string());
+    Ok((
+        file.parameters.iter().map(|&v| v as f32).collect(),
+        approach,
+    ))
 }
 
 #[cfg(test)]

@@ -394,14 +394,14 @@ impl<'a> Scene<'a> {
         let (cell, grain, px, py) = (&mut cell[..n], &mut grain[..n], &mut px[..n], &mut py[..n]);
         let (ox, oy) = (map.origin.x, map.origin.y);
         let (sy, cy, cam) = (self.sy, self.cy, self.cam);
-        let (max_x, max_y) = (map.width as i32 - 1, map.height as i32 - 1);
+        let index = map.clamped_index();
         for x in 0..n {
             let dy = cols[x];
             let (wx, wy) = (dxc - dy * sy, dxs + dy * cy);
             (px[x], py[x]) = (cam.x + wx * t, cam.y + wy * t);
             let ix = ((px[x] - ox) * CELLS_PER_M) as i32;
             let iy = ((py[x] - oy) * CELLS_PER_M) as i32;
-            cell[x] = map.tile_index(ix.clamp(0, max_x) as u32, iy.clamp(0, max_y) as u32);
+            cell[x] = index.at(ix, iy);
             // Asphalt grain: a cheap per-cell hash, +-10% brightness (the hash's top byte is
             // exact as an i32).
             let hash = (ix.wrapping_mul(73_856_093) ^ iy.wrapping_mul(19_349_663)) as u32 >> 24;
@@ -410,7 +410,7 @@ impl<'a> Scene<'a> {
         let cells = map.cells();
         let class = &mut class[..n];
         for x in 0..n {
-            // SAFETY: `tile_index` of a clamped cell is inside the map.
+            // SAFETY: `clamped_index` is inside the map.
             let code = unsafe { *cells.get_unchecked(cell[x] as usize) } & 0x0f;
             cell[x] = code as u32;
             class[x] = self.ground_class[code as usize];

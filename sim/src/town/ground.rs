@@ -75,6 +75,28 @@ pub struct Building {
 /// so that neighbouring pixels of a frame mostly read the same line.
 const TILE: usize = 8;
 
+/// Where cell (cx, cy) is in a finished map's [`GroundMap::cells`], reading the map's edge for
+/// cells beyond it: the edge is always off-road (nothing is painted or built there), and a
+/// clamp is cheaper per pixel than a branch. A copy of the map's sizes in 32 bits, held in
+/// registers by a loop over a frame's pixels, which then computes eight at a time.
+#[derive(Clone, Copy, Debug)]
+pub struct ClampedIndex {
+    tiles_x: u32,
+    max_x: i32,
+    max_y: i32,
+}
+
+impl ClampedIndex {
+    /// The index of cell (cx, cy) clamped to the map, as [`GroundMap::index`] gives it.
+    #[inline(always)]
+    pub fn at(self, cx: i32, cy: i32) -> u32 {
+        const T: u32 = TILE as u32;
+        let cx = cx.clamp(0, self.max_x) as u32;
+        let cy = cy.clamp(0, self.max_y) as u32;
+        ((cy / T) * self.tiles_x + cx / T) * (T * T) + (cy % T) * T + cx % T
+    }
+}
+
 /// The ground map. While it is painted, `cells` is row-major; once finished, it is stored in
 /// tiles (see [`GroundMap::index`]).
 #[derive(Clone)]
@@ -88,7 +110,7 @@ pub struct GroundMap {
 
 impl GroundMap {
     /// Position of cell (cx, cy) in the tiled storage.
-    #[inline(always)]
+    #[inline]
     pub fn index(&self, cx: usize, cy: usize) -> usize {
         ((cy / TILE) * (self.width / TILE) + cx / TILE) * (TILE * TILE)
             + (cy % TILE) * TILE
@@ -104,28 +126,13 @@ impl GroundMap {
         self.cells[self.index(cx as usize, cy as usize)]
     }
 
-    /// Like [`GroundMap::code_at_cell`], but reads the map's edge for cells beyond it: the edge
-    /// is always off-road (nothing is painted or built there), and a clamp is cheaper per pixel
-    /// than a branch.
-    #[inline]
-    pub fn code_at_cell_clamped(&self, cx: i32, cy: i32) -> u8 {
-        self.cells[self.index_clamped(cx, cy)]
-    }
-
-    /// Where [`GroundMap::code_at_cell_clamped`] reads cell (cx, cy), in [`GroundMap::cells`].
-    #[inline(always)]
-    pub fn index_clamped(&self, cx: i32, cy: i32) -> usize {
-        let cx = cx.clamp(0, self.width as i32 - 1) as usize;
-        let cy = cy.clamp(0, self.height as i32 - 1) as usize;
-        self.index(cx, cy)
-    }
-
-    /// [`GroundMap::index`] in 32 bits, for cells inside the map (a frame's pixels compute it
-    /// eight at a time).
-    #[inline(always)]
-    pub fn tile_index(&self, cx: u32, cy: u32) -> u32 {
-        const T: u32 = TILE as u32;
-        ((cy / T) * (self.width as u32 / T) + cx / T) * (T * T) + (cy % T) * T + cx % T
+    /// Where cells are in [`GroundMap::cells`], for a loop over many (see [`ClampedIndex`]).
+    pub fn clamped_index(&self) -> ClampedIndex {
+        ClampedIndex {
+            tiles_x: (self.width / TILE) as u32,
+            max_x: self.width as i32 - 1,
+            max_y: self.height as i32 - 1,
+        }
     }
 
     /// The finished map's cells, in tiles ([`GroundMap::index`]).

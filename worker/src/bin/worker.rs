@@ -303,7 +303,7 @@ fn run_tasks(a: RunArgs) -> Result<()> {
 }
 
 fn evaluate(a: EvaluateArgs) -> Result<()> {
-    let (bundle, params) = a.files.load()?;
+    let (bundle, params, approach) = a.files.load_named()?;
     let conditions = if a.conditions.is_empty() {
         Condition::ALL.to_vec()
     } else {
@@ -352,7 +352,7 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
             ))?
         }
     };
-    eval.approach = worker::controller::approach(&a.files.controller)?;
+    eval.approach = approach;
     eval.write(&a.out)?;
     evaluate::write_gifs(&bundle, &params, &eval, opts.drive_options(), &a.out)?;
     if opts.stressed() {
@@ -519,9 +519,16 @@ struct ControllerFiles {
 impl ControllerFiles {
     /// The bundle and the controller's parameters, refused when the file names another bundle.
     fn load(&self) -> Result<(Arc<Bundle>, Vec<f32>)> {
-        let bundle = Arc::new(Bundle::load(&self.bundle)?);
-        let params = worker::controller::read_parameters(&self.controller, &bundle, &self.bundle)?;
+        let (bundle, params, _) = self.load_named()?;
         Ok((bundle, params))
+    }
+
+    /// [`ControllerFiles::load`], with the approach the controller file names.
+    fn load_named(&self) -> Result<(Arc<Bundle>, Vec<f32>, String)> {
+        let bundle = Arc::new(Bundle::load(&self.bundle)?);
+        let (params, approach) =
+            worker::controller::read_controller(&self.controller, &bundle, &self.bundle)?;
+        Ok((bundle, params, approach))
     }
 }
 

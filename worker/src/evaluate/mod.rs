@@ -577,7 +577,7 @@ mod tests {
             .map(|x| (x.episode, x.summary.clone()))
             .collect();
         Evaluation {
-            approach: crate::evaluate::OURS.to_string(),
+            approach: ours(),
             results: vec![ConditionResult::from_episodes(
                 Task::Straight,
                 Condition::NewWeather,
@@ -616,7 +616,7 @@ mod tests {
         let json = serde_json::to_value(&plain).unwrap();
         assert!(json.get("governor_kmh").is_none());
         let governed = Evaluation {
-            approach: crate::evaluate::OURS.to_string(),
+            approach: ours(),
             governor_kmh: Some(30.0),
             ..plain
         };
