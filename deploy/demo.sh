@@ -150,8 +150,11 @@ quick_bundle() {
 # The page's JSON through the token, from the host: "generation G of N, W workers".
 page_line() {
   local token; token=$(sed -n 's/^COORDINATOR_TOKEN=//p' "$TOKEN_ENV_FILE")
+  # A poll, not a check: while the coordinator starts, the published port may answer with an
+  # empty reply (curl's 52), which under `set -e -o pipefail` would end the demo.
   curl -sf -H "Authorization: Bearer $token" "http://127.0.0.1:$1/api/status" 2>/dev/null \
-    | jq -r '"generation \(.run.generation) of \(.run.max_generations), \(.run.workers_connected) workers, \(.throughput.env_steps_per_second | floor) env steps/s, time to finish \(if .run.eta_seconds == null then "not known yet" else "\(.run.eta_seconds | floor) s" end)"' 2>/dev/null
+    | jq -r '"generation \(.run.generation) of \(.run.max_generations), \(.run.workers_connected) workers, \(.throughput.env_steps_per_second | floor) env steps/s, time to finish \(if .run.eta_seconds == null then "not known yet" else "\(.run.eta_seconds | floor) s" end)"' 2>/dev/null \
+    || true
 }
 
 evolution() {
