@@ -39,6 +39,25 @@ impl CameraConfig {
         }
     }
 
+    /// Pixel coordinates (column, row; fractional) of a point given relative to the camera in
+    /// the car's frame (x forward, y left, z up), if it is in front of the camera.
+    pub fn project(&self, p: [f32; 3]) -> Option<(f32, f32)> {
+        let tan_half_h = (self.fov_deg.to_radians() / 2.0).tan();
+        let tan_half_v = tan_half_h * self.height as f32 / self.width as f32;
+        let (sp, cp) = self.pitch_deg.to_radians().sin_cos();
+        let fwd = p[0] * cp + p[2] * sp;
+        if fwd <= 0.05 {
+            return None;
+        }
+        let right = -p[1];
+        let up = -p[0] * sp + p[2] * cp;
+        let (w, h) = (self.width as f32, self.height as f32);
+        Some((
+            w / 2.0 * (1.0 + right / fwd / tan_half_h),
+            h / 2.0 * (1.0 - up / fwd / tan_half_v),
+        ))
+    }
+
     pub fn validate(&self) -> Result<(), SimError> {
         let ok = |v: usize| (8..=4096).contains(&v);
         if ok(self.width) && ok(self.height) {
@@ -187,9 +206,6 @@ pub(crate) struct Rays {
     pub bin_angles: Vec<f32>,
     /// Cosine and sine of each bin's angle.
     pub bin_dirs: Vec<(f32, f32)>,
-    pub tan_half_h: f32,
-    pub tan_half_v: f32,
-    pitch: f32,
 }
 
 /// Wall-depth bins per image column: the bins are a third of a pixel wide.
@@ -256,9 +272,6 @@ impl Rays {
             sky,
             bin_angles,
             bin_dirs,
-            tan_half_h,
-            tan_half_v,
-            pitch,
         }
     }
 
@@ -269,20 +282,9 @@ impl Rays {
     }
 
     /// Pixel coordinates of a point given relative to the camera in the car's frame, if it is in
-    /// front of the camera.
+    /// front of the camera ([`CameraConfig::project`]).
     pub fn project(&self, p: [f32; 3]) -> Option<(f32, f32)> {
-        let (sp, cp) = self.pitch.sin_cos();
-        let fwd = p[0] * cp + p[2] * sp;
-        if fwd <= 0.05 {
-            return None;
-        }
-        let right = -p[1];
-        let up = -p[0] * sp + p[2] * cp;
-        let (w, h) = (self.cfg.width as f32, self.cfg.height as f32);
-        Some((
-            w / 2.0 * (1.0 + right / fwd / self.tan_half_h),
-            h / 2.0 * (1.0 - up / fwd / self.tan_half_v),
-        ))
+        self.cfg.project(p)
     }
 }
 
