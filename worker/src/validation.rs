@@ -20,17 +20,16 @@
 //! unseen. With both kinds, a controller's [`Validation::score`] weighs the two alike, as the
 //! benchmark's new town and new town & weather are two columns of one table.
 
+use crate::driving::agent::Agent;
 use crate::driving::rollout::DriveOptions;
 use crate::driving::rollout::EpisodePlan;
 use crate::evaluate::drive_plans;
 use anyhow::{Result, ensure};
-use model::Bundle;
 use serde::{Deserialize, Serialize};
 use sim::Weather;
 use sim::benchmark::{self, Condition, Task};
 use sim::town::{MAX_VARIANTS, Town, TownId};
 use std::fmt::Write as _;
-use std::sync::Arc;
 
 /// The first copy of Town01 that validation drives in.
 pub const FIRST_COPY: u32 = MAX_VARIANTS + 1;
@@ -137,16 +136,11 @@ pub fn plans(opts: &ValidationOptions) -> Result<Vec<crate::EpisodePlan>> {
     Ok(out)
 }
 
-/// Drives `params` on every validation episode, here.
-pub fn validate(
-    bundle: &Arc<Bundle>,
-    params: &[f32],
-    opts: &ValidationOptions,
-) -> Result<Validation> {
+/// Drives `agent` on every validation episode, here.
+pub fn validate(agent: &Agent, opts: &ValidationOptions) -> Result<Validation> {
     let plans = plans(opts)?;
     let driven = drive_plans(
-        bundle,
-        params,
+        agent,
         &plans,
         opts.batch,
         opts.threads,

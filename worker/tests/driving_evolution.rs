@@ -8,6 +8,7 @@ use sim::benchmark::{self, Condition, Task};
 use sim::{Action, Env, EnvConfig};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use worker::driving::agent::Agent;
 use worker::driving::fitness::Routes;
 use worker::driving::rollout::{self, DriveOptions, EpisodePlan};
 use worker::evaluate::{self, EvaluationOptions};
@@ -455,7 +456,11 @@ fn evaluation_tables_are_computed_from_the_episodes() {
         threads: 2,
         ..EvaluationOptions::default()
     };
-    let eval = evaluate::evaluate(&bundle, &params, &opts, |_, _| {}).unwrap();
+    let agent = Agent::Controller {
+        bundle: bundle.clone(),
+        params: params.clone(),
+    };
+    let eval = evaluate::evaluate(&agent, &opts, |_, _| {}).unwrap();
     let mut env = Env::new(EnvConfig {
         town: Condition::NewTown.town(),
         camera: None,
@@ -499,7 +504,7 @@ fn evaluation_tables_are_computed_from_the_episodes() {
         ..opts.clone()
     };
     assert!(stressed.stressed() && !opts.stressed());
-    let again = evaluate::evaluate(&bundle, &params, &stressed, |_, _| {}).unwrap();
+    let again = evaluate::evaluate(&agent, &stressed, |_, _| {}).unwrap();
     let summaries = |e: &evaluate::Evaluation| -> Vec<String> {
         e.episodes
             .iter()
@@ -553,7 +558,11 @@ async fn spread_matches_local(name: &str, governor_kmh: Option<f32>) {
     let mut params: Vec<f32> = (0..n).map(|i| 0.3 * (i as f32 * 0.37).sin()).collect();
     params[n - 2] = 0.5;
     params[n - 1] = -3.0;
-    let here = evaluate::evaluate(&bundle, &params, &opts, |_, _| {}).unwrap();
+    let agent = Agent::Controller {
+        bundle: bundle.clone(),
+        params: params.clone(),
+    };
+    let here = evaluate::evaluate(&agent, &opts, |_, _| {}).unwrap();
     // With a token, which the workers in this process must carry too.
     service.token = Some("evaluation-secret".into());
     let mut seen = Vec::new();

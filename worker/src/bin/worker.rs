@@ -10,6 +10,7 @@ use sim::benchmark::{Condition, Task};
 use std::path::PathBuf;
 use std::sync::Arc;
 use worker::controller::Ensemble;
+use worker::driving::agent::Agent;
 use worker::evaluate::{self, EvaluationOptions};
 use worker::validation::ValidationOptions;
 
@@ -82,7 +83,7 @@ struct RunArgs {
 #[derive(Args)]
 struct EvaluateArgs {
     #[command(flatten)]
-    files: ControllerFiles,
+    agent: AgentFiles,
     /// Tasks to evaluate (default: straight).
     #[arg(long, value_delimiter = ',', default_value = "straight")]
     tasks: Vec<Task>,
@@ -138,7 +139,7 @@ struct EvaluateArgs {
 #[derive(Args)]
 struct ValidateArgs {
     #[command(flatten)]
-    files: ControllerFiles,
+    agent: AgentFiles,
     /// Task whose poses are driven (default: straight).
     #[arg(long, default_value = "straight")]
     task: Task,
@@ -303,7 +304,7 @@ fn run_tasks(a: RunArgs) -> Result<()> {
 }
 
 fn evaluate(a: EvaluateArgs) -> Result<()> {
-    let (bundle, params, approach) = a.files.load_named()?;
+    let (agent, approach) = a.agent.load()?;
     let conditions = if a.conditions.is_empty() {
         Condition::ALL.to_vec()
     } else {
@@ -324,15 +325,18 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
     );
     let progress = |d, n| eprintln!("evaluated {d}/{n} episodes");
     let mut eval = match a.serve {
-        None => evaluate::evaluate(&bundle, &params, &opts, progress)?,
+        None => evaluate::evaluate(&agent, &opts, progress)?,
         Some(listen) => {
+            let Agent::Controller { bundle, params } = &agent else {
+                anyhow::bail!("the modular pipeline is evaluated here only, not with --serve");
+            };
             let service = coordinator::ServiceConfig {
                 listen,
                 token: coordinator::service::auth::load_token(
                     &a.token_env,
                     a.token_file.as_deref(),
                 )?,
-                bundle: Some(a.files.bundle.clone()),
+                bundle: a.agent.bundle.clone(),
                 http_listen: Some(a.http_listen),
                 tls: a.tls_cert.zip(a.tls_key).map(|(cert_pem, key_pem)| {
                     coordinator::service::ServerTls { cert_pem, key_pem }
@@ -354,7 +358,7 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
     };
     eval.approach = approach;
     eval.write(&a.out)?;
-    evaluate::write_gifs(&bundle, &params, &eval, opts.drive_options(), &a.out)?;
+    evaluate::write_gifs(&agent, &eval, opts.drive_options(), &a.out)?;
     if opts.stressed() {
         println!(
             "A stress test, not the benchmark: camera height jitter {}, material jitter {}.\n",
@@ -367,7 +371,7 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
 }
 
 fn validate(a: ValidateArgs) -> Result<()> {
-    let (bundle, params) = a.files.load()?;
+    let (agent, _) = a.agent.load()?;
     let opts = ValidationOptions {
         task: a.task,
         copies: a.copies,
@@ -376,7 +380,7 @@ fn validate(a: ValidateArgs) -> Result<()> {
         governor_kmh: a.speed_governor,
         ..ValidationOptions::default()
     };
-    let v = worker::validation::validate(&bundle, &params, &opts)?;
+    let v = worker::validation::validate(&agent, &opts)?;
     println!("{}", v.markdown());
     if let Some(out) = a.out {
         support::write_json(&out, &v)?;
@@ -529,6 +533,43 @@ impl ControllerFiles {
         let (params, approach) =
             worker::controller::read_controller(&self.controller, &bundle, &self.bundle)?;
         Ok((bundle, params, approach))
+    }
+}
+
+/// Who drives `evaluate` and `validate`: a controller of a frozen bundle, or the modular
+/// pipeline, which needs neither.
+#[derive(Args)]
+struct AgentFiles {
+    /// The frozen V + M bundle's directory.
+    #[arg(long, required_unless_present = "modular", requires = "controller")]
+    bundle: Option<PathBuf>,
+    /// best.json from an evolution, an ensemble's average (`worker average`), or a fitted
+    /// controller (`model imitate`).
+    #[arg(long, required_unless_present = "modular", requires = "bundle")]
+    controller: Option<PathBuf>,
+    /// Drive the modular pipeline (MP, the CARLA paper's first baseline) on the simulator's
+    /// own segmentation instead of a controller: its perfect-perception row.
+    #[arg(long, conflicts_with_all = ["bundle", "controller"])]
+    modular: bool,
+}
+
+impl AgentFiles {
+    /// The agent, and the approach it is reported as.
+    fn load(&self) -> Result<(Agent, String)> {
+        match (&self.bundle, &self.controller) {
+            (Some(bundle), Some(controller)) => {
+                let files = ControllerFiles {
+                    bundle: bundle.clone(),
+                    controller: controller.clone(),
+                };
+                let (bundle, params, approach) = files.load_named()?;
+                Ok((Agent::Controller { bundle, params }, approach))
+            }
+            _ => Ok((
+                Agent::Modular(modular::PilotSettings::default()),
+                worker::driving::agent::MP_PERFECT.to_string(),
+            )),
+        }
     }
 }
 

@@ -2,6 +2,7 @@
 //! simulator in lockstep so that each step makes one batched V call for all of them. Each
 //! controller hears its episode's route command ([`sim::Command`]) at every step.
 
+use super::agent::{Agent, Crew};
 use anyhow::{Context, Result};
 use model::{BatchedPolicy, Bundle};
 use serde::{Deserialize, Serialize};
@@ -116,13 +117,44 @@ pub fn drive(
         let seeds: Vec<u64> = plans.iter().map(|p| p.seed ^ Z_NOISE_STREAM).collect();
         policy = policy.sampling_z(&seeds)?;
     }
+    let camera = (CameraConfig::sized(side, side), false);
+    drive_crew(Crew::Policy(policy), camera, plans, opts, record)
+}
+
+/// Drives every one of `plans` with `agent`, all in lockstep ([`drive`] for an agent that may
+/// not be a controller; z is V's mean whatever `opts` says).
+pub fn drive_agent(
+    agent: &Agent,
+    plans: &[EpisodePlan],
+    opts: DriveOptions,
+    record: &[usize],
+) -> Result<Vec<Driven>> {
+    drive_crew(
+        agent.crew(plans.len())?,
+        agent.camera(),
+        plans,
+        opts,
+        record,
+    )
+}
+
+/// The lockstep loop: `crew` drives `plans` seen through `camera` (and its segmentation, if
+/// asked).
+fn drive_crew(
+    mut crew: Crew,
+    (camera, segmentation): (CameraConfig, bool),
+    plans: &[EpisodePlan],
+    opts: DriveOptions,
+    record: &[usize],
+) -> Result<Vec<Driven>> {
     let max_steps = opts.max_steps;
     let mut envs = Vec::with_capacity(plans.len());
     for p in plans {
         let cfg = EnvConfig {
             town: p.town,
             weather: p.weather,
-            camera: Some(CameraConfig::sized(side, side)),
+            camera: Some(camera.clone()),
+            segmentation,
             reward: opts.reward,
             camera_height_jitter: opts.camera_height_jitter,
             material_jitter: opts.material_jitter,
@@ -143,23 +175,17 @@ pub fn drive(
         !env.done() && max_steps.is_none_or(|m| env.measurements().is_some_and(|x| x.step < m))
     };
     loop {
-        let live: Vec<Option<&Frame>> =
-            envs.iter().map(|e| running(e).then(|| e.frame())).collect();
-        if live.iter().all(Option::is_none) {
+        let live: Vec<bool> = envs.iter().map(running).collect();
+        if !live.contains(&true) {
             break;
         }
-        for (i, env) in envs.iter().enumerate() {
-            if let Some(m) = env.measurements() {
-                policy.set_command(i, m.command);
-            }
-        }
-        let actions = policy.step_frames(&live)?;
+        let actions = crew.act(&envs, &live)?;
         for (i, a) in actions.into_iter().enumerate() {
             if let Some(mut a) = a {
                 let speed = envs[i].measurements().map_or(0.0, |m| m.speed_kmh);
                 a.throttle_brake = governed(a.throttle_brake, speed, opts.governor_kmh);
                 envs[i]
-                    .step(a.into())
+                    .step(a)
                     .with_context(|| format!("episode {i} (seed {})", plans[i].seed))?;
                 if record.contains(&i) {
                     frames[i].push(envs[i].frame().clone());

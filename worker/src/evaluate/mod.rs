@@ -4,9 +4,9 @@
 
 pub mod distributed;
 
+use crate::driving::agent::{Agent, MP_PERFECT};
 use crate::driving::rollout::{self, DriveOptions, Driven, EpisodePlan};
 use anyhow::{Context, Result};
-use model::Bundle;
 use serde::{Deserialize, Serialize};
 use sim::benchmark::{self, BenchmarkEpisode, Condition, ConditionResult, Task};
 use sim::geom::Vec2;
@@ -14,7 +14,6 @@ use sim::measure::CollisionKind;
 use sim::{EpisodeSummary, Outcome, picture};
 use std::fmt::Write as _;
 use std::path::Path;
-use std::sync::Arc;
 
 /// Success rates (%) on CARLA's CoRL2017 benchmark in the new town and new weathers, as
 /// published (CARLA's simulator and towns, not ours; CoRL2017's rule: a collision does not end
@@ -99,18 +98,16 @@ pub struct Evaluation {
     pub governor_kmh: Option<f32>,
 }
 
-/// Drives every episode of every task x condition with one controller, here.
+/// Drives every episode of every task x condition with one agent, here.
 pub fn evaluate(
-    bundle: &Arc<Bundle>,
-    params: &[f32],
+    agent: &Agent,
     opts: &EvaluationOptions,
     progress: impl FnMut(usize, usize),
 ) -> Result<Evaluation> {
     let all = opts.episodes();
     let plans: Vec<EpisodePlan> = all.iter().map(EpisodePlan::benchmark).collect();
     let driven = drive_plans(
-        bundle,
-        params,
+        agent,
         &plans,
         opts.batch,
         opts.threads,
@@ -119,15 +116,18 @@ pub fn evaluate(
     )?
     .into_iter()
     .map(|d| (d.summary, d.trajectory));
-    Ok(Evaluation::from_driven(opts, &all, driven))
+    let mut eval = Evaluation::from_driven(opts, &all, driven);
+    if let Agent::Modular(_) = agent {
+        eval.approach = MP_PERFECT.to_string();
+    }
+    Ok(eval)
 }
 
-/// Drives `plans` with one controller, in lockstep batches of `batch` episodes on `threads`
+/// Drives `plans` with one agent, in lockstep batches of `batch` episodes on `threads`
 /// threads, and returns them as driven, in order. `progress` hears (done, all) after each
 /// wave of batches.
 pub(crate) fn drive_plans(
-    bundle: &Arc<Bundle>,
-    params: &[f32],
+    agent: &Agent,
     plans: &[EpisodePlan],
     batch: usize,
     threads: usize,
@@ -143,10 +143,7 @@ pub(crate) fn drive_plans(
                 .iter()
                 .map(|&k| {
                     let chunk = chunks[k];
-                    s.spawn(move || {
-                        let per: Vec<&[f32]> = chunk.iter().map(|_| params).collect();
-                        rollout::drive(bundle, &per, chunk, drive, &[])
-                    })
+                    s.spawn(move || rollout::drive_agent(agent, chunk, drive, &[]))
                 })
                 .collect();
             handles
@@ -504,24 +501,12 @@ pub(crate) fn ending(outcome: Option<Outcome>) -> &'static str {
 /// Writes a GIF of the camera for the first episode of each task and condition, driving it
 /// again with its frames recorded (episodes are deterministic, so it is the one evaluated, as
 /// long as `drive` is the evaluation's: [`EvaluationOptions::drive_options`]).
-pub fn write_gifs(
-    bundle: &Arc<Bundle>,
-    params: &[f32],
-    eval: &Evaluation,
-    drive: DriveOptions,
-    dir: &Path,
-) -> Result<()> {
+pub fn write_gifs(agent: &Agent, eval: &Evaluation, drive: DriveOptions, dir: &Path) -> Result<()> {
     for r in &eval.results {
         let Some(first) = benchmark::episodes(r.task, r.condition).into_iter().next() else {
             continue;
         };
-        let driven = rollout::drive(
-            bundle,
-            &[params],
-            &[EpisodePlan::benchmark(&first)],
-            drive,
-            &[0],
-        )?;
+        let driven = rollout::drive_agent(agent, &[EpisodePlan::benchmark(&first)], drive, &[0])?;
         let name = format!("episode_{}_{}.gif", r.task.name(), r.condition.name());
         picture::save_gif(&driven[0].frames, 5, 2, &dir.join(name))?;
     }

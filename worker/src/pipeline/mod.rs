@@ -42,6 +42,7 @@ pub use run_dir::{EXPERIMENT_FILE, RUN_FILE, RunRecord};
 pub use serve::serve_command;
 
 use crate::controller::{Ensemble, EnsembleMember};
+use crate::driving::agent::Agent;
 use crate::evaluate::{self, EvaluationOptions};
 use crate::experiment::{Commands, ControllerInputs, Experiment, Loaded};
 use crate::subspace::ControllerSubspace;
@@ -446,11 +447,14 @@ fn evaluate_into(
         governor_kmh: experiment.agent.governor_kmh,
         ..EvaluationOptions::default()
     };
-    let params = crate::controller::read_parameters(controller, bundle, bundle_dir)?;
-    let eval = evaluate::evaluate(bundle, &params, &opts, say_progress)?;
+    let agent = Agent::Controller {
+        bundle: bundle.clone(),
+        params: crate::controller::read_parameters(controller, bundle, bundle_dir)?,
+    };
+    let eval = evaluate::evaluate(&agent, &opts, say_progress)?;
     eval.write(report)?;
     if gifs {
-        evaluate::write_gifs(bundle, &params, &eval, opts.drive_options(), report)?;
+        evaluate::write_gifs(&agent, &eval, opts.drive_options(), report)?;
     }
     Ok(())
 }
@@ -471,8 +475,11 @@ fn validate_into(
         governor_kmh: experiment.agent.governor_kmh,
         ..ValidationOptions::default()
     };
-    let params = crate::controller::read_parameters(controller, bundle, bundle_dir)?;
-    support::write_json(out, &crate::validation::validate(bundle, &params, &opts)?)
+    let agent = Agent::Controller {
+        bundle: bundle.clone(),
+        params: crate::controller::read_parameters(controller, bundle, bundle_dir)?,
+    };
+    support::write_json(out, &crate::validation::validate(&agent, &opts)?)
 }
 
 fn say_progress(done: usize, all: usize) {
