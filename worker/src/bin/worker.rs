@@ -347,8 +347,8 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
                 .enable_all()
                 .build()?;
             rt.block_on(evaluate::distributed::evaluate_over_workers(
-                &bundle,
-                &params,
+                bundle,
+                params,
                 &opts,
                 service,
                 a.local_workers,
