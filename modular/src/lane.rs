@@ -134,10 +134,11 @@ fn centre_of(r: &RowRoad, width: f32) -> Option<f32> {
 }
 
 /// Every row from [`NEAR_M`] to the farthest that sees road, each scanned from the previous
-/// row's lane centre (the car's own line for the first).
+/// row's lane centre (from the car's own line until a row shows one).
 /// Also where the road ends ahead of the line scanned, if it does in view.
 fn scan(view: &BirdsEye, road_width_m: f32) -> (Vec<RowRoad>, Option<f32>) {
     let mut from = 0.0;
+    let mut found = false;
     let mut out = Vec::new();
     let first = (NEAR_M / CELL_M) as usize;
     let last = ((FAR_M / CELL_M) as usize).min(BirdsEye::ROWS);
@@ -151,14 +152,21 @@ fn scan(view: &BirdsEye, road_width_m: f32) -> (Vec<RowRoad>, Option<f32>) {
             Cell::Unseen | Cell::Obstacle => return (out, None),
         }
         // A plain road's edges lie a quarter of its width to the right of the lane's centre
-        // and three quarters to the left.
+        // and three quarters to the left. The car's own line may be anywhere on the road
+        // (it drifts, or has crossed into the other lane), so until a row shows the centre
+        // either edge may be a whole road's width away.
+        let (right, left) = match found {
+            true => (road_width_m / 4.0, 0.75 * road_width_m),
+            false => (road_width_m, road_width_m),
+        };
         let r = RowRoad {
             x,
-            right: edge(view, x, from, -1.0, road_width_m / 4.0 + OPENING_M),
-            left: edge(view, x, from, 1.0, 0.75 * road_width_m + OPENING_M),
+            right: edge(view, x, from, -1.0, right + OPENING_M),
+            left: edge(view, x, from, 1.0, left + OPENING_M),
         };
         if let Some(c) = centre_of(&r, road_width_m) {
             from = c;
+            found = true;
         }
         out.push(r);
     }
