@@ -217,7 +217,8 @@ async fn wrong_token_or_bundle_is_refused_and_the_bundle_can_be_fetched() {
     // A worker without the files fetches them; the hash matches the coordinator's own rule.
     let fetched = client::fetch_bundle(&w.connect, &dir.join("fetched"))
         .await
-        .unwrap();
+        .unwrap()
+        .expect("the coordinator serves a bundle");
     assert_eq!(
         fetched.sha256,
         bundle::hash_path(&dir.join("bundle")).unwrap()
@@ -241,7 +242,7 @@ async fn wrong_token_or_bundle_is_refused_and_the_bundle_can_be_fetched() {
     for f in together {
         assert_eq!(
             f.await.unwrap().unwrap(),
-            fetched_in(&cache, &fetched.sha256)
+            Some(fetched_in(&cache, &fetched.sha256))
         );
     }
     let names: Vec<_> = std::fs::read_dir(&cache)

@@ -605,7 +605,9 @@ async fn worker(a: WorkerArgs) -> Result<()> {
     // An operator's worker waits out coordinator restarts.
     options.max_attempts = None;
     if let Some(dir) = &a.fetch_bundle {
-        let fetched = client::fetch_bundle(&connect, dir).await?;
+        let fetched = client::fetch_bundle(&connect, dir)
+            .await?
+            .with_context(|| format!("--fetch-bundle: {} serves no bundle", connect.url))?;
         tracing::info!(sha256 = %fetched.sha256, dir = %fetched.dir.display(), "bundle fetched");
         options.bundle_sha256 = fetched.sha256;
     }

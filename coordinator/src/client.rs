@@ -24,7 +24,9 @@
 //! let connect = ConnectOptions::new("http://127.0.0.1:50051");
 //! let mut options = WorkerOptions::new(connect.clone(), "worker-1");
 //! options.concurrency = 2;
-//! options.bundle_sha256 = fetch_bundle(&connect, std::path::Path::new("bundle")).await?.sha256;
+//! if let Some(fetched) = fetch_bundle(&connect, std::path::Path::new("bundle")).await? {
+//!     options.bundle_sha256 = fetched.sha256;
+//! }
 //! let report = run_worker(options, Arc::new(Constant)).await?;
 //! println!("{} tasks, run ended by {}", report.tasks_done, report.finish_reason);
 //! # Ok(()) }
@@ -183,17 +185,18 @@ pub struct FetchedBundle {
 
 /// Downloads the run's model bundle into `cache/<its SHA-256>` (the cache folder is created if
 /// needed), checks the hash against the coordinator's, and returns it with the folder; the hash
-/// is what the worker then announces in Hello. A bundle already in the cache is not fetched
+/// is what the worker then announces in Hello. None when the coordinator serves no bundle (its
+/// run needs none: the worker then announces an empty hash). A bundle already in the cache is not fetched
 /// again. Safe for workers that share a cache: each writes into a folder of its own, which is
 /// renamed into place only once every file checks out, so a bundle's folder is complete or
 /// absent, never half written, and holds no temporary files.
-pub async fn fetch_bundle(options: &ConnectOptions, cache: &Path) -> Result<FetchedBundle> {
+pub async fn fetch_bundle(options: &ConnectOptions, cache: &Path) -> Result<Option<FetchedBundle>> {
     let mut client = connect(options).await?;
-    let mut stream = client
-        .fetch_bundle(BundleRequest {})
-        .await
-        .map_err(|s| anyhow!("fetching the bundle from {}: {}", options.url, s.message()))?
-        .into_inner();
+    let mut stream = match client.fetch_bundle(BundleRequest {}).await {
+        Ok(r) => r.into_inner(),
+        Err(s) if s.code() == tonic::Code::NotFound => return Ok(None),
+        Err(s) => bail!("fetching the bundle from {}: {}", options.url, s.message()),
+    };
     let broke = |s: Status| anyhow!("bundle stream broke: {}", s.message());
     let first = stream
         .message()
@@ -206,10 +209,10 @@ pub async fn fetch_bundle(options: &ConnectOptions, cache: &Path) -> Result<Fetc
     }
     let dir = cache.join(&announced);
     if dir.is_dir() {
-        return Ok(FetchedBundle {
+        return Ok(Some(FetchedBundle {
             sha256: announced,
             dir,
-        });
+        }));
     }
     tokio::fs::create_dir_all(cache)
         .await
@@ -232,9 +235,11 @@ pub async fn fetch_bundle(options: &ConnectOptions, cache: &Path) -> Result<Fetc
         Err(e) => Err(e),
     };
     let _ = tokio::fs::remove_dir_all(&part).await;
-    outcome.map(|()| FetchedBundle {
-        sha256: announced,
-        dir,
+    outcome.map(|()| {
+        Some(FetchedBundle {
+            sha256: announced,
+            dir,
+        })
     })
 }
 

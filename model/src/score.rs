@@ -119,15 +119,7 @@ impl Counts {
 /// Counts one frame: `drawn` is V's output (`side x side x 3` in [0, 1]), `classes` the
 /// simulator's class ids for the same pixels.
 fn count_frame(drawn: &[f32], classes: &[u8], target: VaeTarget) -> Counts {
-    let palette: Vec<[u8; 3]> = {
-        let mut p: Vec<[u8; 3]> = SegClass::ALL
-            .iter()
-            .map(|&c| target.class_colour(c as u8))
-            .collect();
-        p.sort();
-        p.dedup();
-        p
-    };
+    let palette = palette(target);
     let drivable = |c: [u8; 3]| {
         c == target.class_colour(SegClass::Road as u8)
             || c == target.class_colour(SegClass::LaneMarking as u8)
@@ -140,17 +132,7 @@ fn count_frame(drawn: &[f32], classes: &[u8], target: VaeTarget) -> Counts {
         ..Counts::default()
     };
     for (px, &class) in drawn.chunks_exact(3).zip(classes) {
-        let nearest = *palette
-            .iter()
-            .min_by(|a, b| {
-                let d = |c: &[u8; 3]| {
-                    (0..3)
-                        .map(|i| (px[i] * 255.0 - c[i] as f32).powi(2))
-                        .sum::<f32>()
-                };
-                d(a).total_cmp(&d(b))
-            })
-            .expect("a palette has colours");
+        let nearest = palette[nearest_colour(px, &palette)].0;
         let truth = target.class_colour(class);
         n.pixels += 1;
         n.correct += (nearest == truth) as u64;
@@ -179,6 +161,43 @@ fn count_frame(drawn: &[f32], classes: &[u8], target: VaeTarget) -> Counts {
         }
     }
     n
+}
+
+/// The colours `target` draws, each with the class drawn in it (for a colour that several
+/// classes share, the one whose own colour it is: the road target's background is `Other`).
+fn palette(target: VaeTarget) -> Vec<([u8; 3], SegClass)> {
+    SegClass::ALL
+        .iter()
+        .filter(|&&c| target.class_colour(c as u8) == c.palette())
+        .map(|&c| (c.palette(), c))
+        .collect()
+}
+
+/// The index in `palette` of the colour nearest to pixel `px` (3 values in [0, 1]).
+fn nearest_colour(px: &[f32], palette: &[([u8; 3], SegClass)]) -> usize {
+    let d = |c: &[u8; 3]| {
+        (0..3)
+            .map(|i| (px[i] * 255.0 - c[i] as f32).powi(2))
+            .sum::<f32>()
+    };
+    (0..palette.len())
+        .min_by(|&a, &b| d(&palette[a].0).total_cmp(&d(&palette[b].0)))
+        .expect("a palette has colours")
+}
+
+/// The classes V drew: each pixel of `drawn` (V's output, 3 values a pixel in [0, 1]) read as
+/// the class whose colour is nearest. What a pipeline that needs a segmentation gets from a V
+/// trained to draw `target`.
+pub fn drawn_classes(drawn: &[f32], target: VaeTarget) -> Result<Vec<u8>> {
+    ensure!(
+        target != VaeTarget::Frame,
+        "a V that draws the frame draws no classes: name the segmentation target it was trained on"
+    );
+    let palette = palette(target);
+    Ok(drawn
+        .chunks_exact(3)
+        .map(|px| palette[nearest_colour(px, &palette)].1 as u8)
+        .collect())
 }
 
 /// Scores one frame: `drawn` is V's output for it (`side x side x 3` in [0, 1]), `classes` the
@@ -298,6 +317,30 @@ mod tests {
             .iter()
             .flat_map(|c| c.map(|v| v as f32 / 255.0))
             .collect()
+    }
+
+    #[test]
+    fn drawn_pixels_read_back_as_the_classes_of_their_nearest_colours() {
+        let road = SegClass::Road.palette();
+        let near_road = [road[0] + 10, road[1] - 10, road[2]];
+        let pixels = drawn(&[
+            near_road,
+            SegClass::Vehicle.palette(),
+            SegClass::Sky.palette(),
+            SegClass::LaneMarking.palette(),
+        ]);
+        let as_road = drawn_classes(&pixels, VaeTarget::Road).unwrap();
+        // The road target draws the sky as the background.
+        let want = [
+            SegClass::Road,
+            SegClass::Vehicle,
+            SegClass::Other,
+            SegClass::LaneMarking,
+        ];
+        assert_eq!(as_road, want.map(|c| c as u8));
+        let as_segmentation = drawn_classes(&pixels, VaeTarget::Segmentation).unwrap();
+        assert_eq!(as_segmentation[2], SegClass::Sky as u8);
+        assert!(drawn_classes(&pixels, VaeTarget::Frame).is_err());
     }
 
     #[test]

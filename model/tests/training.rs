@@ -396,3 +396,90 @@ fn memory_beats_the_naive_predictor() {
         );
     }
 }
+
+/// Road IoU over some frames: `drawn[i]` the classes a predictor gives frame i, `truth[i]` the
+/// simulator's.
+fn road_iou(drawn: &[Vec<u8>], truth: &[&[u8]]) -> f64 {
+    use sim::SegClass;
+    let road = |c: u8| c == SegClass::Road as u8 || c == SegClass::LaneMarking as u8;
+    let (mut both, mut either) = (0u64, 0u64);
+    for (d, t) in drawn.iter().zip(truth) {
+        for (&a, &b) in d.iter().zip(t.iter()) {
+            both += (road(a) && road(b)) as u64;
+            either += (road(a) || road(b)) as u64;
+        }
+    }
+    both as f64 / either.max(1) as f64
+}
+
+#[test]
+fn v_drawing_the_road_beats_a_constant_road_below_the_horizon_on_held_out_frames() {
+    use model::collect::{CollectOptions, collect};
+    use model::score::drawn_classes;
+    use model::vae::inputs_to_tensor;
+    use sim::{CameraConfig, SegClass, TownId};
+    // Town01 as the expert drives it, traffic and noise included: 600 frames, the last shard
+    // held out.
+    let dir = tempdir("seg-vs-constant");
+    let side = 64;
+    collect(
+        &dir,
+        &CollectOptions {
+            town: TownId::Town01,
+            frames: 600,
+            image_size: side,
+            shard_rows: 200,
+            seed: 5,
+            ..CollectOptions::default()
+        },
+    )
+    .unwrap();
+    let data = Dataset::open(&dir).unwrap();
+    let out = tempdir("seg-vs-constant-out");
+    let opts = VaeTrainOptions {
+        epochs: 8,
+        batch: 16,
+        lr: 3e-3,
+        val_fraction: 0.34,
+        kl_tolerance: 0.0,
+        target: VaeTarget::Road,
+        ..Default::default()
+    };
+    train_vae(&data, &out, &tiny_vae(), &opts, false).unwrap();
+    let vae = Vae::load(&out).unwrap();
+
+    let shard = data.read_shard(2).unwrap();
+    let (frames, segs) = (
+        shard.u8("frames").unwrap(),
+        shard.u8("segmentation").unwrap(),
+    );
+    let fb = side * side * 3;
+    let inputs: Vec<&[u8]> = frames.chunks_exact(fb).collect();
+    let truth: Vec<&[u8]> = segs.chunks_exact(side * side).collect();
+    let (mu, _) = vae
+        .encode(&inputs_to_tensor(&inputs, &vae.config).unwrap())
+        .unwrap();
+    let drawn: Vec<f32> = vae
+        .decode(&mu)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let by_v: Vec<Vec<u8>> = drawn
+        .chunks_exact(fb)
+        .map(|d| drawn_classes(d, VaeTarget::Road).unwrap())
+        .collect();
+    // The constant: road on every row below the horizon (where the ground 1 km ahead shows).
+    let camera = CameraConfig::sized(side, side);
+    let (_, horizon) = camera.project([1000.0, 0.0, -camera.height_m]).unwrap();
+    let constant: Vec<u8> = (0..side * side)
+        .map(|p| match (p / side) as f32 > horizon {
+            true => SegClass::Road as u8,
+            false => SegClass::Sky as u8,
+        })
+        .collect();
+    let constant = vec![constant; truth.len()];
+    let (v, c) = (road_iou(&by_v, &truth), road_iou(&constant, &truth));
+    assert!(v > c + 0.1, "road IoU: V {v:.3}, the constant {c:.3}");
+}

@@ -566,16 +566,12 @@ async fn spread_matches_local(name: &str, governor_kmh: Option<f32>) {
     // With a token, which the workers in this process must carry too.
     service.token = Some("evaluation-secret".into());
     let mut seen = Vec::new();
-    let spread = evaluate::distributed::evaluate_over_workers(
-        &bundle,
-        &params,
-        &opts,
-        service,
-        2,
-        |d, all| seen.push((d, all)),
-    )
-    .await
-    .unwrap();
+    let spread =
+        evaluate::distributed::evaluate_over_workers(&agent, &opts, service, 2, |d, all| {
+            seen.push((d, all))
+        })
+        .await
+        .unwrap();
     assert_eq!(seen.last(), Some(&(50, 50)));
     let json = |e: &evaluate::Evaluation| serde_json::to_string(e).unwrap();
     assert!(
@@ -608,16 +604,10 @@ async fn a_spread_evaluation_whose_local_workers_fail_says_why_instead_of_waitin
     let (dir, bundle, opts, service) = spread_case("spread-fails");
     // A controller for another bundle: the workers refuse the run's dimension.
     let params = vec![0.0f32; bundle.controller_params() + 1];
-    let e = evaluate::distributed::evaluate_over_workers(
-        &bundle,
-        &params,
-        &opts,
-        service,
-        1,
-        |_, _| {},
-    )
-    .await
-    .unwrap_err();
+    let agent = Agent::Controller { bundle, params };
+    let e = evaluate::distributed::evaluate_over_workers(&agent, &opts, service, 1, |_, _| {})
+        .await
+        .unwrap_err();
     let msg = format!("{e:#}");
     assert!(
         msg.contains("local evaluation worker") && msg.contains("controllers of"),

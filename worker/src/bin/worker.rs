@@ -98,7 +98,8 @@ struct EvaluateArgs {
     batch: u32,
     /// Serve the episodes to driving workers on this address (e.g. 0.0.0.0:50052) instead
     /// of driving them all here: `worker run --connect http://HOST:PORT` joins, fetching
-    /// the bundle; the report is the same as a local evaluation's.
+    /// the bundle (a controller's; the modular pipeline needs none); the report is the same
+    /// as a local evaluation's.
     #[arg(long)]
     serve: Option<std::net::SocketAddr>,
     /// With --serve: driving workers in this process, beside those that connect.
@@ -271,23 +272,32 @@ fn run_tasks(a: RunArgs) -> Result<()> {
         .build()?;
     rt.block_on(async move {
         let dir = match bundle {
-            Some(dir) => dir,
+            Some(dir) => Some(dir),
             None => {
                 let fetched = fetch_bundle(&options, &bundle_cache)
                     .await
                     .context("fetching the coordinator's bundle")?;
-                tracing::info!(sha = %fetched.sha256, dir = %fetched.dir.display(), "fetched bundle");
-                fetched.dir
+                match &fetched {
+                    Some(f) => tracing::info!(sha = %f.sha256, dir = %f.dir.display(), "fetched bundle"),
+                    None => tracing::info!("the coordinator serves no bundle: this worker drives the modular pipeline only"),
+                }
+                fetched.map(|f| f.dir)
             }
         };
-        let loaded = Arc::new(Bundle::load(&dir)?);
         let id = worker_id.unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
         let mut w = WorkerOptions::new(options, id.clone());
         w.concurrency = concurrency;
-        w.bundle_sha256 = coordinator::service::bundle::hash_path(&dir)?;
         w.max_attempts = None;
-        tracing::info!(worker = %id, bundle = %loaded.hash(), "driving worker starting");
-        let evaluator = Arc::new(worker::DrivingEvaluator::new(loaded));
+        let evaluator = match dir {
+            Some(dir) => {
+                let loaded = Arc::new(Bundle::load(&dir)?);
+                w.bundle_sha256 = coordinator::service::bundle::hash_path(&dir)?;
+                tracing::info!(worker = %id, bundle = %loaded.hash(), "driving worker starting");
+                worker::DrivingEvaluator::new(loaded)
+            }
+            None => worker::DrivingEvaluator::without_bundle(),
+        };
+        let evaluator = Arc::new(evaluator);
         tokio::select! {
             report = run_worker(w, evaluator) => {
                 let r = report?;
@@ -327,9 +337,6 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
     let mut eval = match a.serve {
         None => evaluate::evaluate(&agent, &opts, progress)?,
         Some(listen) => {
-            let Agent::Controller { bundle, params } = &agent else {
-                anyhow::bail!("the modular pipeline is evaluated here only, not with --serve");
-            };
             let service = coordinator::ServiceConfig {
                 listen,
                 token: coordinator::service::auth::load_token(
@@ -347,8 +354,7 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
                 .enable_all()
                 .build()?;
             rt.block_on(evaluate::distributed::evaluate_over_workers(
-                bundle,
-                params,
+                &agent,
                 &opts,
                 service,
                 a.local_workers,
@@ -537,39 +543,61 @@ impl ControllerFiles {
 }
 
 /// Who drives `evaluate` and `validate`: a controller of a frozen bundle, or the modular
-/// pipeline, which needs neither.
+/// pipeline, on the simulator's segmentation or on what a bundle's V draws.
 #[derive(Args)]
 struct AgentFiles {
     /// The frozen V + M bundle's directory.
-    #[arg(long, required_unless_present = "modular", requires = "controller")]
+    #[arg(long, required_unless_present = "modular")]
     bundle: Option<PathBuf>,
     /// best.json from an evolution, an ensemble's average (`worker average`), or a fitted
     /// controller (`model imitate`).
     #[arg(long, required_unless_present = "modular", requires = "bundle")]
     controller: Option<PathBuf>,
-    /// Drive the modular pipeline (MP, the CARLA paper's first baseline) on the simulator's
-    /// own segmentation instead of a controller: its perfect-perception row.
-    #[arg(long, conflicts_with_all = ["bundle", "controller"])]
+    /// Drive the modular pipeline (MP, the CARLA paper's first baseline) instead of a
+    /// controller: on the simulator's own segmentation (its perfect-perception row), or with
+    /// --bundle and --v-draws on what that bundle's V draws from the frame (MP).
+    #[arg(long, conflicts_with = "controller")]
     modular: bool,
+    /// With --modular --bundle: the segmentation V was trained to draw (`road` or
+    /// `segmentation`, as `model train-vae --target`).
+    #[arg(long, requires = "modular")]
+    v_draws: Option<model::train_vae::VaeTarget>,
 }
 
 impl AgentFiles {
     /// The agent, and the approach it is reported as.
     fn load(&self) -> Result<(Agent, String)> {
-        match (&self.bundle, &self.controller) {
-            (Some(bundle), Some(controller)) => {
+        let settings = modular::PilotSettings::default();
+        let agent = match (&self.bundle, &self.controller, self.v_draws) {
+            (Some(bundle), Some(controller), _) => {
                 let files = ControllerFiles {
                     bundle: bundle.clone(),
                     controller: controller.clone(),
                 };
                 let (bundle, params, approach) = files.load_named()?;
-                Ok((Agent::Controller { bundle, params }, approach))
+                return Ok((Agent::Controller { bundle, params }, approach));
             }
-            _ => Ok((
-                Agent::Modular(modular::PilotSettings::default()),
-                worker::driving::agent::MP_PERFECT.to_string(),
-            )),
-        }
+            (Some(bundle), None, Some(target)) => {
+                let vae = model::Vae::load(bundle)
+                    .with_context(|| format!("loading V from {} to see by", bundle.display()))?;
+                Agent::ModularOnV {
+                    vae: Arc::new(vae),
+                    target,
+                    settings,
+                }
+            }
+            (Some(_), None, None) => anyhow::bail!(
+                "--modular --bundle drives on what the bundle's V draws: say which segmentation it was trained to draw with --v-draws (road or segmentation)"
+            ),
+            (None, _, Some(_)) => {
+                anyhow::bail!(
+                    "--v-draws names what a bundle's V draws: pass the bundle with --bundle"
+                )
+            }
+            (None, _, None) => Agent::Modular(settings),
+        };
+        let approach = agent.approach().expect("the modular pipeline names itself");
+        Ok((agent, approach.to_string()))
     }
 }
 

@@ -3,9 +3,10 @@
 //! drive through an [`Agent`], so every approach is scored by the same harness.
 
 use anyhow::{Result, ensure};
-use model::{BatchedPolicy, Bundle};
+use model::train_vae::VaeTarget;
+use model::{BatchedPolicy, Bundle, Vae};
 use modular::{Pilot, PilotSettings};
-use sim::{Action, CameraConfig, Env};
+use sim::{Action, CameraConfig, Env, SegFrame};
 use std::sync::Arc;
 
 /// An approach that can drive the benchmark's episodes.
@@ -20,10 +21,20 @@ pub enum Agent {
     /// The modular pipeline ([`modular`]) with perfect perception: it reads the simulator's own
     /// segmentation, the pipeline's upper bound.
     Modular(PilotSettings),
+    /// The modular pipeline on what V draws from the camera frame, read back as classes
+    /// ([`model::score::drawn_classes`]): its perception learned. V must have been trained to
+    /// draw a segmentation, `target`.
+    ModularOnV {
+        vae: Arc<Vae>,
+        target: VaeTarget,
+        settings: PilotSettings,
+    },
 }
 
 /// The approach name of the modular pipeline on the simulator's segmentation.
 pub const MP_PERFECT: &str = "MP (perfect perception)";
+/// The approach name of the modular pipeline on V's drawing of the segmentation.
+pub const MP: &str = "MP";
 
 /// The modular pipeline's camera: CARLA's mounting at 128x128, the paper's frame size.
 const MODULAR_SIDE: usize = 128;
@@ -37,6 +48,20 @@ impl Agent {
                 (CameraConfig::sized(side, side), false)
             }
             Agent::Modular(_) => (CameraConfig::sized(MODULAR_SIDE, MODULAR_SIDE), true),
+            Agent::ModularOnV { vae, .. } => {
+                let side = vae.config.image_size;
+                (CameraConfig::sized(side, side), false)
+            }
+        }
+    }
+
+    /// The approach it is reported as, where the agent itself says (a controller's is its
+    /// file's).
+    pub fn approach(&self) -> Option<&'static str> {
+        match self {
+            Agent::Controller { .. } => None,
+            Agent::Modular(_) => Some(MP_PERFECT),
+            Agent::ModularOnV { .. } => Some(MP),
         }
     }
 
@@ -51,6 +76,18 @@ impl Agent {
                 let (camera, _) = self.camera();
                 Crew::Pilots(vec![Pilot::new(*settings, &camera); n])
             }
+            Agent::ModularOnV {
+                vae,
+                target,
+                settings,
+            } => {
+                let (camera, _) = self.camera();
+                Crew::PilotsOnV {
+                    pilots: vec![Pilot::new(*settings, &camera); n],
+                    vae: vae.clone(),
+                    target: *target,
+                }
+            }
         })
     }
 }
@@ -60,6 +97,13 @@ pub(crate) enum Crew {
     /// One batched V call per step for all of them.
     Policy(BatchedPolicy),
     Pilots(Vec<Pilot>),
+    /// Pilots that see what V draws, one batched V call (encode, then decode z's mean) per
+    /// step for all of them.
+    PilotsOnV {
+        pilots: Vec<Pilot>,
+        vae: Arc<Vae>,
+        target: VaeTarget,
+    },
 }
 
 impl Crew {
@@ -100,6 +144,36 @@ impl Crew {
                         Ok(Some(p.act(seg, m)))
                     })
                     .collect()
+            }
+            Crew::PilotsOnV {
+                pilots,
+                vae,
+                target,
+            } => {
+                ensure!(pilots.len() == envs.len(), "a pilot for every episode");
+                let at: Vec<usize> = (0..envs.len()).filter(|&i| live[i]).collect();
+                let frames: Vec<&[u8]> =
+                    at.iter().map(|&i| envs[i].frame().rgb.as_slice()).collect();
+                let mut out = vec![None; envs.len()];
+                if frames.is_empty() {
+                    return Ok(out);
+                }
+                let (mu, _) = vae.encode(&model::vae::inputs_to_tensor(&frames, &vae.config)?)?;
+                let drawn: Vec<f32> = vae.decode(&mu)?.flatten_all()?.to_vec1()?;
+                let side = vae.config.image_size;
+                for (k, &i) in at.iter().enumerate() {
+                    let px = &drawn[k * side * side * 3..(k + 1) * side * side * 3];
+                    let seg = SegFrame {
+                        width: side,
+                        height: side,
+                        classes: model::score::drawn_classes(px, *target)?,
+                    };
+                    let m = envs[i]
+                        .measurements()
+                        .expect("a live episode has measurements");
+                    out[i] = Some(pilots[i].act(&seg, m));
+                }
+                Ok(out)
             }
         }
     }

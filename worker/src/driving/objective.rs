@@ -5,6 +5,7 @@
 
 use crate::driving::fitness::{DRIVING_OBJECTIVE, DrivingConfig};
 use anyhow::{Context, Result, bail};
+use modular::PilotSettings;
 use serde::{Deserialize, Serialize};
 use sim::EpisodeSummary;
 use sim::benchmark::{self, BenchmarkEpisode, Condition, Task};
@@ -20,6 +21,10 @@ pub const BENCHMARK_OBJECTIVE: &str = "benchmark:";
 pub struct BenchmarkDrive {
     /// The speed governor between C and the car ([`crate::driving::rollout::DriveOptions::governor_kmh`]).
     pub governor_kmh: Option<f32>,
+    /// The modular pipeline drives, with these rules, instead of the tasks' controllers (whose
+    /// parameters are then empty, and no bundle is needed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub modular: Option<PilotSettings>,
 }
 
 /// A run's objective, read.
@@ -135,11 +140,18 @@ mod tests {
         assert_eq!(plain, "benchmark:{\"governor_kmh\":null}");
         let governed = BenchmarkDrive {
             governor_kmh: Some(30.0),
+            modular: None,
         };
-        assert_eq!(
-            Objective::parse(&governed.objective()).unwrap(),
-            Objective::Benchmark(governed)
-        );
+        let mp = BenchmarkDrive {
+            governor_kmh: None,
+            modular: Some(PilotSettings::default()),
+        };
+        for drive in [governed, mp] {
+            assert_eq!(
+                Objective::parse(&drive.objective()).unwrap(),
+                Objective::Benchmark(drive)
+            );
+        }
         let training = DrivingConfig::default();
         assert_eq!(
             Objective::parse(&training.objective()).unwrap(),

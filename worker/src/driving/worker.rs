@@ -1,11 +1,13 @@
 //! The driving worker's side of the protocol: each task's parameter vector becomes a controller
-//! on the frozen V + M, and the task's episodes are driven in lockstep. A run's objective
+//! on the frozen V + M (or, where a benchmark run says so, the modular pipeline drives), and the
+//! task's episodes are driven in lockstep. A run's objective
 //! ([`Objective`]) says which episodes its seeds name; it is read once, when the run is
 //! prepared, and kept for its tasks.
 
-use crate::driving::objective::{EpisodeDetail, Objective, episode_from_seed};
+use crate::driving::agent::Agent;
+use crate::driving::objective::{BenchmarkDrive, EpisodeDetail, Objective, episode_from_seed};
 use crate::driving::rollout::{self, DriveOptions, EpisodePlan};
-use anyhow::{Result, bail, ensure};
+use anyhow::{Context, Result, bail, ensure};
 use coordinator::client::{ConnectOptions, Evaluator, WorkerOptions, WorkerReport, run_worker};
 use model::Bundle;
 use model::controller::BRANCHES;
@@ -15,27 +17,31 @@ use std::sync::{Arc, Mutex};
 use tokio::task::JoinHandle;
 
 /// `n` driving workers in this process for the coordinator `connect` names, holding `bundle`
-/// (whose files hash to `bundle_sha256`); they end when its run does.
+/// (whose files hash to `bundle_sha256`; none, and an empty hash, for a run that needs none);
+/// they end when its run does.
 pub fn spawn_local_workers(
     connect: &ConnectOptions,
     bundle_sha256: &str,
-    bundle: &Arc<Bundle>,
+    bundle: Option<&Arc<Bundle>>,
     n: usize,
 ) -> Vec<JoinHandle<Result<WorkerReport>>> {
     (0..n)
         .map(|i| {
             let mut w = WorkerOptions::new(connect.clone(), format!("local-{i}"));
             w.bundle_sha256 = bundle_sha256.to_string();
-            tokio::spawn(run_worker(
-                w,
-                Arc::new(DrivingEvaluator::new(bundle.clone())),
-            ))
+            let evaluator = DrivingEvaluator {
+                bundle: bundle.cloned(),
+                objective: Mutex::new(None),
+            };
+            tokio::spawn(run_worker(w, Arc::new(evaluator)))
         })
         .collect()
 }
 
 pub struct DrivingEvaluator {
-    bundle: Arc<Bundle>,
+    /// None on a worker whose coordinator serves no bundle: it drives only the modular
+    /// pipeline's benchmark episodes.
+    bundle: Option<Arc<Bundle>>,
     /// The objective of the run last prepared, as written and as read.
     objective: Mutex<Option<(String, Arc<Objective>)>>,
 }
@@ -43,9 +49,27 @@ pub struct DrivingEvaluator {
 impl DrivingEvaluator {
     pub fn new(bundle: Arc<Bundle>) -> DrivingEvaluator {
         DrivingEvaluator {
-            bundle,
+            bundle: Some(bundle),
             objective: Mutex::new(None),
         }
+    }
+
+    /// A worker that holds no bundle.
+    pub fn without_bundle() -> DrivingEvaluator {
+        DrivingEvaluator {
+            bundle: None,
+            objective: Mutex::new(None),
+        }
+    }
+
+    /// The bundle that `run`'s controllers are of.
+    fn bundle(&self, run: &Welcome) -> Result<&Arc<Bundle>> {
+        self.bundle.as_ref().with_context(|| {
+            format!(
+                "run {} drives controllers of a bundle, and this worker holds none (its coordinator served none)",
+                run.run_id
+            )
+        })
     }
 
     /// `run`'s objective, read the first time it is asked for and kept.
@@ -67,16 +91,21 @@ impl DrivingEvaluator {
 
 impl Evaluator for DrivingEvaluator {
     fn prepare(&self, run: &Welcome) -> Result<()> {
-        self.objective(run)?;
+        if let Objective::Benchmark(BenchmarkDrive {
+            modular: Some(_), ..
+        }) = self.objective(run)?.as_ref()
+        {
+            return Ok(());
+        }
+        let bundle = self.bundle(run)?;
         ensure!(
-            self.bundle
-                .accepts_controller_params(run.dimension as usize),
+            bundle.accepts_controller_params(run.dimension as usize),
             "run {} evolves vectors of {} numbers, but this worker's bundle {} takes controllers of {} (or {} on z alone, or {BRANCHES} times either for a conditional C)",
             run.run_id,
             run.dimension,
-            self.bundle.hash(),
-            self.bundle.controller_params(),
-            self.bundle.z_only_controller_params()
+            bundle.hash(),
+            bundle.controller_params(),
+            bundle.z_only_controller_params()
         );
         Ok(())
     }
@@ -110,8 +139,16 @@ impl Evaluator for DrivingEvaluator {
             Objective::Training(cfg) => cfg.weight_penalty(&task.parameters),
             Objective::Benchmark(_) => 0.0,
         };
-        let per_episode: Vec<&[f32]> = plans.iter().map(|_| params.as_slice()).collect();
-        let driven = rollout::drive(&self.bundle, &per_episode, &plans, opts, &[])?;
+        let driven = match objective.as_ref() {
+            Objective::Benchmark(BenchmarkDrive {
+                modular: Some(settings),
+                ..
+            }) => rollout::drive_agent(&Agent::Modular(*settings), &plans, opts, &[])?,
+            _ => {
+                let per_episode: Vec<&[f32]> = plans.iter().map(|_| params.as_slice()).collect();
+                rollout::drive(self.bundle(run)?, &per_episode, &plans, opts, &[])?
+            }
+        };
         let seeds = &task.episode_seeds;
         Ok(driven
             .into_iter()

@@ -1,5 +1,6 @@
 //! The benchmark spread over workers: the episodes become a coordinator batch (one task per
-//! chunk of episodes, every task with the same controller), any driving worker that connects
+//! chunk of episodes, every task with the same controller, or none where the modular pipeline
+//! drives and the objective names its rules), any driving worker that connects
 //! drives them, and the tables are built from the episodes that come back exactly as from
 //! episodes driven here.
 //!
@@ -8,21 +9,27 @@
 //! pictures included, is the one a local evaluation writes.
 
 use super::{Evaluation, EvaluationOptions};
+use crate::driving::agent::Agent;
 use crate::driving::objective::{BenchmarkDrive, EpisodeDetail, episode_seed};
 use crate::driving::worker::spawn_local_workers;
-use anyhow::{Context, Result, ensure};
+use anyhow::{Context, Result, bail, ensure};
 use coordinator::client::{ClientTls, ConnectOptions};
 use coordinator::service::{BatchConfig, BatchTask};
 use coordinator::{Coordinator, ServiceConfig};
-use model::Bundle;
 use sim::benchmark;
-use std::sync::Arc;
+
 use std::time::Duration;
 
-/// The batch of a benchmark evaluation: `opts.batch` episodes per task, in the order of
+/// The batch of `agent`'s benchmark evaluation: `opts.batch` episodes per task, in the order of
 /// [`EvaluationOptions::episodes`].
-pub fn batch(run_id: &str, params: &[f32], opts: &EvaluationOptions) -> BatchConfig {
-    let parameters: Vec<f64> = params.iter().map(|&v| v as f64).collect();
+pub fn batch(run_id: &str, agent: &Agent, opts: &EvaluationOptions) -> Result<BatchConfig> {
+    let (parameters, modular) = match agent {
+        Agent::Controller { params, .. } => (params.iter().map(|&v| v as f64).collect(), None),
+        Agent::Modular(settings) => (Vec::new(), Some(*settings)),
+        Agent::ModularOnV { .. } => {
+            bail!("the modular pipeline on V's drawing is evaluated here only, not over workers")
+        }
+    };
     let mut tasks = Vec::new();
     for &t in &opts.tasks {
         for &c in &opts.conditions {
@@ -36,34 +43,53 @@ pub fn batch(run_id: &str, params: &[f32], opts: &EvaluationOptions) -> BatchCon
             }));
         }
     }
-    BatchConfig {
+    Ok(BatchConfig {
         run_id: run_id.to_string(),
         objective: BenchmarkDrive {
             governor_kmh: opts.governor_kmh,
+            modular,
         }
         .objective(),
         tasks,
-    }
+    })
 }
 
-/// Serves the benchmark as a batch on `service` (which must name the bundle the workers are to
-/// drive with), starts `local_workers` in-process driving workers beside any that connect from
-/// elsewhere, and builds the tables from the episodes they return.
+/// Serves `agent`'s benchmark as a batch on `service` (which must name the bundle the workers
+/// are to drive a controller with; the modular pipeline needs none), starts `local_workers`
+/// in-process driving workers beside any that connect from elsewhere, and builds the tables
+/// from the episodes they return.
 pub async fn evaluate_over_workers(
-    bundle: &Arc<Bundle>,
-    params: &[f32],
+    agent: &Agent,
     opts: &EvaluationOptions,
     service: ServiceConfig,
     local_workers: usize,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Evaluation> {
-    let bundle_dir = service
-        .bundle
-        .clone()
-        .context("a distributed evaluation serves its bundle to the workers: name it")?;
-    let sha = coordinator::service::bundle::hash_path(&bundle_dir)?;
-    let run_id = format!("evaluate-{}", &bundle.hash()[..12.min(bundle.hash().len())]);
-    let batch = batch(&run_id, params, opts);
+    let (bundle, sha, run_id) = match agent {
+        Agent::Controller { bundle, .. } => {
+            let dir = service.bundle.clone().context(
+                "a controller's distributed evaluation serves its bundle to the workers: name it",
+            )?;
+            let hash = bundle.hash();
+            let run_id = format!("evaluate-{}", &hash[..12.min(hash.len())]);
+            (
+                Some(bundle),
+                coordinator::service::bundle::hash_path(&dir)?,
+                run_id,
+            )
+        }
+        Agent::ModularOnV { .. } => {
+            bail!("the modular pipeline on V's drawing is evaluated here only, not over workers")
+        }
+        Agent::Modular(_) => {
+            ensure!(
+                service.bundle.is_none(),
+                "the modular pipeline's distributed evaluation serves no bundle"
+            );
+            (None, String::new(), "evaluate-mp".to_string())
+        }
+    };
+    let batch = batch(&run_id, agent, opts)?;
     let tasks = batch.tasks.len();
     let all = opts.episodes();
     let mut connect = ConnectOptions::new("");
@@ -125,14 +151,31 @@ pub async fn evaluate_over_workers(
         all.len()
     );
     progress(all.len(), all.len());
-    Ok(Evaluation::from_driven(opts, &all, driven))
+    Ok(Evaluation::driven_by(agent, opts, &all, driven))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::driving::objective::episode_from_seed;
+    use model::{Bundle, MemoryConfig, VaeConfig};
     use sim::benchmark::{Condition, Task};
+    use std::sync::Arc;
+
+    fn tiny_bundle(dir: &std::path::Path) -> Arc<Bundle> {
+        let vae = VaeConfig {
+            image_size: 64,
+            latent: 8,
+            channels: [4, 8, 8, 8],
+        };
+        let memory = MemoryConfig {
+            latent: 8,
+            action: 2,
+            hidden: 16,
+        };
+        Bundle::write_untrained(dir, &vae, &memory, 1).unwrap();
+        Arc::new(Bundle::load(dir).unwrap())
+    }
 
     #[test]
     fn a_batch_covers_the_episodes_in_table_order_in_chunks() {
@@ -143,7 +186,11 @@ mod tests {
             threads: 1,
             ..EvaluationOptions::default()
         };
-        let b = batch("r", &[0.5, -1.0], &opts);
+        let dir = std::env::temp_dir().join(format!("batch-order-{}", std::process::id()));
+        let bundle = tiny_bundle(&dir);
+        let params = vec![0.5; bundle.controller_params()];
+        let agent = Agent::Controller { bundle, params };
+        let b = batch("r", &agent, &opts).unwrap();
         let seeds: Vec<u64> = b
             .tasks
             .iter()
@@ -156,7 +203,12 @@ mod tests {
         let want: Vec<_> = opts.episodes().iter().map(|e| e.spec).collect();
         assert_eq!(names, want);
         assert!(b.tasks.iter().all(|t| t.episode_seeds.len() <= 7));
-        assert_eq!(b.tasks[0].parameters, vec![0.5, -1.0]);
+        assert!(b.tasks[0].parameters.iter().all(|&v| v == 0.5));
         b.validate().unwrap();
+        let mp = batch("r", &Agent::Modular(Default::default()), &opts).unwrap();
+        assert!(mp.tasks.iter().all(|t| t.parameters.is_empty()));
+        assert!(mp.objective.contains("\"modular\""), "{}", mp.objective);
+        mp.validate().unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

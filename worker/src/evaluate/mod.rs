@@ -4,7 +4,7 @@
 
 pub mod distributed;
 
-use crate::driving::agent::{Agent, MP_PERFECT};
+use crate::driving::agent::Agent;
 use crate::driving::rollout::{self, DriveOptions, Driven, EpisodePlan};
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
@@ -116,11 +116,7 @@ pub fn evaluate(
     )?
     .into_iter()
     .map(|d| (d.summary, d.trajectory));
-    let mut eval = Evaluation::from_driven(opts, &all, driven);
-    if let Agent::Modular(_) = agent {
-        eval.approach = MP_PERFECT.to_string();
-    }
-    Ok(eval)
+    Ok(Evaluation::driven_by(agent, opts, &all, driven))
 }
 
 /// Drives `plans` with one agent, in lockstep batches of `batch` episodes on `threads`
@@ -190,6 +186,21 @@ impl EvaluationOptions {
 }
 
 impl Evaluation {
+    /// [`Evaluation::from_driven`], naming the approach where the agent says it (a controller's
+    /// approach is its file's, which the caller names).
+    pub(crate) fn driven_by(
+        agent: &Agent,
+        opts: &EvaluationOptions,
+        all: &[BenchmarkEpisode],
+        driven: impl IntoIterator<Item = (EpisodeSummary, Vec<Vec2>)>,
+    ) -> Evaluation {
+        let mut eval = Evaluation::from_driven(opts, all, driven);
+        if let Some(approach) = agent.approach() {
+            eval.approach = approach.to_string();
+        }
+        eval
+    }
+
     /// The tables, from each episode of `all` as driven (its summary and path, in that order).
     pub fn from_driven(
         opts: &EvaluationOptions,

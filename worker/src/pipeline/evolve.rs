@@ -139,7 +139,7 @@ pub(super) fn evolve(
             say(&format!("  the coordinator's page: http://{page}/"));
         }
         let connect = ConnectOptions::new(coord.url());
-        let workers = spawn_local_workers(&connect, &bundle_sha, &bundle, workers.max(1));
+        let workers = spawn_local_workers(&connect, &bundle_sha, Some(&bundle), workers.max(1));
         // A resumed run's status has no figures for the generation it restored: say where it
         // resumed instead of printing them as NaN.
         let mut last = coord.status().generation;
