@@ -1,9 +1,11 @@
 //! End-to-end tests of the driving system: coordinator and driving workers over real gRPC on
 //! 127.0.0.1, in one process and across processes, on tiny models.
+mod common;
 
+use common::{temp, tiny_bundle};
 use coordinator::client::{ConnectOptions, WorkerOptions, run_worker};
 use coordinator::{Coordinator, Direction, Options, RunConfig, ServiceConfig, StopCriteria};
-use model::{Bundle, MemoryConfig, VaeConfig};
+use model::Bundle;
 use sim::benchmark::{self, Condition, Task};
 use sim::{Action, Env, EnvConfig};
 use std::path::{Path, PathBuf};
@@ -13,30 +15,6 @@ use worker::driving::fitness::Routes;
 use worker::driving::rollout::{self, DriveOptions, EpisodePlan};
 use worker::evaluate::{self, EvaluationOptions};
 use worker::{DrivingConfig, DrivingEvaluator};
-
-/// A tiny untrained bundle (64x64 frames, z = 8, LSTM 16): the controller still sees features
-/// of the frame, and its bias alone already decides how far the car gets.
-fn tiny_bundle(dir: &Path, seed: u64) -> Arc<Bundle> {
-    let vae = VaeConfig {
-        image_size: 64,
-        latent: 8,
-        channels: [4, 8, 8, 8],
-    };
-    let memory = MemoryConfig {
-        latent: 8,
-        action: 2,
-        hidden: 16,
-    };
-    Bundle::write_untrained(dir, &vae, &memory, seed).unwrap();
-    Arc::new(Bundle::load(dir).unwrap())
-}
-
-fn temp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("worker-e2e-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 fn run_config(dimension: usize, generations: u64) -> RunConfig {
     let driving = DrivingConfig {

@@ -1,6 +1,7 @@
 //! The modular pipeline (MP with perfect perception) driven by the same benchmark harness as
 //! C: its episodes are the ones a pilot drives on its own, however they are batched and
 //! whether here or over workers, and it reaches the goals of Town01's Straight poses.
+mod common;
 
 use modular::{Pilot, PilotSettings};
 use sim::benchmark::{self, Condition, Task};
@@ -104,22 +105,8 @@ async fn the_modular_pipeline_over_workers_that_hold_no_bundle_drives_as_here() 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_worker_without_a_bundle_refuses_a_controllers_run_and_says_why() {
     use coordinator::client::{ConnectOptions, WorkerOptions, fetch_bundle, run_worker};
-    use model::{Bundle, MemoryConfig, VaeConfig};
-    use std::sync::Arc;
-    let dir = std::env::temp_dir().join(format!("mp-no-bundle-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    let vae = VaeConfig {
-        image_size: 64,
-        latent: 8,
-        channels: [4, 8, 8, 8],
-    };
-    let memory = MemoryConfig {
-        latent: 8,
-        action: 2,
-        hidden: 16,
-    };
-    Bundle::write_untrained(&dir, &vae, &memory, 1).unwrap();
-    let bundle = Arc::new(Bundle::load(&dir).unwrap());
+    let dir = common::temp("mp-no-bundle");
+    let bundle = common::tiny_bundle(&dir.join("bundle"), 1);
     let params = vec![0.0; bundle.controller_params()];
     let agent = Agent::Controller { bundle, params };
     let opts = EvaluationOptions {
@@ -143,7 +130,7 @@ async fn a_worker_without_a_bundle_refuses_a_controllers_run_and_says_why() {
     );
     let mut w = WorkerOptions::new(connect, "bare");
     w.max_attempts = Some(1);
-    let evaluator = Arc::new(worker::DrivingEvaluator::without_bundle());
+    let evaluator = std::sync::Arc::new(worker::DrivingEvaluator::without_bundle());
     let e = run_worker(w, evaluator).await.unwrap_err();
     assert!(format!("{e:#}").contains("holds none"), "{e:#}");
     let _ = coord.shutdown("done").await;
@@ -152,16 +139,11 @@ async fn a_worker_without_a_bundle_refuses_a_controllers_run_and_says_why() {
 
 #[test]
 fn the_modular_pipeline_on_vs_drawing_is_named_mp_and_drives_the_same_however_batched() {
+    use model::Vae;
     use model::train_vae::VaeTarget;
-    use model::{Vae, VaeConfig};
     use std::sync::Arc;
-    let config = VaeConfig {
-        image_size: 64,
-        latent: 8,
-        channels: [4, 8, 8, 8],
-    };
     let agent = Agent::ModularOnV {
-        vae: Arc::new(Vae::new(&config, 3).unwrap()),
+        vae: Arc::new(Vae::new(&common::TINY_VAE, 3).unwrap()),
         target: VaeTarget::Road,
         settings: PilotSettings::default(),
     };

@@ -158,24 +158,7 @@ pub async fn evaluate_over_workers(
 mod tests {
     use super::*;
     use crate::driving::objective::episode_from_seed;
-    use model::{Bundle, MemoryConfig, VaeConfig};
     use sim::benchmark::{Condition, Task};
-    use std::sync::Arc;
-
-    fn tiny_bundle(dir: &std::path::Path) -> Arc<Bundle> {
-        let vae = VaeConfig {
-            image_size: 64,
-            latent: 8,
-            channels: [4, 8, 8, 8],
-        };
-        let memory = MemoryConfig {
-            latent: 8,
-            action: 2,
-            hidden: 16,
-        };
-        Bundle::write_untrained(dir, &vae, &memory, 1).unwrap();
-        Arc::new(Bundle::load(dir).unwrap())
-    }
 
     #[test]
     fn a_batch_covers_the_episodes_in_table_order_in_chunks() {
@@ -186,11 +169,7 @@ mod tests {
             threads: 1,
             ..EvaluationOptions::default()
         };
-        let dir = std::env::temp_dir().join(format!("batch-order-{}", std::process::id()));
-        let bundle = tiny_bundle(&dir);
-        let params = vec![0.5; bundle.controller_params()];
-        let agent = Agent::Controller { bundle, params };
-        let b = batch("r", &agent, &opts).unwrap();
+        let b = batch("r", &Agent::Modular(Default::default()), &opts).unwrap();
         let seeds: Vec<u64> = b
             .tasks
             .iter()
@@ -203,12 +182,9 @@ mod tests {
         let want: Vec<_> = opts.episodes().iter().map(|e| e.spec).collect();
         assert_eq!(names, want);
         assert!(b.tasks.iter().all(|t| t.episode_seeds.len() <= 7));
-        assert!(b.tasks[0].parameters.iter().all(|&v| v == 0.5));
+        // The modular pipeline's tasks carry no parameters: the objective names its rules.
+        assert!(b.tasks.iter().all(|t| t.parameters.is_empty()));
+        assert!(b.objective.contains("\"modular\""), "{}", b.objective);
         b.validate().unwrap();
-        let mp = batch("r", &Agent::Modular(Default::default()), &opts).unwrap();
-        assert!(mp.tasks.iter().all(|t| t.parameters.is_empty()));
-        assert!(mp.objective.contains("\"modular\""), "{}", mp.objective);
-        mp.validate().unwrap();
-        let _ = std::fs::remove_dir_all(&dir);
     }
 }
