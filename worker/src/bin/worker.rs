@@ -45,6 +45,10 @@ enum Command {
     /// Average several evolutions' controllers (best.json files of one bundle) into one: C is
     /// linear on the shared [z, h], so this averages the members' decisions.
     Average(AverageArgs),
+    /// Approaches side by side: several `worker evaluate` reports (each names its approach) as
+    /// one table per task, a row per approach, with Wilson intervals (comparison.md and
+    /// comparison.json).
+    Compare(CompareArgs),
 }
 
 #[derive(Args)]
@@ -226,6 +230,16 @@ struct AverageArgs {
     members: Vec<PathBuf>,
 }
 
+#[derive(Args)]
+struct CompareArgs {
+    /// Where comparison.md and comparison.json go.
+    #[arg(long)]
+    out: PathBuf,
+    /// The reports: `worker evaluate --out` folders, or their results.json files.
+    #[arg(required = true, num_args = 1..)]
+    reports: Vec<PathBuf>,
+}
+
 fn main() {
     support::malloc::keep_large_blocks();
     support::cli::init_logging("info");
@@ -240,6 +254,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::MeanOutputs(a) => mean_outputs(a),
         Command::Trace(a) => trace(a),
         Command::Average(a) => average(a),
+        Command::Compare(a) => compare(a),
     }
 }
 
@@ -468,6 +483,25 @@ fn trace(a: TraceArgs) -> Result<()> {
         traces.len(),
         out.display()
     );
+    Ok(())
+}
+
+fn compare(a: CompareArgs) -> Result<()> {
+    let evals = a
+        .reports
+        .iter()
+        .map(|p| {
+            let file = match p.is_dir() {
+                true => p.join("results.json"),
+                false => p.clone(),
+            };
+            support::read_json::<evaluate::Evaluation>(&file)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let rows = evaluate::compare::rows(&evals)?;
+    evaluate::compare::write(&rows, &a.out)?;
+    print!("{}", evaluate::compare::markdown(&rows));
+    println!("\nwrote {}", a.out.display());
     Ok(())
 }
 

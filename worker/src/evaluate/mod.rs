@@ -2,6 +2,7 @@
 //! side by side. Every figure in the tables is computed from the episodes as driven, here or by
 //! the workers of a coordinator ([`distributed`]).
 
+pub mod compare;
 pub mod distributed;
 
 use crate::driving::agent::Agent;
