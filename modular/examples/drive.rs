@@ -1,5 +1,7 @@
 //! Drives the modular pipeline with perfect perception on one town's poses of one task, and
 //! prints each episode's ending: `cargo run --release -p modular --example drive [TASK] [TOWN]`.
+//! SIDE=64 sees through a 64x64 camera instead of 128x128; PILOT='{...}' overrides settings;
+//! TRACE=k prints episode k step by step and VIEW=k:step its view from above at that step.
 
 use modular::{Pilot, PilotSettings};
 use sim::{CameraConfig, Env, EnvConfig, EpisodeSpec, Task, TownId, Weather};
@@ -16,7 +18,8 @@ fn main() {
         Some("town02") => TownId::Town02,
         _ => TownId::Town01,
     };
-    let cam = CameraConfig::sized(128, 128);
+    let side: usize = std::env::var("SIDE").ok().and_then(|s| s.parse().ok()).unwrap_or(128);
+    let cam = CameraConfig::sized(side, side);
     let mut ok = 0;
     let poses = sim::benchmark::poses(town, task);
     for (k, &(start, goal)) in poses.iter().enumerate() {
