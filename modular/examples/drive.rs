@@ -18,7 +18,10 @@ fn main() {
         Some("town02") => TownId::Town02,
         _ => TownId::Town01,
     };
-    let side: usize = std::env::var("SIDE").ok().and_then(|s| s.parse().ok()).unwrap_or(128);
+    let side: usize = std::env::var("SIDE")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(128);
     let cam = CameraConfig::sized(side, side);
     let mut ok = 0;
     let poses = sim::benchmark::poses(town, task);

@@ -138,7 +138,10 @@ mod tests {
         ];
         let table = rows(&evals).unwrap();
         assert_eq!(table.len(), 2);
-        assert_eq!((table[0].successes, table[0].paper_rule_successes), (40, 35));
+        assert_eq!(
+            (table[0].successes, table[0].paper_rule_successes),
+            (40, 35)
+        );
         let md = markdown(&table);
         let [lo, hi] = wilson_interval(40, 50, Z_95).map(|x| (x * 100.0).round() as i32);
         assert!(
