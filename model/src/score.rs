@@ -326,11 +326,10 @@ mod tests {
         let pixels = drawn(&[
             near_road,
             SegClass::Vehicle.palette(),
-            SegClass::Sky.palette(),
+            SegClass::Other.palette(),
             SegClass::LaneMarking.palette(),
         ]);
         let as_road = drawn_classes(&pixels, VaeTarget::Road).unwrap();
-        // The road target draws the sky as the background.
         let want = [
             SegClass::Road,
             SegClass::Vehicle,
@@ -338,8 +337,16 @@ mod tests {
             SegClass::LaneMarking,
         ];
         assert_eq!(as_road, want.map(|c| c as u8));
-        let as_segmentation = drawn_classes(&pixels, VaeTarget::Segmentation).unwrap();
-        assert_eq!(as_segmentation[2], SegClass::Sky as u8);
+        // The road target draws the sky in the background's colour: it has none of its own.
+        let sky = drawn(&[SegClass::Sky.palette()]);
+        assert_eq!(
+            drawn_classes(&sky, VaeTarget::Segmentation).unwrap(),
+            [SegClass::Sky as u8]
+        );
+        assert_ne!(
+            drawn_classes(&sky, VaeTarget::Road).unwrap(),
+            [SegClass::Sky as u8]
+        );
         assert!(drawn_classes(&pixels, VaeTarget::Frame).is_err());
     }
 
