@@ -164,15 +164,6 @@ impl Pilot {
         }
     }
 
-    /// Forgets the last episode.
-    pub fn reset(&mut self) {
-        self.road_width_m = ROAD_WIDTH_M;
-        self.lane = None;
-        self.clean = None;
-        self.manoeuvre = None;
-        self.integral = 0.0;
-    }
-
     /// The action for this step, from the segmentation seen and the car's own measurements
     /// (speed, the route's command, and its pose for odometry).
     pub fn act(&mut self, seg: &SegFrame, m: &Measurements) -> Action {

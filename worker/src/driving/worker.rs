@@ -29,10 +29,9 @@ pub fn spawn_local_workers(
         .map(|i| {
             let mut w = WorkerOptions::new(connect.clone(), format!("local-{i}"));
             w.bundle_sha256 = bundle_sha256.to_string();
-            let evaluator = DrivingEvaluator {
-                bundle: bundle.cloned(),
-                objective: Mutex::new(None),
-            };
+            let evaluator = bundle
+                .cloned()
+                .map_or_else(DrivingEvaluator::without_bundle, DrivingEvaluator::new);
             tokio::spawn(run_worker(w, Arc::new(evaluator)))
         })
         .collect()
